@@ -48,7 +48,10 @@ pub use cache::CacheStats;
 pub use clips::{clip, CLIP_LEN, CLIP_SECONDS};
 pub use config::AudioConfig;
 pub use picture::spectrogram_image;
-pub use propagation::{paths, render_brir, sabine_rt60, woodworth_itd, Arrival, Paths, Reverb};
+pub use propagation::{
+    paths, render_brir, render_brir_with_noise, reverb_noise, sabine_rt60, woodworth_itd, Arrival,
+    Paths, Reverb,
+};
 pub use spectrogram::{
     spectrogram_of, spectrogram_with_pad, StftPad, HOP, N_FFT, SAMPLE_RATE, SPEC_FREQ, SPEC_LEN,
     SPEC_SHAPE, SPEC_TIME, STFT_BINS, STFT_FRAMES, WIN,

@@ -221,6 +221,9 @@ struct BenchArgs {
     envs: usize,
     #[arg(long, default_value_t = 1)]
     threads: usize,
+    /// Scenes of the split the envs draw episodes from (each has its own view cache).
+    #[arg(long, default_value_t = VecEnvConfig::default().num_scenes)]
+    scenes: usize,
     /// Batched steps to time (each steps every env once).
     #[arg(long, default_value_t = 2000)]
     steps: usize,
@@ -539,6 +542,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         task,
         num_envs: a.envs,
         threads: a.threads,
+        num_scenes: a.scenes,
         obs: ObsConfig {
             sensors: sensors.clone(),
             ..ObsConfig::default()
@@ -583,9 +587,12 @@ fn bench(a: BenchArgs) -> Result<()> {
                 "envs": n,
                 "threads": a.threads,
                 "size": a.world.size,
+                "scenes": a.scenes,
                 "sensors": sensors.names(),
                 "res": a.res,
                 "sensor_cache_bytes": envs.sensors().cache_bytes(),
+                "view_cache_hits_misses": envs.sensors().view_cache_stats(),
+                "audio_caches": envs.sensors().audio_cache_stats(),
                 "steps": steps as u64,
                 "episodes": episodes,
                 "seconds": secs,

@@ -11,7 +11,7 @@ use std::sync::{Arc, RwLock};
 
 use serde::{Deserialize, Serialize};
 
-use crate::audio::{AudioCaches, AudioConfig, SceneAudio, SoundSource};
+use crate::audio::{AudioCacheStats, AudioCaches, AudioConfig, SceneAudio, SoundSource};
 use crate::episode::Episode;
 use crate::graph::AgentState;
 use crate::obs::{DType, FieldSpec};
@@ -273,6 +273,21 @@ impl SensorPool {
         });
         let mut scenes = self.scenes.write().unwrap_or_else(|e| e.into_inner());
         Ok(scenes.entry(scene.seed).or_insert(sensors).clone())
+    }
+
+    /// Hits and misses of the view caches of every scene, summed.
+    pub fn view_cache_stats(&self) -> (u64, u64) {
+        self.scenes
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .values()
+            .map(|s| s.views.stats())
+            .fold((0, 0), |(h, m), (sh, sm)| (h + sh, m + sm))
+    }
+
+    /// Counters of the audio caches shared by every scene.
+    pub fn audio_cache_stats(&self) -> AudioCacheStats {
+        self.audio_caches.stats()
     }
 
     /// Bytes held by the view caches of every scene and the shared audio caches.

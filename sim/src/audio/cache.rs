@@ -7,6 +7,12 @@
 //! hits, misses and evictions so that the hit rate can be reported. Shards (each its
 //! own mutex) keep threads that step envs in parallel from queueing on one lock.
 //!
+//! Evicted values that nobody else holds are kept as spares (a few, per cache) for
+//! [`ByteCache::take_spare`], so that a miss refills an old allocation instead of
+//! asking the allocator for a fresh one: allocations of the size of a BRIR spectrum
+//! (160 KB) come straight from the kernel, and the page faults of zeroing them cost
+//! more than the FFTs that fill them.
+//!
 //! Not a general-purpose cache: values are immutable `Arc`s, and a value larger than a
 //! shard's budget is returned but not kept.
 
@@ -21,6 +27,8 @@ use crate::Result;
 
 /// Shards per cache.
 const SHARDS: usize = 8;
+/// Evicted values kept for reuse, per cache.
+const SPARES: usize = 4;
 
 /// Counters of one cache.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -66,6 +74,8 @@ pub(crate) struct ByteCache<K, V> {
     shards: Vec<Mutex<Shard<K, V>>>,
     shard_budget: usize,
     hasher: std::hash::RandomState,
+    /// Evicted values no one else held, for reuse by the next miss.
+    spares: Mutex<Vec<V>>,
     hits: AtomicU64,
     misses: AtomicU64,
     evictions: AtomicU64,
@@ -87,6 +97,7 @@ impl<K: Hash + Eq + Copy, V> ByteCache<K, V> {
                 .collect(),
             shard_budget: budget / SHARDS,
             hasher: std::hash::RandomState::new(),
+            spares: Mutex::new(Vec::new()),
             hits: AtomicU64::new(0),
             misses: AtomicU64::new(0),
             evictions: AtomicU64::new(0),
@@ -143,6 +154,12 @@ impl<K: Hash + Eq + Copy, V> ByteCache<K, V> {
             if let Some(old) = shard.map.remove(&old_key) {
                 shard.bytes -= old.bytes;
                 self.evictions.fetch_add(1, Ordering::Relaxed);
+                if let Ok(value) = Arc::try_unwrap(old.value) {
+                    let mut spares = self.spares.lock().unwrap_or_else(|e| e.into_inner());
+                    if spares.len() < SPARES {
+                        spares.push(value);
+                    }
+                }
             }
         }
         shard.tick += 1;
@@ -158,6 +175,11 @@ impl<K: Hash + Eq + Copy, V> ByteCache<K, V> {
             },
         );
         value
+    }
+
+    /// An evicted value to overwrite (its allocation reused), if one is spare.
+    pub(crate) fn take_spare(&self) -> Option<V> {
+        self.spares.lock().unwrap_or_else(|e| e.into_inner()).pop()
     }
 
     /// The cached value, or `make()`'s (computed outside the lock, then stored).
@@ -243,6 +265,25 @@ mod tests {
         cache.insert(same[1], Arc::new(2), 40); // evicts same[0], not 0
         assert!(cache.get(&0).is_some());
         assert!(cache.get(&same[0]).is_none());
+    }
+
+    #[test]
+    fn evicted_values_no_one_holds_are_spares() {
+        let cache: ByteCache<u32, Vec<u8>> = ByteCache::new(8 * 100);
+        let held = cache.insert(0, Arc::new(vec![1]), 100);
+        for k in 1..200u32 {
+            cache.insert(k, Arc::new(vec![2]), 100);
+        }
+        let mut spares = Vec::new();
+        while let Some(v) = cache.take_spare() {
+            spares.push(v);
+        }
+        assert!(!spares.is_empty() && spares.len() <= SPARES);
+        assert!(
+            spares.iter().all(|v| v == &[2]),
+            "a held value is not a spare"
+        );
+        assert_eq!(*held, [1]);
     }
 
     #[test]

@@ -314,6 +314,42 @@ pub fn render_brir(
     out: [&mut [f32]; 2],
     tmp: &mut [f32],
 ) {
+    let noise = paths
+        .reverb
+        .map(|rev| [0, 1].map(|ear| reverb_noise(rev.seed, ear, tmp.len(), config)));
+    let noise = noise.as_ref().map(|[l, r]| [&l[..], &r[..]]);
+    render_brir_with_noise(paths, heading, config, out, tmp, noise);
+}
+
+/// The reverberation noise of one ear of a room (seed `seed`): Gaussian noise through
+/// a one-pole low-pass, `len` samples from the tail's onset on (the tail's envelope
+/// and level are applied later). It depends on the room only, so callers of
+/// [`render_brir_with_noise`] draw it once per room.
+pub fn reverb_noise(seed: u64, ear: u64, len: usize, config: &AudioConfig) -> Vec<f32> {
+    let mut rng = SimRng::seed_from_u64(mix_seed(seed, ear));
+    let a = (-2.0 * PI * config.reverb_lowpass_hz / SAMPLE_RATE as f32).exp();
+    let mut y = 0.0f32;
+    (0..len)
+        .map(|_| {
+            let x: f32 = StandardNormal.sample(&mut rng);
+            y = (1.0 - a) * x + a * y;
+            y
+        })
+        .collect()
+}
+
+/// [`render_brir`] with the reverberation noise of the listener's room given
+/// (`noise[ear]` = [`reverb_noise`] of `paths.reverb`'s seed, at least as long as the
+/// response; `None` when `paths.reverb` is `None`): the same response, without
+/// drawing the noise again.
+pub fn render_brir_with_noise(
+    paths: &Paths,
+    heading: u8,
+    config: &AudioConfig,
+    out: [&mut [f32]; 2],
+    tmp: &mut [f32],
+    noise: Option<[&[f32]; 2]>,
+) {
     let len = tmp.len();
     let c = config.speed_of_sound;
     let sr = SAMPLE_RATE as f32;
@@ -350,8 +386,8 @@ pub fn render_brir(
                 *o += t;
             }
         }
-        if let Some(rev) = paths.reverb {
-            add_reverb(buf, &rev, ear as u64, config);
+        if let (Some(rev), Some(noise)) = (paths.reverb, noise) {
+            add_reverb(buf, &rev, noise[ear], config);
         }
         // Truncation: fade the last few milliseconds to zero.
         let fade = ((TAIL_FADE_S * sr) as usize).min(len);
@@ -362,15 +398,14 @@ pub fn render_brir(
     }
 }
 
-fn add_reverb(buf: &mut [f32], rev: &Reverb, ear: u64, config: &AudioConfig) {
+fn add_reverb(buf: &mut [f32], rev: &Reverb, noise: &[f32], config: &AudioConfig) {
     let sr = SAMPLE_RATE as f32;
     let onset = (rev.onset_s * sr) as usize;
     if onset >= buf.len() || rev.energy <= 0.0 {
         return;
     }
-    let mut rng = SimRng::seed_from_u64(mix_seed(rev.seed, ear));
-    // Low-passed Gaussian noise, rescaled to unit variance: a one-pole filter leaves
-    // variance (1 − a) / (1 + a).
+    // The noise has unit variance after its low-pass: a one-pole filter leaves
+    // variance (1 − a) / (1 + a), which `unit` undoes.
     let a = (-2.0 * PI * config.reverb_lowpass_hz / sr).exp();
     let unit = ((1.0 + a) / (1.0 - a)).sqrt();
     // Energy of exp(−6.91 n / (RT60·sr)) squared, summed to infinity.
@@ -379,10 +414,8 @@ fn add_reverb(buf: &mut [f32], rev: &Reverb, ear: u64, config: &AudioConfig) {
     let amp = (rev.energy / sum_env2).sqrt() * unit;
     let fade_in = (REVERB_FADE_IN_S * sr).max(1.0);
     let step = (-decay).exp();
-    let (mut y, mut env) = (0.0f32, amp);
-    for (i, v) in buf[onset..].iter_mut().enumerate() {
-        let x: f32 = StandardNormal.sample(&mut rng);
-        y = (1.0 - a) * x + a * y;
+    let mut env = amp;
+    for (i, (v, &y)) in buf[onset..].iter_mut().zip(noise).enumerate() {
         *v += env * (i as f32 / fade_in).min(1.0) * y;
         env *= step;
     }

@@ -7,15 +7,17 @@
 //! spectrogram of the result is cached per (listener state, sources, clip segment).
 //! The module root (`audio`) says what is heard when; this file is how.
 
-use std::sync::{Arc, Mutex};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, RwLock};
 
 use realfft::num_complex::Complex;
 use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 
 use super::cache::ByteCache;
 use super::{
-    clip, paths, render_brir, spectrogram_with_pad, AudioCacheStats, AudioConfig, SoundSource,
-    CLIP_LEN, CLIP_SECONDS, MAX_SOURCES, SAMPLE_RATE, SPEC_LEN,
+    clip, paths, render_brir, render_brir_with_noise, reverb_noise, spectrogram_with_pad,
+    AudioCacheStats, AudioConfig, SoundSource, CLIP_LEN, CLIP_SECONDS, MAX_SOURCES, SAMPLE_RATE,
+    SPEC_LEN,
 };
 use crate::graph::AgentState;
 use crate::scene::Scene;
@@ -136,6 +138,9 @@ pub struct SceneAudio {
     forward: Arc<dyn RealToComplex<f32>>,
     inverse: Arc<dyn ComplexToReal<f32>>,
     caches: Arc<AudioCaches>,
+    /// The reverberation noise of each room (by its seed), both ears, drawn once: a
+    /// room's tail is the same noise under every path's envelope.
+    reverb_noise: RwLock<HashMap<u64, Arc<[Vec<f32>; 2]>>>,
     scratch: Mutex<Vec<Scratch>>,
 }
 
@@ -152,18 +157,20 @@ impl std::fmt::Debug for SceneAudio {
     }
 }
 
-/// Smallest even `2^a·3^b·5^c ≥ n`: a size realfft transforms fast.
+/// Smallest `2^a`, `3·2^a` or `5·2^a` ≥ `n` (a ≥ 1): sizes realfft's power-of-two
+/// kernels transform fast (for 1 s and a 0.25 s response, 20480 takes three quarters
+/// of the time of 20000 = 2^5·5^4).
 fn fft_size(n: usize) -> usize {
-    (n.max(2)..)
-        .find(|&m| {
-            let mut r = m;
-            for p in [2, 3, 5] {
-                while r % p == 0 {
-                    r /= p;
-                }
+    [1, 3, 5]
+        .into_iter()
+        .map(|odd| {
+            let mut m = 2 * odd;
+            while m < n {
+                m *= 2;
             }
-            r == 1 && m % 2 == 0
+            m
         })
+        .min()
         .unwrap_or(n)
 }
 
@@ -204,6 +211,7 @@ impl SceneAudio {
             forward: planner.plan_fft_forward(fft_len),
             inverse: planner.plan_fft_inverse(fft_len),
             caches,
+            reverb_noise: RwLock::new(HashMap::new()),
             scratch: Mutex::new(Vec::new()),
         })
     }
@@ -360,6 +368,25 @@ impl SceneAudio {
         )
     }
 
+    /// The reverberation noise of the room of seed `seed`, drawn on first use.
+    fn room_noise(&self, seed: u64) -> Arc<[Vec<f32>; 2]> {
+        if let Some(n) = self
+            .reverb_noise
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&seed)
+        {
+            return n.clone();
+        }
+        let noise = Arc::new([0, 1].map(|ear| reverb_noise(seed, ear, self.ir_len, &self.config)));
+        self.reverb_noise
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(seed)
+            .or_insert(noise)
+            .clone()
+    }
+
     /// The BRIR spectrum of (listener, source), cached.
     pub(super) fn brir_spectrum(
         &self,
@@ -381,19 +408,36 @@ impl SceneAudio {
             |_| 2 * bins * std::mem::size_of::<Complex<f32>>(),
             || {
                 let p = paths(scene, listener.node, source, &self.config);
+                let noise = p.reverb.map(|rev| self.room_noise(rev.seed));
                 let [l, r, tmp] = &mut s.taps;
-                render_brir(&p, listener.heading, &self.config, [l, r], tmp);
+                render_brir_with_noise(
+                    &p,
+                    listener.heading,
+                    &self.config,
+                    [l, r],
+                    tmp,
+                    noise.as_ref().map(|n| [&n[0][..], &n[1][..]]),
+                );
                 let scale = 1.0 / self.fft_len as f32;
-                let mut spectra: BrirSpectrum = [Vec::new(), Vec::new()];
+                // An evicted spectrum's buffers if one is spare (of this FFT size).
+                let mut spectra: BrirSpectrum = self
+                    .caches
+                    .brirs
+                    .take_spare()
+                    .filter(|v| v.iter().all(|e| e.len() == bins))
+                    .unwrap_or_else(|| {
+                        [
+                            self.forward.make_output_vec(),
+                            self.forward.make_output_vec(),
+                        ]
+                    });
                 for (ear, spectrum) in spectra.iter_mut().enumerate() {
-                    s.time.fill(0.0);
                     s.time[..self.ir_len].copy_from_slice(&s.taps[ear]);
-                    let mut out = self.forward.make_output_vec();
+                    s.time[self.ir_len..].fill(0.0);
                     self.forward
-                        .process_with_scratch(&mut s.time, &mut out, &mut s.fft_scratch)
+                        .process_with_scratch(&mut s.time, spectrum, &mut s.fft_scratch)
                         .map_err(Self::fft_error)?;
-                    out.iter_mut().for_each(|c| *c *= scale);
-                    *spectrum = out;
+                    spectrum.iter_mut().for_each(|c| *c *= scale);
                 }
                 Ok(spectra)
             },
@@ -428,7 +472,13 @@ impl SceneAudio {
                         *v = samples[n.rem_euclid(CLIP_LEN as i64) as usize];
                     }
                 }
-                let mut out = self.forward.make_output_vec();
+                let bins = self.fft_len / 2 + 1;
+                let mut out = self
+                    .caches
+                    .segments
+                    .take_spare()
+                    .filter(|v| v.len() == bins)
+                    .unwrap_or_else(|| self.forward.make_output_vec());
                 self.forward
                     .process_with_scratch(&mut s.time, &mut out, &mut s.fft_scratch)
                     .map_err(Self::fft_error)?;
@@ -447,16 +497,17 @@ impl SceneAudio {
         s: &mut Scratch,
     ) -> Result<()> {
         let segment = Segment::of_step(t);
-        for acc in s.acc.iter_mut() {
-            acc.fill(Complex::default());
-        }
         let mut any = false;
         for source in sources.iter().filter(|src| src.gain > 0.0) {
             let h = self.brir_spectrum(scene, listener, source.node, s)?;
             let x = self.segment_spectrum(source, segment, s)?;
             for (acc, h) in s.acc.iter_mut().zip(h.iter()) {
-                for ((a, &hk), &xk) in acc.iter_mut().zip(h).zip(x.iter()) {
-                    *a += hk * xk * source.gain;
+                let terms = acc.iter_mut().zip(h).zip(x.iter());
+                // The first source sets the sum (no pass to zero it first).
+                if any {
+                    terms.for_each(|((a, &hk), &xk)| *a += hk * xk * source.gain);
+                } else {
+                    terms.for_each(|((a, &hk), &xk)| *a = hk * xk * source.gain);
                 }
             }
             any = true;
@@ -559,11 +610,16 @@ impl SceneAudio {
             });
         self.put_scratch(s);
         result?;
-        self.caches.spectrograms.insert(
-            key,
-            Arc::new(out.to_vec()),
-            SPEC_LEN * std::mem::size_of::<f32>(),
-        );
+        let mut kept = self
+            .caches
+            .spectrograms
+            .take_spare()
+            .filter(|v| v.len() == SPEC_LEN)
+            .unwrap_or_else(|| vec![0.0; SPEC_LEN]);
+        kept.copy_from_slice(out);
+        self.caches
+            .spectrograms
+            .insert(key, Arc::new(kept), SPEC_LEN * std::mem::size_of::<f32>());
         Ok(())
     }
 }

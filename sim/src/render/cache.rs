@@ -47,6 +47,27 @@ impl Entry {
             && (out.semantic.is_none() || self.semantic.is_some())
     }
 
+    /// The entry of the outputs in `out`, written into `spare`'s buffers where they fit
+    /// (an evicted entry: reusing its allocation spares the page faults of a fresh one).
+    fn filled_from(out: &ViewMut<'_>, spare: Option<Entry>) -> Entry {
+        fn fill<T: Copy>(src: Option<&[T]>, old: Option<Box<[T]>>) -> Option<Box<[T]>> {
+            let src = src?;
+            match old {
+                Some(mut b) if b.len() == src.len() => {
+                    b.copy_from_slice(src);
+                    Some(b)
+                }
+                _ => Some(Box::from(src)),
+            }
+        }
+        let spare = spare.unwrap_or_default();
+        Entry {
+            rgb: fill(out.rgb.as_deref(), spare.rgb),
+            depth: fill(out.depth.as_deref(), spare.depth),
+            semantic: fill(out.semantic.as_deref(), spare.semantic),
+        }
+    }
+
     fn copy_into(&self, out: ViewMut<'_>) {
         if let (Some(dst), Some(src)) = (out.rgb, &self.rgb) {
             dst.copy_from_slice(src);
@@ -76,9 +97,11 @@ struct Shard {
 }
 
 impl Shard {
-    /// Evicts until `extra` more bytes fit under `cap`; returns the bytes freed.
-    fn make_room(&mut self, extra: usize, cap: usize) -> usize {
+    /// Evicts until `extra` more bytes fit under `cap`; returns the bytes freed and an
+    /// evicted entry no one else holds, if any.
+    fn make_room(&mut self, extra: usize, cap: usize) -> (usize, Option<Entry>) {
         let mut freed = 0;
+        let mut spare = None;
         while self.bytes + extra > cap && !self.slots.is_empty() {
             if self.hand >= self.slots.len() {
                 self.hand = 0;
@@ -96,8 +119,11 @@ impl Shard {
             let b = gone.entry.bytes();
             self.bytes -= b;
             freed += b;
+            if spare.is_none() {
+                spare = Arc::try_unwrap(gone.entry).ok();
+            }
         }
-        freed
+        (freed, spare)
     }
 
     fn remove(&mut self, key: &Key) -> usize {
@@ -193,12 +219,10 @@ impl ViewCache {
                 semantic: out.semantic.as_deref_mut(),
             },
         )?;
-        let entry = Entry {
-            rgb: out.rgb.map(|v| Box::from(&*v)),
-            depth: out.depth.map(|v| Box::from(&*v)),
-            semantic: out.semantic.map(|v| Box::from(&*v)),
-        };
-        let size = entry.bytes();
+        let size = std::mem::size_of::<Entry>()
+            + out.rgb.as_ref().map_or(0, |v| v.len())
+            + out.depth.as_ref().map_or(0, |v| v.len() * 4)
+            + out.semantic.as_ref().map_or(0, |v| v.len());
         let mut s = shard.lock().unwrap_or_else(|e| e.into_inner());
         // Another worker may have cached this key meanwhile; the newer view replaces it.
         // Evicted bytes leave the count before the new ones join, so `bytes()` never
@@ -206,8 +230,10 @@ impl ViewCache {
         let freed = s.remove(&key);
         self.bytes.fetch_sub(freed, Ordering::Relaxed);
         if size <= self.shard_cap {
-            let freed = s.make_room(size, self.shard_cap);
+            let (freed, spare) = s.make_room(size, self.shard_cap);
             self.bytes.fetch_sub(freed, Ordering::Relaxed);
+            let entry = Entry::filled_from(&out, spare);
+            debug_assert_eq!(entry.bytes(), size);
             let i = s.slots.len();
             s.slots.push(Slot {
                 key,
