@@ -122,5 +122,6 @@ pub fn segment_for(
         truncation_values: None,
         labels,
         created_unix_ms: 0,
+        episodes: Vec::new(),
     })
 }

@@ -28,13 +28,17 @@ pub enum Via {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Rejection {
     pub code: AckCode,
+    /// Short label of the cause for metrics (`shape`, `dtype`, `non_finite`,
+    /// `unregistered_actor`, `future_version`, `stale`, ...).
+    pub kind: &'static str,
     pub reason: String,
 }
 
 impl Rejection {
-    pub fn invalid(reason: impl Into<String>) -> Self {
+    pub fn invalid(kind: &'static str, reason: impl Into<String>) -> Self {
         Rejection {
             code: AckCode::InvalidArgument,
+            kind,
             reason: reason.into(),
         }
     }
@@ -119,10 +123,13 @@ impl Ingest {
     /// Spec validation, then the gate. The reason names the segment and the field.
     pub fn check(&self, seg: &Segment) -> Result<(), Rejection> {
         validate_segment(seg, &self.spec).map_err(|e| {
-            Rejection::invalid(format!(
-                "segment {} from actor {}: {e}",
-                seg.segment_id, seg.actor_id
-            ))
+            Rejection::invalid(
+                e.kind(),
+                format!(
+                    "segment {} from actor {}: {e}",
+                    seg.segment_id, seg.actor_id
+                ),
+            )
         })?;
         if let Some(gate) = &self.gate {
             gate.check(seg)?;
@@ -156,13 +163,17 @@ impl Ingest {
 
     /// An ack for a segment that could not even be decoded.
     pub fn undecodable(&self, reason: String) -> Ack {
-        self.ack(0, 0, Err(Rejection::invalid(reason)))
+        self.ack(0, 0, Err(Rejection::invalid("undecodable", reason)))
     }
 
     fn ack(&self, actor_id: u64, segment_id: u64, outcome: Result<(), Rejection>) -> Ack {
         let (code, reason) = match outcome {
             Ok(()) => (AckCode::Ok, String::new()),
-            Err(r) => (r.code, r.reason),
+            Err(r) => {
+                metrics::counter!("descrl_segments_rejected_total", "reason" => r.kind)
+                    .increment(1);
+                (r.code, r.reason)
+            }
         };
         self.stats.count(code);
         if code != AckCode::Ok {
@@ -189,6 +200,7 @@ fn received(segment: Segment, via: Via) -> Received {
 fn closed() -> Rejection {
     Rejection {
         code: AckCode::Unavailable,
+        kind: "closed",
         reason: "the learner's ingest queue is closed (shutting down)".into(),
     }
 }
@@ -229,7 +241,10 @@ mod tests {
     impl SegmentGate for NoActor7 {
         fn check(&self, s: &Segment) -> Result<(), Rejection> {
             if s.actor_id == 7 {
-                return Err(Rejection::invalid("actor 7 is not registered"));
+                return Err(Rejection::invalid(
+                    "unregistered_actor",
+                    "actor 7 is not registered",
+                ));
             }
             Ok(())
         }

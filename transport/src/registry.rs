@@ -52,6 +52,9 @@ pub struct RunInfo {
     pub segment_steps: u32,
     /// Largest N an actor may step.
     pub max_envs: u32,
+    /// N given to an actor that registers with `num_envs` 0 (the run config's); 0:
+    /// such a request is refused.
+    pub default_envs: u32,
     /// Prefix of this run's iceoryx2 service names.
     pub shm_prefix: String,
     /// Segments more than this many versions behind are dropped as stale.
@@ -97,7 +100,12 @@ impl Registry {
                 learner: PROTOCOL_VERSION,
             });
         }
-        if req.num_envs == 0 || req.num_envs > self.info.max_envs {
+        let num_envs = if req.num_envs == 0 {
+            self.info.default_envs
+        } else {
+            req.num_envs
+        };
+        if num_envs == 0 || num_envs > self.info.max_envs {
             return Err(RegisterError::NumEnvs {
                 got: req.num_envs,
                 max: self.info.max_envs,
@@ -107,7 +115,7 @@ impl Registry {
         let actor = ActorInfo {
             name: req.actor_name.clone(),
             host: req.host.clone(),
-            num_envs: req.num_envs,
+            num_envs,
         };
         tracing::info!(actor_id, name = %actor.name, host = %actor.host, num_envs = actor.num_envs, "actor registered");
         self.lock().insert(actor_id, actor);
@@ -120,6 +128,7 @@ impl Registry {
             segment_steps: self.info.segment_steps,
             policy_version: self.policy_version(),
             shm_prefix: self.info.shm_prefix.clone(),
+            num_envs,
         })
     }
 
@@ -162,28 +171,38 @@ impl SegmentGate for Registry {
     fn check(&self, seg: &Segment) -> Result<(), Rejection> {
         let ctx = format!("segment {} from actor {}", seg.segment_id, seg.actor_id);
         let Some(actor) = self.actor(seg.actor_id) else {
-            return Err(Rejection::invalid(format!(
-                "{ctx}: actor_id: {} is not registered; call Register first",
-                seg.actor_id
-            )));
+            return Err(Rejection::invalid(
+                "unregistered_actor",
+                format!(
+                    "{ctx}: actor_id: {} is not registered; call Register first",
+                    seg.actor_id
+                ),
+            ));
         };
         if seg.num_envs != actor.num_envs {
-            return Err(Rejection::invalid(format!(
-                "{ctx}: num_envs: expected {} (as registered), got {}",
-                actor.num_envs, seg.num_envs
-            )));
+            return Err(Rejection::invalid(
+                "num_envs",
+                format!(
+                    "{ctx}: num_envs: expected {} (as registered), got {}",
+                    actor.num_envs, seg.num_envs
+                ),
+            ));
         }
         let current = self.policy_version();
         if seg.policy_version > current {
-            return Err(Rejection::invalid(format!(
+            return Err(Rejection::invalid(
+                "future_version",
+                format!(
                 "{ctx}: policy_version: expected at most {current} (the learner's newest), got {}",
                 seg.policy_version
-            )));
+            ),
+            ));
         }
         if let Some(lag) = self.info.max_policy_lag {
             if current - seg.policy_version > lag {
                 return Err(Rejection {
                     code: AckCode::Stale,
+                    kind: "stale",
                     reason: format!(
                         "{ctx}: policy_version: {} is {} versions behind {current}; max_policy_lag is {lag}",
                         seg.policy_version,
@@ -207,6 +226,7 @@ mod tests {
             obs_spec: ObsSpec::default(),
             segment_steps: 4,
             max_envs: 8,
+            default_envs: 0,
             shm_prefix: "descrl/test".into(),
             max_policy_lag: Some(2),
         }

@@ -64,6 +64,23 @@ pub enum ValidationError {
     },
 }
 
+impl ValidationError {
+    /// Short label of the cause, for the `reason` of rejection counters.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ValidationError::Missing { .. } => "missing",
+            ValidationError::Unexpected { .. } => "unexpected",
+            ValidationError::Duplicate { .. } => "duplicate",
+            ValidationError::Dtype { .. } => "dtype",
+            ValidationError::Shape { .. } => "shape",
+            ValidationError::ByteLength { .. } => "byte_length",
+            ValidationError::NonFinite { .. } => "non_finite",
+            ValidationError::OutOfRange { .. } => "out_of_range",
+            ValidationError::Value { .. } => "value",
+        }
+    }
+}
+
 impl From<TensorError> for ValidationError {
     fn from(e: TensorError) -> Self {
         match e {
@@ -302,6 +319,7 @@ pub fn validate_segment(seg: &Segment, spec: &SegmentSpec) -> Result<(), Validat
     if seg.truncation_values.is_some() {
         check_f32(seg.truncation_values.as_ref(), "truncation_values", &tn)?;
     }
+    check_episodes(seg)?;
     match (&seg.labels, &spec.labels) {
         (None, _) => Ok(()),
         (Some(_), None) => Err(ValidationError::Unexpected {
@@ -344,6 +362,42 @@ pub fn validate_segment(seg: &Segment, spec: &SegmentSpec) -> Result<(), Validat
             }
         }
     }
+}
+
+/// Checks the episode summaries: env index and step inside the segment, finite numbers.
+fn check_episodes(seg: &Segment) -> Result<(), ValidationError> {
+    for (i, e) in seg.episodes.iter().enumerate() {
+        if e.env_index >= seg.num_envs {
+            return Err(ValidationError::Value {
+                field: format!("episodes[{i}].env_index"),
+                expected: format!("0..{}", seg.num_envs),
+                got: e.env_index.to_string(),
+            });
+        }
+        if e.step >= seg.steps {
+            return Err(ValidationError::Value {
+                field: format!("episodes[{i}].step"),
+                expected: format!("0..{}", seg.steps),
+                got: e.step.to_string(),
+            });
+        }
+        let values = [
+            ("episode_return", e.episode_return),
+            ("success", e.success),
+            ("spl", e.spl),
+            ("sna", e.sna),
+            ("dtg", e.dtg),
+            ("sws", e.sws),
+        ];
+        if let Some((name, v)) = values.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(ValidationError::NonFinite {
+                field: format!("episodes[{i}].{name}"),
+                index: 0,
+                value: *v,
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Checks an f32 tensor of probabilities: finite and in [0, 1].

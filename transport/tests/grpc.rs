@@ -38,6 +38,7 @@ fn learner(limits: GrpcLimits) -> Learner {
         obs_spec: obs_spec_to_proto(&spec.observations),
         segment_steps: spec.steps,
         max_envs: spec.max_envs,
+        default_envs: 0,
         shm_prefix: String::new(),
         max_policy_lag: None,
     }));

@@ -50,6 +50,7 @@ fn learner_side(
         obs_spec: Default::default(),
         segment_steps: 4,
         max_envs: 2,
+        default_envs: 0,
         shm_prefix: String::new(),
         max_policy_lag: None,
     }));

@@ -71,6 +71,7 @@ fn registry(spec: &SegmentSpec) -> Result<(Arc<Registry>, u64)> {
         obs_spec: descrl_transport::spec::obs_spec_to_proto(&spec.observations),
         segment_steps: spec.steps,
         max_envs: spec.max_envs,
+        default_envs: 0,
         shm_prefix: String::new(),
         max_policy_lag: None,
     }));

@@ -1,0 +1,404 @@
+//! `descrl-actor`: the rollout actor service (DESIGN §1).
+//!
+//! It registers with the learner (which hands it the run config), steps
+//! `actor.num_envs` embedded simulators with batched CPU inference on the newest
+//! weights it has, cuts segments of T steps and ships them over shared memory
+//! (iceoryx2, same host) or gRPC. When the learner goes away it reconnects with
+//! exponential backoff and jitter, keeps its envs, and takes the learner's weights
+//! again; SIGINT/SIGTERM stop it between segments.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use clap::{Parser, ValueEnum};
+use descrl_proto::v1::learner_client::LearnerClient;
+use descrl_proto::v1::{AckCode, DataPlane, RegisterRequest, RegisterResponse};
+use descrl_proto::PROTOCOL_VERSION;
+use descrl_rl::rollout::Collector;
+use descrl_rl::{Agent, RunConfig};
+use descrl_sim::vec_env::VecEnv;
+use descrl_transport::grpc::{GrpcLimits, GrpcSegmentSender, GrpcWeightSubscriber};
+use descrl_transport::shm::{ShmConfig, ShmSegmentSender, ShmWeightSubscriber};
+use descrl_transport::{SegmentSender, TransportError, WeightSubscriber};
+use rand::Rng;
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Transport {
+    /// iceoryx2 shared memory (the learner must be on this host).
+    Shm,
+    /// gRPC (any host).
+    Grpc,
+}
+
+/// The DescRL rollout actor.
+#[derive(Parser)]
+#[command(name = "descrl-actor", version, about, long_about = None)]
+struct Cli {
+    /// The learner's gRPC address (Register always goes over gRPC).
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    learner: String,
+    /// How segments and weights move.
+    #[arg(long, value_enum, default_value_t = Transport::Shm)]
+    transport: Transport,
+    /// Name in logs and metrics.
+    #[arg(long, default_value = "actor")]
+    name: String,
+    /// Index of this actor: its envs are seeded from (run.seed, index).
+    #[arg(long, default_value_t = 0)]
+    index: u64,
+    /// Serve Prometheus metrics here (e.g. 127.0.0.1:9101); off when absent.
+    #[arg(long)]
+    metrics_addr: Option<std::net::SocketAddr>,
+    /// Give up after the learner has been unreachable this long (seconds).
+    #[arg(long, default_value_t = 120.0)]
+    give_up_after_s: f64,
+    /// Protocol version to announce (for testing the learner's refusal only).
+    #[arg(long, default_value_t = PROTOCOL_VERSION, hide = true)]
+    protocol_version: u32,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    if let Err(e) = run(&cli) {
+        eprintln!("descrl-actor {}: error: {e:#}", cli.name);
+        std::process::exit(1);
+    }
+}
+
+/// What a connection gives: the learner's answer, a sender and a weight subscriber.
+struct Link {
+    reg: RegisterResponse,
+    sender: Box<dyn SegmentSender>,
+    weights: Box<dyn WeightSubscriber>,
+}
+
+fn register(
+    runtime: &tokio::runtime::Runtime,
+    cli: &Cli,
+    num_envs: u32,
+) -> anyhow::Result<RegisterResponse> {
+    let req = RegisterRequest {
+        protocol_version: cli.protocol_version,
+        actor_name: cli.name.clone(),
+        host: std::env::var("HOSTNAME").unwrap_or_default(),
+        num_envs,
+        data_plane: match cli.transport {
+            Transport::Shm => DataPlane::Shm,
+            Transport::Grpc => DataPlane::Grpc,
+        } as i32,
+        pid: std::process::id(),
+        build: env!("CARGO_PKG_VERSION").to_string(),
+    };
+    let endpoint = cli.learner.clone();
+    runtime.block_on(async move {
+        let mut client = LearnerClient::connect(endpoint.clone())
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot connect to the learner at {endpoint}: {e}"))?;
+        match client.register(req).await {
+            Ok(r) => Ok(r.into_inner()),
+            Err(status) if status.code() == tonic::Code::FailedPrecondition => {
+                Err(anyhow::Error::new(Fatal(status.message().to_string())))
+            }
+            Err(status) => bail!("Register failed: {status}"),
+        }
+    })
+}
+
+/// An error that reconnecting cannot fix (protocol mismatch, bad config).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Fatal(String);
+
+fn connect(runtime: &tokio::runtime::Runtime, cli: &Cli, num_envs: u32) -> anyhow::Result<Link> {
+    let reg = register(runtime, cli, num_envs)?;
+    let (sender, weights): (Box<dyn SegmentSender>, Box<dyn WeightSubscriber>) = match cli.transport
+    {
+        Transport::Grpc => (
+            Box::new(GrpcSegmentSender::connect(
+                runtime.handle(),
+                &cli.learner,
+                GrpcLimits::default(),
+                2,
+            )?),
+            Box::new(GrpcWeightSubscriber::connect(
+                runtime.handle(),
+                &cli.learner,
+                GrpcLimits::default(),
+                reg.actor_id,
+                0,
+            )?),
+        ),
+        Transport::Shm => {
+            if reg.shm_prefix.is_empty() {
+                return Err(anyhow::Error::new(Fatal(
+                    "the learner serves no shared memory (started with --no-shm); use --transport grpc".into(),
+                )));
+            }
+            let mut cfg = ShmConfig::new(reg.shm_prefix.clone());
+            cfg.timeout = Duration::from_secs(30);
+            (
+                Box::new(ShmSegmentSender::new(cfg.clone(), reg.actor_id)?),
+                Box::new(ShmWeightSubscriber::new(cfg, reg.actor_id, 0)?),
+            )
+        }
+    };
+    Ok(Link {
+        reg,
+        sender,
+        weights,
+    })
+}
+
+fn run(cli: &Cli) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .thread_name("actor-io")
+        .build()?;
+    let _guard = runtime.enter();
+    if let Some(addr) = cli.metrics_addr {
+        metrics_exporter_prometheus::PrometheusBuilder::new()
+            .with_http_listener(addr)
+            .add_global_label("service", "actor")
+            .add_global_label("actor", cli.name.clone())
+            .install()
+            .with_context(|| format!("cannot serve metrics on {addr}"))?;
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    // The first Register gives the run config; envs and network are built once and
+    // kept across reconnects.
+    let Some(mut link) = with_backoff(cli, &stop, || connect(&runtime, cli, 0))? else {
+        return Ok(());
+    };
+    let config = RunConfig::from_toml(&link.reg.run_config)
+        .map_err(|e| anyhow::Error::new(Fatal(format!("the learner's run config: {e}"))))?;
+    tch::set_num_threads(config.actor.torch_threads);
+    let mut env_config = config.vec_env_config(cli.index);
+    env_config.num_envs = link.reg.num_envs as usize;
+    let env = VecEnv::new(
+        env_config,
+        config.house()?,
+        config.env.task_config.clone(),
+        config.env.cartpole,
+    )?;
+    let spec = descrl_rl::obs_spec(&config);
+    let mut agent = Agent::new(
+        &config,
+        &spec,
+        descrl_rl::num_actions(&config),
+        tch::Device::Cpu,
+    )?;
+    let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
+    let mut collector = Collector::new(env, config.actor.segment_steps, seed, &agent);
+    tracing::info!(
+        actor_id = link.reg.actor_id,
+        num_envs = link.reg.num_envs,
+        task = config.env.task.name(),
+        "registered"
+    );
+    let mut version: Option<u64> = None;
+    let mut refused = 0u64;
+    let started = Instant::now();
+    loop {
+        let per_version = config.actor.max_segments_per_version;
+        let probe = || health_uptime(&runtime, &cli.learner);
+        match session(
+            &mut link,
+            &mut agent,
+            &mut collector,
+            &mut version,
+            &mut refused,
+            &Control {
+                stop: &stop,
+                max_per_version: per_version,
+                probe: &probe,
+            },
+        ) {
+            Ok(()) => break,
+            Err(e) => {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                tracing::warn!(error = %format!("{e:#}"), "lost the learner; reconnecting");
+                // The learner may have restarted from an older checkpoint: take its
+                // weights again rather than keep ours.
+                version = None;
+                let num_envs = collector.num_envs() as u32;
+                match with_backoff(cli, &stop, || connect(&runtime, cli, num_envs))? {
+                    Some(l) => link = l,
+                    None => break,
+                }
+                tracing::info!(actor_id = link.reg.actor_id, "re-registered");
+            }
+        }
+    }
+    eprintln!(
+        "descrl-actor {}: stopped after {} env steps in {:.1} s ({} segments refused)",
+        cli.name,
+        collector.env_steps,
+        started.elapsed().as_secs_f64(),
+        refused
+    );
+    Ok(())
+}
+
+/// How a session is steered from outside.
+struct Control<'a> {
+    stop: &'a AtomicBool,
+    /// `actor.max_segments_per_version`.
+    max_per_version: u32,
+    /// The learner's uptime from Health.
+    probe: &'a dyn Fn() -> anyhow::Result<u64>,
+}
+
+/// Steps and ships until `stop` (Ok) or a transport error (Err: reconnect).
+fn session(
+    link: &mut Link,
+    agent: &mut Agent,
+    collector: &mut Collector,
+    version: &mut Option<u64>,
+    refused: &mut u64,
+    control: &Control,
+) -> anyhow::Result<()> {
+    let Control {
+        stop,
+        max_per_version,
+        probe,
+    } = *control;
+    let actor_id = link.reg.actor_id;
+    // Wait for the learner's weights before acting.
+    while version.is_none() {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        if let Some(w) = link.weights.latest(Duration::from_millis(200))? {
+            agent.load_weights_bytes(&w.bytes)?;
+            *version = Some(w.version);
+        }
+    }
+    let mut sent_on_version = 0u32;
+    let mut waiting_since: Option<Instant> = None;
+    let mut last_probe = Instant::now();
+    let mut uptime = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        // Throttle: wait for a newer version once enough segments used this one.
+        let wait = max_per_version > 0 && sent_on_version >= max_per_version;
+        let timeout = if wait {
+            Duration::from_millis(200)
+        } else {
+            Duration::ZERO
+        };
+        if let Some(w) = link.weights.latest(timeout)? {
+            if Some(w.version) != *version {
+                agent.load_weights_bytes(&w.bytes)?;
+                *version = Some(w.version);
+                sent_on_version = 0;
+                metrics::gauge!("descrl_actor_policy_version").set(w.version as f64);
+            }
+        }
+        if max_per_version > 0 && sent_on_version >= max_per_version {
+            // Shared memory does not tell when the learner died: while waiting for
+            // weights, ask its Health now and then (a restart shows as a smaller
+            // uptime).
+            let since = *waiting_since.get_or_insert_with(Instant::now);
+            if since.elapsed() > Duration::from_secs(2)
+                && last_probe.elapsed() > Duration::from_secs(2)
+            {
+                last_probe = Instant::now();
+                let now = probe().context("the learner's Health")?;
+                if now < uptime {
+                    bail!("the learner restarted (uptime {now} s < {uptime} s)");
+                }
+                uptime = now;
+            }
+            continue;
+        }
+        waiting_since = None;
+        let v = version.unwrap_or(0);
+        let t = Instant::now();
+        let segment = collector.collect(agent, actor_id, v)?;
+        metrics::histogram!("descrl_actor_segment_seconds").record(t.elapsed().as_secs_f64());
+        metrics::counter!("descrl_env_steps_total")
+            .increment(u64::from(segment.steps) * u64::from(segment.num_envs));
+        link.sender.send(segment).map_err(map_closed)?;
+        sent_on_version += 1;
+        for ack in link.sender.drain_acks().map_err(map_closed)? {
+            if !ack.accepted {
+                *refused += 1;
+                let code = AckCode::try_from(ack.code).unwrap_or(AckCode::Unspecified);
+                metrics::counter!("descrl_actor_segments_refused_total", "code" => code.as_str_name())
+                    .increment(1);
+                if code == AckCode::InvalidArgument && ack.reason.contains("not registered") {
+                    bail!("the learner no longer knows this actor: {}", ack.reason);
+                }
+                tracing::debug!(reason = %ack.reason, ?code, "segment refused");
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The learner's uptime from `Health` (fails within 2 s if it is not there).
+fn health_uptime(runtime: &tokio::runtime::Runtime, endpoint: &str) -> anyhow::Result<u64> {
+    let endpoint = endpoint.to_string();
+    runtime.block_on(async move {
+        let fut = async {
+            let mut client = LearnerClient::connect(endpoint.clone()).await?;
+            let h = client.health(descrl_proto::v1::HealthRequest {}).await?;
+            anyhow::Ok(h.into_inner().uptime_s)
+        };
+        tokio::time::timeout(Duration::from_secs(2), fut)
+            .await
+            .map_err(|_| anyhow::anyhow!("no answer from {endpoint} within 2 s"))?
+    })
+}
+
+fn map_closed(e: TransportError) -> anyhow::Error {
+    anyhow::Error::new(e).context("segment transport")
+}
+
+/// Retries `f` with exponential backoff (0.2 s doubling to 5 s, ±25 % jitter) until
+/// it succeeds, a fatal error comes, `stop` is set (Ok(None)), or `give_up_after_s`
+/// passes.
+fn with_backoff<T>(
+    cli: &Cli,
+    stop: &AtomicBool,
+    mut f: impl FnMut() -> anyhow::Result<T>,
+) -> anyhow::Result<Option<T>> {
+    let start = Instant::now();
+    let mut delay = 0.2f64;
+    let mut rng = rand::rng();
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        match f() {
+            Ok(v) => return Ok(Some(v)),
+            Err(e) if e.downcast_ref::<Fatal>().is_some() => return Err(e),
+            Err(e) => {
+                if start.elapsed().as_secs_f64() > cli.give_up_after_s {
+                    return Err(e.context(format!(
+                        "the learner was unreachable for {:.0} s (--give-up-after-s)",
+                        cli.give_up_after_s
+                    )));
+                }
+                let wait = delay * rng.random_range(0.75..1.25);
+                tracing::warn!(error = %format!("{e:#}"), retry_in_s = wait, "learner unreachable");
+                metrics::counter!("descrl_actor_reconnects_total").increment(1);
+                std::thread::sleep(Duration::from_secs_f64(wait));
+                delay = (delay * 2.0).min(5.0);
+            }
+        }
+    }
+}

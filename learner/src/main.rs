@@ -1,0 +1,125 @@
+//! `descrl-learner`: the learner service (DESIGN §1). It serves the `Learner` gRPC
+//! service and the run's iceoryx2 services, checks every segment, runs PPO + λ·CE
+//! updates, broadcasts weights, checkpoints, evaluates and exports metrics.
+//!
+//! `descrl-learner sync` runs the same rollout and update code in one process,
+//! alternating (the baseline the distributed run is measured against).
+
+mod eval;
+mod metrics_export;
+mod progress;
+mod serve;
+mod sync;
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use descrl_rl::RunConfig;
+
+/// The DescRL learner.
+#[derive(Parser)]
+#[command(name = "descrl-learner", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// What every subcommand that trains needs.
+#[derive(clap::Args, Clone)]
+pub struct RunArgs {
+    /// Run config (TOML), e.g. configs/cartpole.toml.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Run directory: checkpoints/, metrics.jsonl, config.toml, summary.json.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Override a config field, TOML syntax: --set ppo.lr=3e-4 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Shorthand for --set run.seed=N.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Shorthand for --set run.total_env_steps=N.
+    #[arg(long)]
+    pub total_env_steps: Option<u64>,
+    /// Continue from the newest good checkpoint in <run-dir>/checkpoints.
+    #[arg(long)]
+    pub resume: bool,
+    /// Serve Prometheus metrics here (e.g. 127.0.0.1:9100); off when absent.
+    #[arg(long)]
+    pub metrics_addr: Option<std::net::SocketAddr>,
+    /// Print a progress line at most every this many seconds.
+    #[arg(long, default_value_t = 5.0)]
+    pub progress_every_s: f64,
+}
+
+impl RunArgs {
+    /// The config with every override applied, validated.
+    pub fn config(&self) -> anyhow::Result<RunConfig> {
+        let mut ov = self.overrides.clone();
+        if let Some(s) = self.seed {
+            ov.push(format!("run.seed={s}"));
+        }
+        if let Some(n) = self.total_env_steps {
+            ov.push(format!("run.total_env_steps={n}"));
+        }
+        Ok(RunConfig::load(&self.config, &ov)?)
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Serve actors (gRPC and shared memory) and train on their segments.
+    Train {
+        #[command(flatten)]
+        run: RunArgs,
+        /// gRPC address actors connect to.
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        grpc_addr: std::net::SocketAddr,
+        /// Prefix of this run's iceoryx2 services (default: descrl/<pid>).
+        #[arg(long)]
+        shm_prefix: Option<String>,
+        /// Do not open the shared-memory services (gRPC actors only).
+        #[arg(long)]
+        no_shm: bool,
+    },
+    /// Act and learn in one process, alternating: the synchronous baseline.
+    Sync {
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// Check a config file and print it with every default filled in.
+    CheckConfig {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+    },
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Train {
+            run,
+            grpc_addr,
+            shm_prefix,
+            no_shm,
+        } => serve::train(&run, grpc_addr, shm_prefix, !no_shm),
+        Command::Sync { run } => sync::run(&run),
+        Command::CheckConfig { config, overrides } => RunConfig::load(&config, &overrides)
+            .map(|c| print!("{}", c.to_toml()))
+            .with_context(|| format!("config {}", config.display())),
+    };
+    if let Err(e) = result {
+        eprintln!("descrl-learner: error: {e:#}");
+        std::process::exit(1);
+    }
+}

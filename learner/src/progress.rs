@@ -1,0 +1,358 @@
+//! What both training loops share: the run directory, the trainer (fresh or resumed),
+//! the scalars appended to `metrics.jsonl`, the terminal progress line, Prometheus
+//! gauges, and `summary.json` at the end.
+
+use std::collections::VecDeque;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use descrl_model::DeviceSpec;
+use descrl_proto::v1::EpisodeSummary;
+use descrl_rl::ppo::Trainer;
+use descrl_rl::{checkpoint, Agent, RunConfig, UpdateStats};
+use serde_json::json;
+
+/// Episodes in the moving window of returns (the CartPole criterion: last 20).
+pub const RETURN_WINDOW: usize = 20;
+
+/// The run directory's files.
+pub struct RunDir {
+    pub root: PathBuf,
+}
+
+impl RunDir {
+    pub fn create(root: &Path, config: &RunConfig) -> anyhow::Result<RunDir> {
+        std::fs::create_dir_all(root)
+            .with_context(|| format!("cannot create the run directory {}", root.display()))?;
+        std::fs::write(root.join("config.toml"), config.to_toml())
+            .with_context(|| format!("cannot write {}", root.join("config.toml").display()))?;
+        Ok(RunDir {
+            root: root.to_path_buf(),
+        })
+    }
+
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join("checkpoints")
+    }
+}
+
+/// A trainer for `config`, resumed from the newest good checkpoint if asked.
+pub fn trainer(config: &RunConfig, run_dir: &RunDir, resume: bool) -> anyhow::Result<Trainer> {
+    let device = config
+        .model
+        .device
+        .parse::<DeviceSpec>()?
+        .resolve()
+        .context("model.device")?;
+    tch::manual_seed(config.run.seed as i64);
+    let spec = descrl_rl::obs_spec(config);
+    let agent = Agent::new(config, &spec, descrl_rl::num_actions(config), device)?;
+    let mut trainer = Trainer::new(agent, config.clone());
+    if resume {
+        let (loaded, refused) = checkpoint::latest(&run_dir.checkpoints());
+        for r in &refused {
+            tracing::error!("{r}");
+            eprintln!("descrl-learner: {r}");
+        }
+        match loaded {
+            Some(l) => {
+                l.restore(&mut trainer)?;
+                tracing::info!(
+                    checkpoint = %l.dir.display(),
+                    updates = trainer.counters.updates,
+                    env_steps = trainer.counters.env_steps,
+                    "resumed"
+                );
+                eprintln!(
+                    "descrl-learner: resumed from {} (update {}, {} env steps)",
+                    l.dir.display(),
+                    trainer.counters.updates,
+                    trainer.counters.env_steps
+                );
+            }
+            None => {
+                tracing::warn!(dir = %run_dir.checkpoints().display(), "--resume: no usable checkpoint, starting fresh");
+            }
+        }
+    }
+    Ok(trainer)
+}
+
+/// Progress figures and their outputs.
+pub struct Progress {
+    jsonl: File,
+    start: Instant,
+    last_print: Option<Instant>,
+    every_s: f64,
+    returns: VecDeque<f32>,
+    successes: VecDeque<f32>,
+    spls: VecDeque<f32>,
+    pub episodes: u64,
+    /// Wall seconds and env steps when the mean return over the window first reached
+    /// the target.
+    pub reached: Option<(f64, u64)>,
+    target: Option<f32>,
+    lags: Vec<u64>,
+    start_steps: u64,
+    last_eval: Option<serde_json::Value>,
+}
+
+impl Progress {
+    pub fn new(
+        run_dir: &RunDir,
+        every_s: f64,
+        target: Option<f32>,
+        start_steps: u64,
+    ) -> anyhow::Result<Progress> {
+        let path = run_dir.root.join("metrics.jsonl");
+        let jsonl = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        Ok(Progress {
+            jsonl,
+            start: Instant::now(),
+            last_print: None,
+            every_s,
+            returns: VecDeque::new(),
+            successes: VecDeque::new(),
+            spls: VecDeque::new(),
+            episodes: 0,
+            reached: None,
+            target,
+            lags: Vec::new(),
+            start_steps,
+            last_eval: None,
+        })
+    }
+
+    pub fn elapsed_s(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+
+    /// Records finished episodes.
+    pub fn episodes(&mut self, eps: &[EpisodeSummary]) {
+        for e in eps {
+            push_window(&mut self.returns, e.episode_return);
+            push_window(&mut self.successes, e.success);
+            push_window(&mut self.spls, e.spl);
+            self.episodes += 1;
+            metrics::counter!("descrl_episodes_total").increment(1);
+        }
+    }
+
+    /// Records the policy lag of a segment that went into an update.
+    pub fn lag(&mut self, lag: u64) {
+        self.lags.push(lag);
+        metrics::histogram!("descrl_policy_lag_versions").record(lag as f64);
+    }
+
+    pub fn mean_return(&self) -> Option<f32> {
+        mean(&self.returns)
+    }
+
+    /// After an update: JSONL line, gauges, maybe a terminal line.
+    pub fn update(
+        &mut self,
+        trainer: &Trainer,
+        stats: &UpdateStats,
+        extra: serde_json::Value,
+    ) -> anyhow::Result<()> {
+        let c = trainer.counters;
+        let t = self.elapsed_s();
+        let fps = (c.env_steps - self.start_steps) as f64 / t.max(1e-9);
+        let ret = self.mean_return();
+        if let (Some(target), Some(r), None) = (self.target, ret, self.reached) {
+            if self.returns.len() >= RETURN_WINDOW && r >= target {
+                self.reached = Some((t, c.env_steps));
+            }
+        }
+        let line = json!({
+            "time_s": t,
+            "updates": c.updates,
+            "env_steps": c.env_steps,
+            "policy_version": c.policy_version,
+            "env_steps_per_s": fps,
+            "episodes": self.episodes,
+            "mean_return_20": ret,
+            "success_20": mean(&self.successes),
+            "spl_20": mean(&self.spls),
+            "stats": stats,
+            "extra": extra,
+        });
+        writeln!(self.jsonl, "{line}")?;
+        metrics::counter!("descrl_updates_total").absolute(c.updates);
+        metrics::counter!("descrl_env_steps_total").absolute(c.env_steps);
+        metrics::gauge!("descrl_policy_version").set(c.policy_version as f64);
+        metrics::gauge!("descrl_env_steps_per_second").set(fps);
+        metrics::gauge!("descrl_loss_policy").set(stats.policy_loss);
+        metrics::gauge!("descrl_loss_value").set(stats.value_loss);
+        metrics::gauge!("descrl_loss_entropy").set(stats.entropy);
+        if let Some(ce) = stats.ce_loss {
+            metrics::gauge!("descrl_loss_ce").set(ce);
+        }
+        metrics::gauge!("descrl_grad_norm").set(stats.grad_norm);
+        metrics::gauge!("descrl_learning_rate").set(stats.lr);
+        if let Some(r) = ret {
+            metrics::gauge!("descrl_episode_return_mean").set(f64::from(r));
+        }
+        let due = self
+            .last_print
+            .is_none_or(|p| p.elapsed().as_secs_f64() >= self.every_s);
+        if due {
+            self.last_print = Some(Instant::now());
+            let mut msg = format!(
+                "[{:>7.1}s] update {:>5}  steps {:>9}  {:>7.0} steps/s  episodes {:>6}",
+                t, c.updates, c.env_steps, fps, self.episodes
+            );
+            if let Some(r) = ret {
+                msg += &format!("  return(20) {r:>7.2}");
+            }
+            if let Some(s) = mean(&self.successes)
+                .filter(|_| trainer.config.env.task != descrl_sim::task::TaskKind::CartPole)
+            {
+                msg += &format!("  SR(20) {s:.2}");
+            }
+            msg += &format!(
+                "  pi {:+.3}  v {:.3}  H {:.3}",
+                stats.policy_loss, stats.value_loss, stats.entropy
+            );
+            if let Some(ce) = stats.ce_loss {
+                msg += &format!("  ce {ce:.3}");
+            }
+            eprintln!("{msg}");
+        }
+        Ok(())
+    }
+
+    /// Appends an evaluation result to `metrics.jsonl`.
+    pub fn eval_line(
+        &mut self,
+        trainer: &Trainer,
+        results: &[(
+            descrl_sim::split::Split,
+            descrl_sim::metrics::AggregateMetrics,
+        )],
+    ) -> anyhow::Result<()> {
+        let c = trainer.counters;
+        let evals: serde_json::Map<String, serde_json::Value> = results
+            .iter()
+            .map(|(s, m)| {
+                (
+                    s.name().to_string(),
+                    serde_json::to_value(m).unwrap_or_default(),
+                )
+            })
+            .collect();
+        let line = json!({
+            "time_s": self.elapsed_s(),
+            "updates": c.updates,
+            "env_steps": c.env_steps,
+            "eval": evals,
+        });
+        writeln!(self.jsonl, "{line}")?;
+        self.last_eval = Some(line);
+        Ok(())
+    }
+
+    /// `summary.json`: totals, speed, lag, the target time.
+    pub fn summary(
+        &self,
+        trainer: &Trainer,
+        run_dir: &RunDir,
+        extra: serde_json::Value,
+    ) -> anyhow::Result<serde_json::Value> {
+        let mut lags = self.lags.clone();
+        lags.sort_unstable();
+        let t = self.elapsed_s();
+        let c = trainer.counters;
+        let s = json!({
+            "run": trainer.config.run.name,
+            "seed": trainer.config.run.seed,
+            "updates": c.updates,
+            "env_steps": c.env_steps,
+            "wall_s": t,
+            "env_steps_per_s": (c.env_steps - self.start_steps) as f64 / t.max(1e-9),
+            "episodes": self.episodes,
+            "mean_return_20": self.mean_return(),
+            "success_20": mean(&self.successes),
+            "policy_lag_median": lags.get(lags.len() / 2),
+            "policy_lag_max": lags.last(),
+            "reached_target": self.target,
+            "reached_target_wall_s": self.reached.map(|r| r.0),
+            "reached_target_env_steps": self.reached.map(|r| r.1),
+            "last_eval": self.last_eval,
+            "extra": extra,
+        });
+        std::fs::write(
+            run_dir.root.join("summary.json"),
+            serde_json::to_vec_pretty(&s)?,
+        )?;
+        Ok(s)
+    }
+}
+
+fn push_window(w: &mut VecDeque<f32>, v: f32) {
+    if w.len() == RETURN_WINDOW {
+        w.pop_front();
+    }
+    w.push_back(v);
+}
+
+fn mean(w: &VecDeque<f32>) -> Option<f32> {
+    (!w.is_empty()).then(|| w.iter().sum::<f32>() / w.len() as f32)
+}
+
+/// Evaluates when due (`eval.every` updates, or `force` at the end).
+pub fn maybe_eval(
+    evaluator: &Option<crate::eval::Evaluator>,
+    trainer: &Trainer,
+    run_dir: &RunDir,
+    progress: &mut Progress,
+    force: bool,
+) -> anyhow::Result<()> {
+    let Some(ev) = evaluator else {
+        return Ok(());
+    };
+    let every = trainer.config.eval.every;
+    if force || (every > 0 && trainer.counters.updates.is_multiple_of(every)) {
+        let results = ev.run(
+            &trainer.agent,
+            &trainer.config,
+            run_dir,
+            trainer.counters.updates,
+        )?;
+        progress.eval_line(trainer, &results)?;
+    }
+    Ok(())
+}
+
+/// The evaluator of the run, when `eval.every` > 0.
+pub fn evaluator(config: &RunConfig) -> anyhow::Result<Option<crate::eval::Evaluator>> {
+    if config.eval.every == 0 {
+        return Ok(None);
+    }
+    Ok(Some(crate::eval::Evaluator::new(config)?))
+}
+
+/// Writes a checkpoint and logs where.
+pub fn checkpoint(trainer: &Trainer, run_dir: &RunDir) -> anyhow::Result<()> {
+    let t = Instant::now();
+    let dir = checkpoint::save(
+        &run_dir.checkpoints(),
+        trainer,
+        trainer.config.learner.keep_checkpoints,
+    )?;
+    metrics::histogram!("descrl_checkpoint_seconds").record(t.elapsed().as_secs_f64());
+    tracing::info!(path = %dir.display(), updates = trainer.counters.updates, "checkpoint written");
+    Ok(())
+}
+
+/// The return target of the run's task (CartPole-v1: 475), for the time-to-target figure.
+pub fn return_target(config: &RunConfig) -> Option<f32> {
+    (config.env.task == descrl_sim::task::TaskKind::CartPole).then_some(475.0)
+}

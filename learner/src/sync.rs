@@ -1,0 +1,93 @@
+//! The synchronous loop: one process steps `actor.num_envs × segments_per_update`
+//! envs (as that many actors would), then updates, then steps again — the same
+//! rollout and update code as the distributed run, with no overlap of acting and
+//! learning. The distributed run's speed is measured against this.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use descrl_rl::rollout::Collector;
+use descrl_sim::house::HouseConfig;
+use descrl_sim::vec_env::VecEnv;
+use serde_json::json;
+
+use crate::progress::{self, Progress, RunDir};
+use crate::RunArgs;
+
+pub fn run(args: &RunArgs) -> anyhow::Result<()> {
+    let config = args.config()?;
+    if let Some(addr) = args.metrics_addr {
+        crate::metrics_export::install(addr, "learner-sync")?;
+    }
+    let run_dir = RunDir::create(&args.run_dir, &config)?;
+    let mut trainer = progress::trainer(&config, &run_dir, args.resume)?;
+    tch::set_num_threads(config.learner.torch_threads);
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    let house: HouseConfig = config.house()?;
+    let mut collectors = Vec::new();
+    for i in 0..config.learner.segments_per_update as u64 {
+        let env = VecEnv::new(
+            config.vec_env_config(i + 1),
+            house.clone(),
+            config.env.task_config.clone(),
+            config.env.cartpole,
+        )?;
+        let seed = descrl_sim::rng::mix_seed(config.run.seed, 7000 + i);
+        collectors.push(Collector::new(
+            env,
+            config.actor.segment_steps,
+            seed,
+            &trainer.agent,
+        ));
+    }
+    let evaluator = progress::evaluator(&config)?;
+    let mut progress = Progress::new(
+        &run_dir,
+        args.progress_every_s,
+        progress::return_target(&config),
+        trainer.counters.env_steps,
+    )?;
+    let (mut act_s, mut learn_s) = (0.0, 0.0);
+    while trainer.counters.env_steps < config.run.total_env_steps && !stop.load(Ordering::Relaxed) {
+        let t = Instant::now();
+        let version = trainer.counters.policy_version;
+        let mut segments = Vec::with_capacity(collectors.len());
+        for (i, c) in collectors.iter_mut().enumerate() {
+            segments.push(c.collect(&trainer.agent, i as u64 + 1, version)?);
+        }
+        act_s += t.elapsed().as_secs_f64();
+        for s in &segments {
+            progress.episodes(&s.episodes);
+            progress.lag(0);
+        }
+        let t = Instant::now();
+        let stats = trainer.update(&segments)?;
+        let dt = t.elapsed().as_secs_f64();
+        learn_s += dt;
+        metrics::histogram!("descrl_update_seconds").record(dt);
+        progress.update(
+            &trainer,
+            &stats,
+            json!({"act_s": act_s, "learn_s": learn_s}),
+        )?;
+        let every = config.learner.checkpoint_every;
+        if every > 0 && trainer.counters.updates.is_multiple_of(every) {
+            progress::checkpoint(&trainer, &run_dir)?;
+        }
+        progress::maybe_eval(&evaluator, &trainer, &run_dir, &mut progress, false)?;
+    }
+    progress::checkpoint(&trainer, &run_dir)?;
+    progress::maybe_eval(&evaluator, &trainer, &run_dir, &mut progress, true)?;
+    let summary = progress.summary(
+        &trainer,
+        &run_dir,
+        json!({"mode": "sync", "act_s": act_s, "learn_s": learn_s}),
+    )?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    eprintln!("descrl-learner: run directory {}", run_dir.root.display());
+    Ok(())
+}

@@ -1,0 +1,662 @@
+//! The run config: one TOML file per run (`configs/*.toml`), validated at start-up.
+//!
+//! Every field has a default, so a file names only what differs. Unknown fields are
+//! refused (serde names them and lists the allowed ones); [`RunConfig::validate`]
+//! checks the values and names the field of the first bad one. `--set a.b=v` flags
+//! override fields before parsing ([`RunConfig::from_toml_with`]).
+
+use std::path::Path;
+
+use descrl_model::PolicyConfig;
+use descrl_sim::cartpole::CartPoleConfig;
+use descrl_sim::env::ObsConfig;
+use descrl_sim::house::HouseConfig;
+use descrl_sim::split::Split;
+use descrl_sim::task::{TaskConfig, TaskKind};
+use descrl_sim::vec_env::VecEnvConfig;
+use serde::{Deserialize, Serialize};
+
+/// A config value that is out of range: names the field, the value and what is allowed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config field `{field}` = {value}: {allowed}")]
+    Value {
+        field: String,
+        value: String,
+        allowed: String,
+    },
+    #[error("config: {0}")]
+    Parse(String),
+    #[error("cannot read config {path}: {reason}")]
+    Read { path: String, reason: String },
+    #[error("--set {arg}: {reason}")]
+    Override { arg: String, reason: String },
+}
+
+fn bad(field: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
+    ConfigError::Value {
+        field: field.to_string(),
+        value: value.to_string(),
+        allowed: allowed.to_string(),
+    }
+}
+
+/// The whole run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    pub run: RunSection,
+    pub env: EnvSection,
+    pub model: ModelSection,
+    pub ppo: PpoSection,
+    pub actor: ActorSection,
+    pub learner: LearnerSection,
+    pub eval: EvalSection,
+}
+
+/// Name, seed and length of the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Label of the run (metrics, logs).
+    pub name: String,
+    /// Seed of everything: actor `i` steps its envs from `mix(seed, i)`, the learner
+    /// shuffles minibatches from `mix(seed, update)`.
+    pub seed: u64,
+    /// The learner stops after training on this many env steps.
+    pub total_env_steps: u64,
+}
+
+/// The simulator each actor runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvSection {
+    /// cartpole, savnav, audionav, objnav, vln.
+    pub task: TaskKind,
+    /// House size preset: tiny, small, medium, large.
+    pub house: String,
+    /// Training scenes (of the train split).
+    pub num_scenes: usize,
+    /// Sensors and privileged fields.
+    pub obs: ObsConfig,
+    /// Navigation task settings (step limit, success distance, sound duration, ...).
+    pub task_config: TaskConfig,
+    /// CartPole settings (step limit).
+    pub cartpole: CartPoleConfig,
+}
+
+/// The agent network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelSection {
+    /// `mlp` (vector observations, e.g. CartPole: separate actor and critic MLPs,
+    /// tanh, orthogonal init as CleanRL) or `policy` (the DescRL navigation policy).
+    pub kind: String,
+    /// Hidden widths of the MLPs (kind = mlp).
+    pub hidden: Vec<i64>,
+    /// Preset of the navigation policy (kind = policy): savi (= paper), av_nav, tiny.
+    pub preset: String,
+    /// Fields changed on top of the preset, as a nested table, e.g.
+    /// `[model.preset_overrides.memory]` / `memory_size = 1`.
+    pub preset_overrides: toml::Table,
+    /// Full policy config; replaces the preset when given.
+    pub policy: Option<PolicyConfig>,
+    /// Device of the learner's copy: cpu, cuda, cuda:N. Actors always act on CPU.
+    pub device: String,
+}
+
+/// PPO + λ·CE hyperparameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoSection {
+    /// Discount γ.
+    pub gamma: f32,
+    /// GAE λ.
+    pub gae_lambda: f32,
+    /// Surrogate clip ε.
+    pub clip: f32,
+    /// Clip the value loss around the behaviour values with the same ε.
+    pub clip_value: bool,
+    pub value_coef: f32,
+    pub entropy_coef: f32,
+    /// λ of the action-description CE loss (paper: 0.1); 0 turns it off.
+    pub ce_coef: f32,
+    /// Adam learning rate at the start.
+    pub lr: f64,
+    /// `constant`, or `linear` (annealed to 0 at `run.total_env_steps`).
+    pub lr_schedule: String,
+    pub adam_eps: f64,
+    /// Global gradient-norm clip; 0 turns it off.
+    pub max_grad_norm: f64,
+    /// Passes over each batch.
+    pub epochs: usize,
+    /// Minibatches per pass. With a GRU the split is over env sequences.
+    pub minibatches: usize,
+    /// Normalise advantages per minibatch.
+    pub normalize_advantages: bool,
+}
+
+/// What every actor does (the learner hands this config to actors at Register).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorSection {
+    /// Envs each actor steps together (N of its segments).
+    pub num_envs: usize,
+    /// Simulator threads per actor.
+    pub env_threads: usize,
+    /// T: steps per segment.
+    pub segment_steps: u32,
+    /// Torch intra-op threads for inference.
+    pub torch_threads: i32,
+    /// After this many segments on one policy version the actor waits for the next
+    /// version (0: never waits). Keeps fast envs from flooding the learner with
+    /// segments that would go stale; with A actors, `segments_per_update / A + 1`
+    /// lets acting overlap one update.
+    pub max_segments_per_version: u32,
+}
+
+/// The learner's loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerSection {
+    /// Segments per PPO update (batch = this × T × N).
+    pub segments_per_update: usize,
+    /// Segments older than this many policy versions are dropped (counted, reason
+    /// `stale`).
+    pub max_policy_lag: u64,
+    /// Ingest queue bound; actors block (back-pressure) when it is full.
+    pub queue_capacity: usize,
+    /// Largest N an actor may register with.
+    pub max_envs: u32,
+    /// Checkpoint every this many updates (and at the end); 0: only at the end.
+    pub checkpoint_every: u64,
+    /// Checkpoints kept.
+    pub keep_checkpoints: usize,
+    /// Torch intra-op threads for the update.
+    pub torch_threads: i32,
+}
+
+/// Periodic evaluation (navigation tasks).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalSection {
+    /// Evaluate every this many updates (and at the end); 0 turns it off.
+    pub every: u64,
+    /// Episodes per split.
+    pub episodes: usize,
+    /// Splits to evaluate on: val, test.
+    pub splits: Vec<Split>,
+    /// Scenes per split.
+    pub num_scenes: usize,
+    /// Pick the most likely action instead of sampling.
+    pub greedy: bool,
+    /// Envs stepped together.
+    pub num_envs: usize,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection {
+            name: "run".into(),
+            seed: 1,
+            total_env_steps: 500_000,
+        }
+    }
+}
+
+impl Default for EnvSection {
+    fn default() -> Self {
+        EnvSection {
+            task: TaskKind::CartPole,
+            house: "tiny".into(),
+            num_scenes: 50,
+            obs: ObsConfig::default(),
+            task_config: TaskConfig::default(),
+            cartpole: CartPoleConfig::default(),
+        }
+    }
+}
+
+impl Default for ModelSection {
+    fn default() -> Self {
+        ModelSection {
+            kind: "mlp".into(),
+            hidden: vec![64, 64],
+            preset: "tiny".into(),
+            preset_overrides: toml::Table::new(),
+            policy: None,
+            device: "cpu".into(),
+        }
+    }
+}
+
+impl Default for PpoSection {
+    /// CleanRL's `ppo.py` defaults.
+    fn default() -> Self {
+        PpoSection {
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.2,
+            clip_value: true,
+            value_coef: 0.5,
+            entropy_coef: 0.01,
+            ce_coef: 0.0,
+            lr: 2.5e-4,
+            lr_schedule: "linear".into(),
+            adam_eps: 1e-5,
+            max_grad_norm: 0.5,
+            epochs: 4,
+            minibatches: 4,
+            normalize_advantages: true,
+        }
+    }
+}
+
+impl Default for ActorSection {
+    fn default() -> Self {
+        ActorSection {
+            num_envs: 2,
+            env_threads: 1,
+            segment_steps: 128,
+            torch_threads: 1,
+            max_segments_per_version: 0,
+        }
+    }
+}
+
+impl Default for LearnerSection {
+    fn default() -> Self {
+        LearnerSection {
+            segments_per_update: 2,
+            max_policy_lag: 2,
+            queue_capacity: 4,
+            max_envs: 256,
+            checkpoint_every: 100,
+            keep_checkpoints: 3,
+            torch_threads: 1,
+        }
+    }
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        EvalSection {
+            every: 0,
+            episodes: 50,
+            splits: vec![Split::Val],
+            num_scenes: 10,
+            greedy: false,
+            num_envs: 8,
+        }
+    }
+}
+
+impl RunConfig {
+    /// Parses TOML text and validates it.
+    pub fn from_toml(text: &str) -> Result<RunConfig, ConfigError> {
+        Self::from_toml_with(text, &[])
+    }
+
+    /// Parses TOML text, applies `key.path=value` overrides (values in TOML syntax;
+    /// a bare word is taken as a string), and validates.
+    pub fn from_toml_with(text: &str, overrides: &[String]) -> Result<RunConfig, ConfigError> {
+        let mut value: toml::Table =
+            toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        for arg in overrides {
+            apply_override(&mut value, arg)?;
+        }
+        let config: RunConfig = toml::Value::Table(value)
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reads and parses a config file.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<RunConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        Self::from_toml_with(&text, overrides).map_err(|e| match e {
+            ConfigError::Parse(m) => ConfigError::Parse(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    /// The config as TOML (what the learner hands actors, and stores in checkpoints).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a RunConfig always serialises")
+    }
+
+    /// The policy config of `model.kind = policy`: `model.policy`, else the preset.
+    pub fn policy_config(&self) -> Result<PolicyConfig, ConfigError> {
+        if let Some(p) = &self.model.policy {
+            return Ok(p.clone());
+        }
+        let preset = PolicyConfig::preset(&self.model.preset).map_err(|_| {
+            bad(
+                "model.preset",
+                &self.model.preset,
+                "allowed are savi (= paper), av_nav, tiny",
+            )
+        })?;
+        if self.model.preset_overrides.is_empty() {
+            return Ok(preset);
+        }
+        let mut table = toml::Table::try_from(&preset)
+            .map_err(|e| ConfigError::Parse(format!("model preset: {e}")))?;
+        merge(&mut table, &self.model.preset_overrides);
+        toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| {
+                ConfigError::Parse(format!("model.preset_overrides: {e}"))
+            })
+    }
+
+    /// The house of the run's scenes.
+    pub fn house(&self) -> Result<HouseConfig, ConfigError> {
+        HouseConfig::preset(&self.env.house).map_err(|_| {
+            bad(
+                "env.house",
+                &self.env.house,
+                "allowed are tiny, small, medium, large",
+            )
+        })
+    }
+
+    /// The vector env of actor `actor_index` (train split, auto-reset).
+    pub fn vec_env_config(&self, actor_index: u64) -> VecEnvConfig {
+        VecEnvConfig {
+            task: self.env.task,
+            num_envs: self.actor.num_envs,
+            threads: self.actor.env_threads,
+            seed: descrl_sim::rng::mix_seed(self.run.seed, 1000 + actor_index),
+            split: Split::Train,
+            num_scenes: self.env.num_scenes,
+            auto_reset: true,
+            sounds: None,
+            obs: self.env.obs.clone(),
+        }
+    }
+
+    /// Checks every value; the error names the first bad field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let p = &self.ppo;
+        let unit = |field: &str, v: f32| {
+            if (0.0..=1.0).contains(&v) {
+                Ok(())
+            } else {
+                Err(bad(field, v, "must lie in [0, 1]"))
+            }
+        };
+        let non_negative = |field: &str, v: f32| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(bad(field, v, "must be a finite number >= 0"))
+            }
+        };
+        unit("ppo.gamma", p.gamma)?;
+        unit("ppo.gae_lambda", p.gae_lambda)?;
+        if !(p.clip > 0.0 && p.clip < 1.0) {
+            return Err(bad("ppo.clip", p.clip, "must lie in (0, 1)"));
+        }
+        non_negative("ppo.value_coef", p.value_coef)?;
+        non_negative("ppo.entropy_coef", p.entropy_coef)?;
+        non_negative("ppo.ce_coef", p.ce_coef)?;
+        if !(p.lr.is_finite() && p.lr > 0.0) {
+            return Err(bad("ppo.lr", p.lr, "must be > 0"));
+        }
+        if !matches!(p.lr_schedule.as_str(), "constant" | "linear") {
+            return Err(bad(
+                "ppo.lr_schedule",
+                &p.lr_schedule,
+                "allowed are constant, linear",
+            ));
+        }
+        if !(p.adam_eps.is_finite() && p.adam_eps > 0.0) {
+            return Err(bad("ppo.adam_eps", p.adam_eps, "must be > 0"));
+        }
+        if !(p.max_grad_norm.is_finite() && p.max_grad_norm >= 0.0) {
+            return Err(bad(
+                "ppo.max_grad_norm",
+                p.max_grad_norm,
+                "must be >= 0 (0: off)",
+            ));
+        }
+        if p.epochs == 0 {
+            return Err(bad("ppo.epochs", 0, "must be >= 1"));
+        }
+        if p.minibatches == 0 {
+            return Err(bad("ppo.minibatches", 0, "must be >= 1"));
+        }
+        let a = &self.actor;
+        if a.num_envs == 0 || a.num_envs > self.learner.max_envs as usize {
+            return Err(bad(
+                "actor.num_envs",
+                a.num_envs,
+                &format!(
+                    "must lie in 1..={} (learner.max_envs)",
+                    self.learner.max_envs
+                ),
+            ));
+        }
+        if a.env_threads == 0 {
+            return Err(bad("actor.env_threads", 0, "must be >= 1"));
+        }
+        if a.segment_steps == 0 {
+            return Err(bad("actor.segment_steps", 0, "must be >= 1"));
+        }
+        if a.torch_threads < 1 {
+            return Err(bad("actor.torch_threads", a.torch_threads, "must be >= 1"));
+        }
+        let l = &self.learner;
+        if l.segments_per_update == 0 {
+            return Err(bad("learner.segments_per_update", 0, "must be >= 1"));
+        }
+        if l.queue_capacity == 0 {
+            return Err(bad("learner.queue_capacity", 0, "must be >= 1"));
+        }
+        if l.keep_checkpoints == 0 {
+            return Err(bad("learner.keep_checkpoints", 0, "must be >= 1"));
+        }
+        if l.torch_threads < 1 {
+            return Err(bad(
+                "learner.torch_threads",
+                l.torch_threads,
+                "must be >= 1",
+            ));
+        }
+        let batch = l.segments_per_update * a.num_envs * a.segment_steps as usize;
+        if batch < p.minibatches {
+            return Err(bad(
+                "ppo.minibatches",
+                p.minibatches,
+                &format!("must be <= the batch of {batch} steps"),
+            ));
+        }
+        if self.run.total_env_steps == 0 {
+            return Err(bad("run.total_env_steps", 0, "must be >= 1"));
+        }
+        match self.model.kind.as_str() {
+            "mlp" => {
+                if self.model.hidden.is_empty() || self.model.hidden.iter().any(|&h| h < 1) {
+                    return Err(bad(
+                        "model.hidden",
+                        format!("{:?}", self.model.hidden),
+                        "needs one or more widths >= 1",
+                    ));
+                }
+            }
+            "policy" => {
+                if self.env.task == TaskKind::CartPole {
+                    return Err(bad(
+                        "model.kind",
+                        "policy",
+                        "the navigation policy needs a navigation task; use mlp for cartpole",
+                    ));
+                }
+                let pc = self.policy_config()?;
+                pc.validate()
+                    .map_err(|e| bad("model.policy", "(see message)", &e.to_string()))?;
+            }
+            other => return Err(bad("model.kind", other, "allowed are mlp, policy")),
+        }
+        self.model
+            .device
+            .parse::<descrl_model::DeviceSpec>()
+            .map_err(|_| {
+                bad(
+                    "model.device",
+                    &self.model.device,
+                    "allowed are cpu, cuda, cuda:N",
+                )
+            })?;
+        self.house()?;
+        self.env
+            .task_config
+            .validate()
+            .map_err(|e| bad("env.task_config", "(see message)", &e.to_string()))?;
+        if self.env.num_scenes == 0 {
+            return Err(bad("env.num_scenes", 0, "must be >= 1"));
+        }
+        if self.eval.every > 0 {
+            if self.eval.episodes == 0 {
+                return Err(bad("eval.episodes", 0, "must be >= 1 when eval.every > 0"));
+            }
+            if self.eval.num_envs == 0 {
+                return Err(bad("eval.num_envs", 0, "must be >= 1"));
+            }
+            if self.env.task == TaskKind::CartPole {
+                return Err(bad(
+                    "eval.every",
+                    self.eval.every,
+                    "evaluation on episode sets needs a navigation task; use 0 for cartpole",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Copies `over` into `base`, table by table.
+fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+/// Sets `a.b.c = value` in a TOML table, creating tables on the way.
+fn apply_override(root: &mut toml::Table, arg: &str) -> Result<(), ConfigError> {
+    let err = |reason: &str| ConfigError::Override {
+        arg: arg.to_string(),
+        reason: reason.to_string(),
+    };
+    let (key, raw) = arg
+        .split_once('=')
+        .ok_or_else(|| err("expected key.path=value, e.g. ppo.lr=3e-4"))?;
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(err("empty part in the key path"));
+    }
+    let raw = raw.trim();
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let mut table = root;
+    for part in &parts[..parts.len() - 1] {
+        let entry = table
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        table = entry
+            .as_table_mut()
+            .ok_or_else(|| err(&format!("`{part}` is a value, not a table")))?;
+    }
+    table.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_and_round_trip() {
+        let c = RunConfig::default();
+        c.validate().unwrap();
+        let back = RunConfig::from_toml(&c.to_toml()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn unknown_field_is_named() {
+        let e = RunConfig::from_toml("[ppo]\nlearning_rate = 1e-3\n").unwrap_err();
+        let m = e.to_string();
+        assert!(m.contains("learning_rate"), "{m}");
+        assert!(m.contains("lr"), "lists the allowed fields: {m}");
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        for (text, field) in [
+            ("[ppo]\ngamma = 1.5\n", "ppo.gamma"),
+            ("[ppo]\nlr_schedule = \"cosine\"\n", "ppo.lr_schedule"),
+            ("[actor]\nnum_envs = 0\n", "actor.num_envs"),
+            ("[model]\nkind = \"cnn\"\n", "model.kind"),
+            ("[env]\nhouse = \"huge\"\n", "env.house"),
+            (
+                "[learner]\nsegments_per_update = 0\n",
+                "learner.segments_per_update",
+            ),
+        ] {
+            let m = RunConfig::from_toml(text).unwrap_err().to_string();
+            assert!(m.contains(field), "{text}: {m}");
+        }
+    }
+
+    #[test]
+    fn preset_overrides_change_only_what_they_name() {
+        let c = RunConfig::from_toml(
+            "[env]\ntask = \"savnav\"\n[model]\nkind = \"policy\"\npreset = \"tiny\"\n\
+             [model.preset_overrides.memory]\nmemory_size = 1\n",
+        )
+        .unwrap();
+        let p = c.policy_config().unwrap();
+        let mut want = PolicyConfig::tiny();
+        want.memory.memory_size = 1;
+        assert_eq!(p, want);
+        let e = RunConfig::from_toml(
+            "[env]\ntask = \"savnav\"\n[model]\nkind = \"policy\"\n\
+             [model.preset_overrides.memory]\nsize = 1\n",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("size"), "{e}");
+    }
+
+    #[test]
+    fn overrides_apply_before_validation() {
+        let c = RunConfig::from_toml_with(
+            "",
+            &[
+                "ppo.lr=1e-3".into(),
+                "run.name=abc".into(),
+                "actor.num_envs=8".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(c.ppo.lr, 1e-3);
+        assert_eq!(c.run.name, "abc");
+        assert_eq!(c.actor.num_envs, 8);
+        let e = RunConfig::from_toml_with("", &["ppo.gamma=2".into()]).unwrap_err();
+        assert!(e.to_string().contains("ppo.gamma"));
+        let e = RunConfig::from_toml_with("", &["nonsense".into()]).unwrap_err();
+        assert!(e.to_string().contains("key.path=value"));
+    }
+}

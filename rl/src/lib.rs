@@ -1,0 +1,63 @@
+//! `descrl-rl`: what the DescRL actor and learner share (DESIGN §3: code two services
+//! need lives in a lower crate, once).
+//!
+//! - [`config`]: the run config (`configs/*.toml`), validated, with `--set` overrides.
+//! - [`agent`]: the network as both services run it, and its weights as bytes.
+//! - [`rollout`]: stepping a vector env and cutting segments of T steps.
+//! - [`ppo`]: GAE and the PPO + λ·CE update; [`adam`]: the optimiser.
+//! - [`checkpoint`]: atomic, checksummed learner checkpoints.
+//!
+//! Not here: transports (`descrl-transport`), the services' loops and CLIs.
+
+pub mod adam;
+pub mod agent;
+pub mod checkpoint;
+pub mod config;
+pub mod ppo;
+pub mod rollout;
+
+use descrl_sim::env::nav_spec;
+use descrl_sim::env::CartPoleEnv;
+use descrl_sim::obs::ObsSpec;
+use descrl_sim::task::TaskKind;
+use descrl_transport::SegmentSpec;
+
+pub use agent::Agent;
+pub use config::RunConfig;
+pub use ppo::{Trainer, UpdateStats};
+
+/// The observation spec the run's envs produce.
+pub fn obs_spec(config: &RunConfig) -> ObsSpec {
+    match config.env.task {
+        TaskKind::CartPole => CartPoleEnv::spec(),
+        task => nav_spec(task, &config.env.obs, &config.env.task_config),
+    }
+}
+
+/// Number of actions of the run's task.
+pub fn num_actions(config: &RunConfig) -> i64 {
+    match config.env.task {
+        TaskKind::CartPole => 2,
+        _ => 4,
+    }
+}
+
+/// What the learner checks every segment against.
+pub fn segment_spec(config: &RunConfig, agent: &Agent) -> SegmentSpec {
+    SegmentSpec {
+        observations: obs_spec(config),
+        embeddings: Vec::new(),
+        initial_state: agent.state_spec(),
+        steps: config.actor.segment_steps,
+        max_envs: config.learner.max_envs,
+        num_actions: num_actions(config) as u32,
+        labels: agent
+            .ad_dims()
+            .filter(|_| config.ppo.ce_coef > 0.0)
+            .map(|(vocab, len)| descrl_transport::LabelSpec {
+                max_tokens: len as u32,
+                vocab_size: vocab as u32,
+                soft_top_k: None,
+            }),
+    }
+}

@@ -1,0 +1,676 @@
+//! PPO + λ·CE on a batch of segments: GAE(γ, λ), the clipped surrogate, the clipped
+//! value loss, the entropy bonus, per-minibatch advantage normalisation, global
+//! gradient-norm clipping, Adam, a learning-rate schedule, epochs × minibatches.
+//!
+//! `L = L_clip + c_v·L_V − c_e·H + λ·L_CE`; L_CE counts only steps whose segment
+//! carries a label (mask), and is absent when no step has one or the network has no
+//! ADPredictor. With a GRU the minibatches are split over env sequences (each replays
+//! its whole segment from the shipped start state); otherwise over single steps.
+
+use descrl_model::obs::ObsTensors;
+use descrl_proto::v1::Segment;
+use descrl_sim::rng::{mix_seed, SimRng};
+use descrl_transport::tensor::{to_f32, to_u8, TensorError};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use crate::adam::{clip_grad_norm, zero_grad, Adam};
+use crate::agent::{Agent, AgentError, GRU_STATE};
+use crate::config::RunConfig;
+
+/// Why an update could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum PpoError {
+    #[error(transparent)]
+    Agent(#[from] AgentError),
+    #[error("segment: {0}")]
+    Tensor(#[from] TensorError),
+    #[error("torch: {0}")]
+    Torch(#[from] tch::TchError),
+    #[error("model: {0}")]
+    Model(#[from] descrl_model::ModelError),
+    #[error("batch: {0}")]
+    Batch(String),
+}
+
+type Result<T> = std::result::Result<T, PpoError>;
+
+/// One env's T steps, as GAE reads them.
+pub struct Trace<'a> {
+    pub rewards: &'a [f32],
+    pub values: &'a [f32],
+    pub terminated: &'a [bool],
+    pub truncated: &'a [bool],
+    /// V of the cut-off state where `truncated` (optional).
+    pub trunc_values: Option<&'a [f32]>,
+    /// V(s_T).
+    pub bootstrap: f32,
+}
+
+/// GAE over one env's T steps. `done_t` cuts the trace after step t; after a
+/// terminated step nothing is bootstrapped, after a truncated one `trunc_value_t`
+/// (0 when unknown). Returns (advantages, returns).
+pub fn gae(tr: &Trace, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+    let Trace {
+        rewards,
+        values,
+        terminated,
+        truncated,
+        trunc_values,
+        bootstrap,
+    } = *tr;
+    let t = rewards.len();
+    let mut adv = vec![0f32; t];
+    let mut next_value = bootstrap;
+    let mut last = 0f32;
+    for i in (0..t).rev() {
+        let (nv, carry) = if terminated[i] {
+            (0.0, 0.0)
+        } else if truncated[i] {
+            (trunc_values.map_or(0.0, |v| v[i]), 0.0)
+        } else {
+            (next_value, 1.0)
+        };
+        let delta = rewards[i] + gamma * nv - values[i];
+        last = delta + gamma * lambda * carry * last;
+        adv[i] = last;
+        next_value = values[i];
+    }
+    let ret = adv.iter().zip(values).map(|(a, v)| a + v).collect();
+    (adv, ret)
+}
+
+/// Segments stacked along the env dimension: every tensor `[T, B, ...]`.
+pub struct Batch {
+    pub steps: i64,
+    pub envs: i64,
+    pub obs: ObsTensors,
+    pub actions: Tensor,
+    pub old_log_probs: Tensor,
+    pub old_values: Tensor,
+    pub advantages: Tensor,
+    pub returns: Tensor,
+    /// 0 where the state is reset before the step (the previous step ended an episode).
+    pub not_done: Tensor,
+    /// GRU start states `[L, B, H]`.
+    pub h0: Option<Tensor>,
+    /// Description targets `[T, B, L]` and which steps have one `[T, B]`.
+    pub labels: Option<(Tensor, Tensor)>,
+}
+
+fn wire_to_tch(t: &descrl_proto::v1::Tensor, field: &str, device: Device) -> Result<Tensor> {
+    use descrl_sim::obs::DType;
+    let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
+    let dtype = descrl_transport::tensor::dtype_from_proto(t.dtype)
+        .ok_or_else(|| PpoError::Batch(format!("{field}: unknown dtype {}", t.dtype)))?;
+    let kind = match dtype {
+        DType::U8 => Kind::Uint8,
+        DType::F32 => Kind::Float,
+        DType::I64 => Kind::Int64,
+    };
+    descrl_transport::tensor::check_byte_length(t, field)?;
+    Ok(Tensor::from_data_size(&t.bytes, &shape, kind).to_device(device))
+}
+
+fn required<'a>(
+    t: &'a Option<descrl_proto::v1::Tensor>,
+    field: &str,
+) -> Result<&'a descrl_proto::v1::Tensor> {
+    t.as_ref()
+        .ok_or_else(|| PpoError::Batch(format!("{field}: missing")))
+}
+
+impl Batch {
+    /// Builds the batch (GAE per env column) from validated segments of equal T.
+    pub fn from_segments(
+        segments: &[Segment],
+        gamma: f32,
+        lambda: f32,
+        device: Device,
+        with_labels: bool,
+    ) -> Result<Batch> {
+        let first = segments
+            .first()
+            .ok_or_else(|| PpoError::Batch("no segments".into()))?;
+        let t = first.steps as usize;
+        let mut fields: std::collections::BTreeMap<String, Vec<Tensor>> = Default::default();
+        let (mut actions, mut logp, mut values, mut adv, mut ret, mut nd) =
+            (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let mut h0 = Vec::new();
+        let mut label_ids = Vec::new();
+        let mut label_mask = Vec::new();
+        let mut envs = 0;
+        for seg in segments {
+            if seg.steps as usize != t {
+                return Err(PpoError::Batch(format!(
+                    "segment {} has T = {}, the batch has {t}",
+                    seg.segment_id, seg.steps
+                )));
+            }
+            let n = seg.num_envs as usize;
+            envs += n;
+            for nt in &seg.observations {
+                let tensor = nt
+                    .tensor
+                    .as_ref()
+                    .ok_or_else(|| PpoError::Batch(format!("observations.{}: empty", nt.name)))?;
+                fields
+                    .entry(nt.name.clone())
+                    .or_default()
+                    .push(wire_to_tch(tensor, &nt.name, device)?);
+            }
+            let r = to_f32(required(&seg.rewards, "rewards")?, "rewards")?;
+            let v = to_f32(required(&seg.values, "values")?, "values")?;
+            let term = to_u8(required(&seg.terminated, "terminated")?, "terminated")?;
+            let trunc = to_u8(required(&seg.truncated, "truncated")?, "truncated")?;
+            let boot = to_f32(
+                required(&seg.bootstrap_value, "bootstrap_value")?,
+                "bootstrap_value",
+            )?;
+            let tv = match &seg.truncation_values {
+                Some(x) => Some(to_f32(x, "truncation_values")?),
+                None => None,
+            };
+            let mut a_seg = vec![0f32; t * n];
+            let mut r_seg = vec![0f32; t * n];
+            let mut nd_seg = vec![1f32; t * n];
+            for e in 0..n {
+                let col = |x: &[f32]| (0..t).map(|i| x[i * n + e]).collect::<Vec<f32>>();
+                let colb = |x: &[u8]| (0..t).map(|i| x[i * n + e] != 0).collect::<Vec<bool>>();
+                let (te, tr) = (colb(&term), colb(&trunc));
+                let tvc = tv.as_ref().map(|x| col(x));
+                let (rc, vc) = (col(&r), col(&v));
+                let trace = Trace {
+                    rewards: &rc,
+                    values: &vc,
+                    terminated: &te,
+                    truncated: &tr,
+                    trunc_values: tvc.as_deref(),
+                    bootstrap: boot[e],
+                };
+                let (a, rr) = gae(&trace, gamma, lambda);
+                for i in 0..t {
+                    a_seg[i * n + e] = a[i];
+                    r_seg[i * n + e] = rr[i];
+                    if i > 0 && (te[i - 1] || tr[i - 1]) {
+                        nd_seg[i * n + e] = 0.0;
+                    }
+                }
+            }
+            let shape = [t as i64, n as i64];
+            actions.push(wire_to_tch(
+                required(&seg.actions, "actions")?,
+                "actions",
+                device,
+            )?);
+            logp.push(wire_to_tch(
+                required(&seg.log_probs, "log_probs")?,
+                "log_probs",
+                device,
+            )?);
+            values.push(Tensor::from_slice(&v).view(shape).to_device(device));
+            adv.push(Tensor::from_slice(&a_seg).view(shape).to_device(device));
+            ret.push(Tensor::from_slice(&r_seg).view(shape).to_device(device));
+            nd.push(Tensor::from_slice(&nd_seg).view(shape).to_device(device));
+            if let Some(s) = seg.initial_state.iter().find(|s| s.name == GRU_STATE) {
+                let st = s
+                    .tensor
+                    .as_ref()
+                    .ok_or_else(|| PpoError::Batch("initial_state.gru_h: empty".into()))?;
+                // [N, L, H] -> [L, N, H].
+                h0.push(wire_to_tch(st, "initial_state.gru_h", device)?.permute([1, 0, 2]));
+            }
+            if with_labels {
+                let (ids, mask) = match &seg.labels {
+                    Some(l) => (
+                        l.token_ids
+                            .as_ref()
+                            .map(|x| wire_to_tch(x, "labels.token_ids", device))
+                            .transpose()?,
+                        l.mask
+                            .as_ref()
+                            .map(|x| wire_to_tch(x, "labels.mask", device))
+                            .transpose()?,
+                    ),
+                    None => (None, None),
+                };
+                label_ids.push(ids);
+                label_mask.push(mask);
+            }
+        }
+        let obs = ObsTensors {
+            fields: fields
+                .into_iter()
+                .map(|(k, v)| (k, Tensor::cat(&v, 1)))
+                .collect(),
+        };
+        let labels = if with_labels && label_ids.iter().any(|x| x.is_some()) {
+            // Segments without labels get an all-PAD, all-masked block of the same L.
+            let l = label_ids
+                .iter()
+                .flatten()
+                .next()
+                .map(|x| x.size()[2])
+                .unwrap_or(1);
+            let mut ids = Vec::new();
+            let mut have = Vec::new();
+            for ((i, m), seg) in label_ids.into_iter().zip(label_mask).zip(segments) {
+                let n = seg.num_envs as i64;
+                match (i, m) {
+                    (Some(i), Some(m)) => {
+                        let m = m.to_kind(Kind::Bool);
+                        ids.push(i.masked_fill(&m.logical_not(), 0));
+                        have.push(m.any_dim(2, false));
+                    }
+                    _ => {
+                        ids.push(Tensor::zeros([t as i64, n, l], (Kind::Int64, device)));
+                        have.push(Tensor::zeros([t as i64, n], (Kind::Bool, device)));
+                    }
+                }
+            }
+            Some((Tensor::cat(&ids, 1), Tensor::cat(&have, 1)))
+        } else {
+            None
+        };
+        Ok(Batch {
+            steps: t as i64,
+            envs: envs as i64,
+            obs,
+            actions: Tensor::cat(&actions, 1),
+            old_log_probs: Tensor::cat(&logp, 1),
+            old_values: Tensor::cat(&values, 1),
+            advantages: Tensor::cat(&adv, 1),
+            returns: Tensor::cat(&ret, 1),
+            not_done: Tensor::cat(&nd, 1),
+            h0: if h0.is_empty() {
+                None
+            } else {
+                Some(Tensor::cat(&h0, 1))
+            },
+            labels,
+        })
+    }
+
+    /// Number of steps in the batch.
+    pub fn len(&self) -> i64 {
+        self.steps * self.envs
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// What one update did (means over its minibatches).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    /// L_CE, when some step had a label.
+    pub ce_loss: Option<f64>,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub grad_norm: f64,
+    pub explained_variance: f64,
+    pub lr: f64,
+    pub batch_steps: u64,
+    pub labelled_steps: u64,
+}
+
+/// Counters a checkpoint keeps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counters {
+    /// PPO updates done.
+    pub updates: u64,
+    /// Env steps trained on.
+    pub env_steps: u64,
+    /// Version of the newest weights: 1 for the initial ones (0 means "none" on the
+    /// wire), then one more per update.
+    pub policy_version: u64,
+}
+
+/// The agent, its optimiser and the counters: what the learner (and the synchronous
+/// loop) updates.
+pub struct Trainer {
+    pub agent: Agent,
+    pub adam: Adam,
+    pub config: RunConfig,
+    pub counters: Counters,
+    recurrent: bool,
+}
+
+impl Trainer {
+    pub fn new(agent: Agent, config: RunConfig) -> Trainer {
+        let adam = Adam::new(&agent.trainable(), config.ppo.adam_eps);
+        let recurrent = !agent.state_spec().is_empty();
+        Trainer {
+            agent,
+            adam,
+            config,
+            counters: Counters {
+                policy_version: 1,
+                ..Counters::default()
+            },
+            recurrent,
+        }
+    }
+
+    /// The learning rate of the next update.
+    pub fn lr(&self) -> f64 {
+        let p = &self.config.ppo;
+        match p.lr_schedule.as_str() {
+            "linear" => {
+                let frac =
+                    1.0 - self.counters.env_steps as f64 / self.config.run.total_env_steps as f64;
+                p.lr * frac.max(0.0)
+            }
+            _ => p.lr,
+        }
+    }
+
+    /// One PPO update on `segments` (validated, same T); bumps the counters.
+    pub fn update(&mut self, segments: &[Segment]) -> Result<UpdateStats> {
+        let p = self.config.ppo.clone();
+        let device = self.agent.device();
+        let with_labels = p.ce_coef > 0.0 && self.agent.has_ad_predictor();
+        let batch = Batch::from_segments(segments, p.gamma, p.gae_lambda, device, with_labels)?;
+        let seed = mix_seed(self.config.run.seed, self.counters.updates);
+        tch::manual_seed(seed as i64);
+        let mut rng = SimRng::seed_from_u64(seed);
+        let vars = self.agent.trainable();
+        let lr = self.lr();
+        let mut stats = UpdateStats {
+            lr,
+            batch_steps: batch.len() as u64,
+            labelled_steps: batch
+                .labels
+                .as_ref()
+                .map_or(0, |(_, m)| m.sum(Kind::Int64).int64_value(&[]) as u64),
+            ..Default::default()
+        };
+        let (t, b) = (batch.steps, batch.envs);
+        let units = if self.recurrent { b } else { t * b };
+        let mb_count = (p.minibatches as i64).min(units).max(1);
+        let flat = if self.recurrent {
+            None
+        } else {
+            Some(batch.obs.flatten_leading(2))
+        };
+        let mut n_mb = 0f64;
+        let mut ce_sum = 0f64;
+        let mut ce_n = 0f64;
+        for _ in 0..p.epochs {
+            let mut order: Vec<i64> = (0..units).collect();
+            order.shuffle(&mut rng);
+            for chunk in order.chunks(((units + mb_count - 1) / mb_count) as usize) {
+                let idx = Tensor::from_slice(chunk).to_device(device);
+                let (fwd, actions, old_logp, old_v, adv, ret, labels) = if self.recurrent {
+                    let obs = ObsTensors {
+                        fields: batch
+                            .obs
+                            .fields
+                            .iter()
+                            .map(|(k, v)| (k.clone(), v.index_select(1, &idx)))
+                            .collect(),
+                    };
+                    let h0 = batch.h0.as_ref().map(|h| h.index_select(1, &idx));
+                    let nd = batch.not_done.index_select(1, &idx);
+                    let fwd = self.agent.forward(&obs, h0.as_ref(), Some(&nd), true)?;
+                    let sel = |x: &Tensor| x.index_select(1, &idx).reshape([-1]);
+                    let labels = batch.labels.as_ref().map(|(ids, m)| {
+                        let l = ids.size()[2];
+                        (
+                            ids.index_select(1, &idx).reshape([-1, l]),
+                            m.index_select(1, &idx).reshape([-1]),
+                        )
+                    });
+                    (
+                        fwd,
+                        sel(&batch.actions),
+                        sel(&batch.old_log_probs),
+                        sel(&batch.old_values),
+                        sel(&batch.advantages),
+                        sel(&batch.returns),
+                        labels,
+                    )
+                } else {
+                    let flat = flat.as_ref().expect("flat obs");
+                    let obs = ObsTensors {
+                        fields: flat
+                            .fields
+                            .iter()
+                            .map(|(k, v)| (k.clone(), v.index_select(0, &idx).unsqueeze(0)))
+                            .collect(),
+                    };
+                    let fwd = self.agent.forward(&obs, None, None, true)?;
+                    let sel = |x: &Tensor| x.reshape([-1]).index_select(0, &idx);
+                    let labels = batch.labels.as_ref().map(|(ids, m)| {
+                        let l = ids.size()[2];
+                        (
+                            ids.reshape([-1, l]).index_select(0, &idx),
+                            m.reshape([-1]).index_select(0, &idx),
+                        )
+                    });
+                    (
+                        fwd,
+                        sel(&batch.actions),
+                        sel(&batch.old_log_probs),
+                        sel(&batch.old_values),
+                        sel(&batch.advantages),
+                        sel(&batch.returns),
+                        labels,
+                    )
+                };
+                let logp_all = fwd.logits.log_softmax(-1, Kind::Float);
+                let new_logp = logp_all
+                    .gather(1, &actions.unsqueeze(1), false)
+                    .squeeze_dim(1);
+                let entropy = -(logp_all.exp() * &logp_all).sum_dim_intlist(1, false, Kind::Float);
+                let log_ratio = &new_logp - &old_logp;
+                let ratio = log_ratio.exp();
+                let adv = if p.normalize_advantages && adv.size()[0] > 1 {
+                    (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8)
+                } else {
+                    adv
+                };
+                let clip = f64::from(p.clip);
+                let pg1 = -&adv * &ratio;
+                let pg2 = -&adv * ratio.clamp(1.0 - clip, 1.0 + clip);
+                let pg_loss = pg1.maximum(&pg2).mean(Kind::Float);
+                let v = &fwd.values;
+                let v_loss = if p.clip_value {
+                    let v_clipped = &old_v + (v - &old_v).clamp(-clip, clip);
+                    let a = (v - &ret).square();
+                    let b = (v_clipped - &ret).square();
+                    a.maximum(&b).mean(Kind::Float) * 0.5
+                } else {
+                    (v - &ret).square().mean(Kind::Float) * 0.5
+                };
+                let ent = entropy.mean(Kind::Float);
+                let mut loss =
+                    &pg_loss + &v_loss * f64::from(p.value_coef) - &ent * f64::from(p.entropy_coef);
+                if let Some((ids, have)) = &labels {
+                    if have.any().int64_value(&[]) != 0 {
+                        if let Some(ce) = self.agent.description_ce(&fwd, ids, have)? {
+                            ce_sum += ce.double_value(&[]);
+                            ce_n += 1.0;
+                            loss += ce * f64::from(p.ce_coef);
+                        }
+                    }
+                }
+                zero_grad(&vars);
+                loss.backward();
+                let gn = clip_grad_norm(&vars, p.max_grad_norm);
+                self.adam.step(&vars, lr);
+                tch::no_grad(|| {
+                    stats.policy_loss += pg_loss.double_value(&[]);
+                    stats.value_loss += v_loss.double_value(&[]);
+                    stats.entropy += ent.double_value(&[]);
+                    stats.approx_kl += ((&ratio - 1.0) - &log_ratio)
+                        .mean(Kind::Float)
+                        .double_value(&[]);
+                    stats.clip_fraction += (&ratio - 1.0)
+                        .abs()
+                        .gt(clip)
+                        .to_kind(Kind::Float)
+                        .mean(Kind::Float)
+                        .double_value(&[]);
+                });
+                stats.grad_norm += gn;
+                n_mb += 1.0;
+            }
+        }
+        for x in [
+            &mut stats.policy_loss,
+            &mut stats.value_loss,
+            &mut stats.entropy,
+            &mut stats.approx_kl,
+            &mut stats.clip_fraction,
+            &mut stats.grad_norm,
+        ] {
+            *x /= n_mb.max(1.0);
+        }
+        stats.ce_loss = (ce_n > 0.0).then(|| ce_sum / ce_n);
+        let y = batch.returns.reshape([-1]);
+        let var_y = y.var(true).double_value(&[]);
+        stats.explained_variance = if var_y > 0.0 {
+            1.0 - (&y - batch.old_values.reshape([-1]))
+                .var(true)
+                .double_value(&[])
+                / var_y
+        } else {
+            f64::NAN
+        };
+        self.counters.updates += 1;
+        self.counters.env_steps += batch.len() as u64;
+        self.counters.policy_version += 1;
+        Ok(stats)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Hand-worked: γ = 0.5, λ = 1, rewards 1, 1, 1, values 0, bootstrap 2.
+    #[test]
+    fn gae_by_hand() {
+        const F: [bool; 3] = [false; 3];
+        const TERM: [bool; 3] = [false, true, false];
+        let tr =
+            |term: &'static [bool], trunc: &'static [bool], tv: Option<&'static [f32]>| Trace {
+                rewards: &[1.0, 1.0, 1.0],
+                values: &[0.0, 0.0, 0.0],
+                terminated: term,
+                truncated: trunc,
+                trunc_values: tv,
+                bootstrap: 2.0,
+            };
+        let (a, ret) = gae(&tr(&F, &F, None), 0.5, 1.0);
+        // Step 2: 1 + 0.5·2 = 2; step 1: 1 + 0.5·2 = 2; step 0: 1 + 0.5·2 = 2.
+        assert_eq!(a, vec![2.0, 2.0, 2.0]);
+        assert_eq!(ret, a);
+        // Terminated at step 1: nothing flows back across it.
+        let (a, _) = gae(&tr(&TERM, &F, None), 0.5, 1.0);
+        assert_eq!(a, vec![1.5, 1.0, 2.0]);
+        // Truncated at step 1 with a known value 4 of the cut-off state: bootstrap it.
+        let (a, _) = gae(&tr(&F, &TERM, Some(&[0.0, 4.0, 0.0])), 0.5, 1.0);
+        assert_eq!(a, vec![2.5, 3.0, 2.0]);
+    }
+
+    /// λ = 0.95 against the recursion written out for two steps.
+    #[test]
+    fn gae_lambda_mixes_td_errors() {
+        let (g, l) = (0.99f32, 0.95f32);
+        let r = [0.5, -1.0];
+        let v = [0.2, 0.4];
+        let f = [false; 2];
+        let trace = Trace {
+            rewards: &r,
+            values: &v,
+            terminated: &f,
+            truncated: &f,
+            trunc_values: None,
+            bootstrap: 0.3,
+        };
+        let (a, _) = gae(&trace, g, l);
+        let d1 = -1.0 + g * 0.3 - 0.4;
+        let d0 = 0.5 + g * 0.4 - 0.2;
+        assert!((a[1] - d1).abs() < 1e-6);
+        assert!((a[0] - (d0 + g * l * d1)).abs() < 1e-6);
+    }
+}
+
+#[cfg(test)]
+mod update_tests {
+    use super::*;
+    use crate::{obs_spec, RunConfig};
+    use descrl_proto::v1::{NamedTensor, Segment};
+    use descrl_transport::tensor::{from_f32, from_i64, from_u8};
+
+    /// A batch where action 1 was taken half the time and was the only one rewarded:
+    /// after updates the policy prefers it, and the value moves towards the returns.
+    #[test]
+    fn updates_move_the_policy_towards_rewarded_actions() {
+        let mut config = RunConfig::default();
+        config.ppo.lr = 3e-3;
+        config.ppo.lr_schedule = "constant".into();
+        config.ppo.entropy_coef = 0.0;
+        config.actor.segment_steps = 64;
+        tch::manual_seed(0);
+        let agent = Agent::new(&config, &obs_spec(&config), 2, Device::Cpu).unwrap();
+        let mut trainer = Trainer::new(agent, config);
+        let (t, n) = (64usize, 2usize);
+        let obs = vec![0.1f32; t * n * 4];
+        let actions: Vec<i64> = (0..t * n).map(|i| (i % 2) as i64).collect();
+        let rewards: Vec<f32> = actions.iter().map(|&a| a as f32).collect();
+        let terminated = vec![1u8; t * n]; // one-step episodes: advantage = r - V
+        let prob_of_1 = |tr: &Trainer| {
+            let x = Tensor::from_slice(&[0.1f32; 4]).view([1, 1, 4]);
+            let mut o = ObsTensors::default();
+            o.insert("state", x);
+            let f = tr.agent.forward(&o, None, None, false).unwrap();
+            f.logits.softmax(-1, Kind::Float).double_value(&[0, 1])
+        };
+        let before = prob_of_1(&trainer);
+        for _ in 0..5 {
+            let logp = tch::no_grad(|| {
+                let x = Tensor::from_slice(&obs).view([t as i64, n as i64, 4]);
+                let mut o = ObsTensors::default();
+                o.insert("state", x);
+                let f = trainer.agent.forward(&o, None, None, false).unwrap();
+                let lp = f.logits.log_softmax(-1, Kind::Float);
+                let a = Tensor::from_slice(&actions).view([-1, 1]);
+                Vec::<f32>::try_from(lp.gather(1, &a, false).view([-1])).unwrap()
+            });
+            let seg = Segment {
+                steps: t as u32,
+                num_envs: n as u32,
+                observations: vec![NamedTensor {
+                    name: "state".into(),
+                    tensor: Some(from_f32(&[t, n, 4], &obs).unwrap()),
+                }],
+                actions: Some(from_i64(&[t, n], &actions).unwrap()),
+                log_probs: Some(from_f32(&[t, n], &logp).unwrap()),
+                values: Some(from_f32(&[t, n], &vec![0.0; t * n]).unwrap()),
+                rewards: Some(from_f32(&[t, n], &rewards).unwrap()),
+                terminated: Some(from_u8(&[t, n], &terminated).unwrap()),
+                truncated: Some(from_u8(&[t, n], &vec![0; t * n]).unwrap()),
+                bootstrap_value: Some(from_f32(&[n], &[0.0, 0.0]).unwrap()),
+                ..Default::default()
+            };
+            let stats = trainer.update(&[seg]).unwrap();
+            assert!(stats.policy_loss.is_finite() && stats.value_loss.is_finite());
+        }
+        let after = prob_of_1(&trainer);
+        assert!(
+            after > before + 0.1,
+            "P(rewarded action) {before} -> {after}"
+        );
+        assert_eq!(trainer.counters.updates, 5);
+        assert_eq!(trainer.counters.env_steps, 5 * (t * n) as u64);
+    }
+}
