@@ -76,6 +76,9 @@ fn main() {
 /// What a connection gives: the learner's answer, a sender and a weight subscriber.
 struct Link {
     reg: RegisterResponse,
+    /// When the learner started (Unix seconds, from Health at connect): a learner
+    /// that answers later with a later start is another one (a restart).
+    learner_started: u64,
     sender: Box<dyn SegmentSender>,
     weights: Box<dyn WeightSubscriber>,
 }
@@ -119,6 +122,7 @@ struct Fatal(String);
 
 fn connect(runtime: &tokio::runtime::Runtime, cli: &Cli, num_envs: u32) -> anyhow::Result<Link> {
     let reg = register(runtime, cli, num_envs)?;
+    let learner_started = unix_s().saturating_sub(health_uptime(runtime, &cli.learner)?);
     let (sender, weights): (Box<dyn SegmentSender>, Box<dyn WeightSubscriber>) = match cli.transport
     {
         Transport::Grpc => (
@@ -152,6 +156,7 @@ fn connect(runtime: &tokio::runtime::Runtime, cli: &Cli, num_envs: u32) -> anyho
     };
     Ok(Link {
         reg,
+        learner_started,
         sender,
         weights,
     })
@@ -290,7 +295,6 @@ fn session(
     let mut sent_on_version = 0u32;
     let mut waiting_since: Option<Instant> = None;
     let mut last_probe = Instant::now();
-    let mut uptime = 0u64;
     while !stop.load(Ordering::Relaxed) {
         // Throttle: wait for a newer version once enough segments used this one.
         let wait = max_per_version > 0 && sent_on_version >= max_per_version;
@@ -309,18 +313,19 @@ fn session(
         }
         if max_per_version > 0 && sent_on_version >= max_per_version {
             // Shared memory does not tell when the learner died: while waiting for
-            // weights, ask its Health now and then (a restart shows as a smaller
-            // uptime).
+            // weights, ask its Health now and then (a restart shows as a later start).
             let since = *waiting_since.get_or_insert_with(Instant::now);
             if since.elapsed() > Duration::from_secs(2)
                 && last_probe.elapsed() > Duration::from_secs(2)
             {
                 last_probe = Instant::now();
-                let now = probe().context("the learner's Health")?;
-                if now < uptime {
-                    bail!("the learner restarted (uptime {now} s < {uptime} s)");
+                let started = unix_s().saturating_sub(probe().context("the learner's Health")?);
+                if started > link.learner_started + 2 {
+                    bail!(
+                        "the learner restarted (started at {started}, this session's at {})",
+                        link.learner_started
+                    );
                 }
-                uptime = now;
             }
             continue;
         }
@@ -347,6 +352,13 @@ fn session(
         }
     }
     Ok(())
+}
+
+fn unix_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
 }
 
 /// The learner's uptime from `Health` (fails within 2 s if it is not there).
