@@ -83,7 +83,7 @@ impl Registry {
         Registry {
             info,
             actors: Mutex::new(HashMap::new()),
-            next_id: AtomicU64::new(1),
+            next_id: AtomicU64::new(first_actor_id()),
             policy_version: AtomicU64::new(0),
         }
     }
@@ -165,6 +165,18 @@ impl Registry {
     pub fn set_policy_version(&self, v: u64) {
         self.policy_version.store(v, Ordering::Release);
     }
+}
+
+/// Where this learner's actor ids start: from the clock, so that a restarted learner
+/// never hands out an id an actor of the previous one still uses (that actor's
+/// segments must be refused as unregistered, making it register again).
+fn first_actor_id() -> u64 {
+    let micros = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(0);
+    // Below 2^53 (exact in JSON and f64 metrics labels), 4096 ids per start.
+    ((micros % (1 << 40)) << 12) + 1
 }
 
 impl SegmentGate for Registry {

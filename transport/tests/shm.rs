@@ -205,10 +205,10 @@ fn resources_of_a_killed_actor_are_cleaned_up() {
         !dead.iter().any(|n| n == "descrl-actor-1"),
         "the killed child's node is still there: {dead:?}"
     );
-    // The same services (same prefix, same actor id) open and work again.
+    // The same services (same prefix) open and work again. (Actor ids now start from
+    // the clock, so the new actor's id differs from the killed child's.)
     let cfg = config(&prefix);
     let (_reg, actor, ingest, rx) = learner_side(4);
-    assert_eq!(actor, 1);
     let spec = ingest.spec().clone();
     let server = ShmIngest::spawn(cfg.clone(), ingest).expect("ingest after crash");
     let mut tx = ShmSegmentSender::new(cfg, actor).expect("sender after crash");
