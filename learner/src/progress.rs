@@ -6,6 +6,8 @@ use std::collections::VecDeque;
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -37,6 +39,50 @@ impl RunDir {
     pub fn checkpoints(&self) -> PathBuf {
         self.root.join("checkpoints")
     }
+}
+
+/// What both loops set up first.
+pub struct Start {
+    pub run_dir: RunDir,
+    pub trainer: Trainer,
+    /// Set by SIGINT / SIGTERM.
+    pub stop: Arc<AtomicBool>,
+}
+
+/// Metrics endpoint (when asked), run directory, trainer (resumed when asked),
+/// torch threads, and the stop flag on SIGINT/SIGTERM.
+pub fn start(args: &crate::RunArgs, config: &RunConfig, service: &str) -> anyhow::Result<Start> {
+    if let Some(addr) = args.metrics_addr {
+        crate::metrics_export::install(addr, service)?;
+    }
+    let run_dir = RunDir::create(&args.run_dir, config)?;
+    let trainer = trainer(config, &run_dir, args.resume)?;
+    tch::set_num_threads(config.learner.torch_threads);
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    Ok(Start {
+        run_dir,
+        trainer,
+        stop,
+    })
+}
+
+/// After an update: a checkpoint every `learner.checkpoint_every` updates and the
+/// evaluation when due; with `last`, both unconditionally (end of the run).
+pub fn after_update(
+    trainer: &Trainer,
+    run_dir: &RunDir,
+    progress: &mut Progress,
+    evaluator: &Option<crate::eval::Evaluator>,
+    last: bool,
+) -> anyhow::Result<()> {
+    let every = trainer.config.learner.checkpoint_every;
+    if last || (every > 0 && trainer.counters.updates.is_multiple_of(every)) {
+        checkpoint(trainer, run_dir)?;
+    }
+    maybe_eval(evaluator, trainer, run_dir, progress, last)
 }
 
 /// A trainer for `config`, resumed from the newest good checkpoint if asked.

@@ -7,7 +7,7 @@
 //! versions behind, updates, and publishes the new weights on both transports.
 
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -20,7 +20,7 @@ use descrl_transport::spec::obs_spec_to_proto;
 use descrl_transport::{Ingest, Registry, RunInfo, SegmentGate, Via, WeightPublisher, Weights};
 use serde_json::json;
 
-use crate::progress::{self, Progress, RunDir};
+use crate::progress::{self, Progress, Start};
 use crate::RunArgs;
 
 /// Format tag of weight blobs (safetensors, every variable by name).
@@ -39,16 +39,11 @@ pub fn train(
         .thread_name("learner-io")
         .build()?;
     let _guard = runtime.enter();
-    if let Some(addr) = args.metrics_addr {
-        crate::metrics_export::install(addr, "learner")?;
-    }
-    let run_dir = RunDir::create(&args.run_dir, &config)?;
-    let mut trainer = progress::trainer(&config, &run_dir, args.resume)?;
-    tch::set_num_threads(config.learner.torch_threads);
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, stop.clone())?;
-    }
+    let Start {
+        run_dir,
+        mut trainer,
+        stop,
+    } = progress::start(args, &config, "learner")?;
 
     let spec = segment_spec(&config, &trainer.agent);
     let prefix = shm_prefix.unwrap_or_else(|| format!("descrl/{}", std::process::id()));
@@ -199,18 +194,13 @@ pub fn train(
                 "actors": registry.len(),
             }),
         )?;
-        let every = config.learner.checkpoint_every;
-        if every > 0 && trainer.counters.updates.is_multiple_of(every) {
-            progress::checkpoint(&trainer, &run_dir)?;
-        }
-        progress::maybe_eval(&evaluator, &trainer, &run_dir, &mut progress, false)?;
+        progress::after_update(&trainer, &run_dir, &mut progress, &evaluator, false)?;
     }
     if !batch.is_empty() {
         metrics::counter!("descrl_segments_dropped_total", "reason" => "shutdown")
             .increment(batch.len() as u64);
     }
-    progress::checkpoint(&trainer, &run_dir)?;
-    progress::maybe_eval(&evaluator, &trainer, &run_dir, &mut progress, true)?;
+    progress::after_update(&trainer, &run_dir, &mut progress, &evaluator, true)?;
     let ingest = receiver.stats();
     let summary = progress.summary(
         &trainer,

@@ -3,8 +3,7 @@
 //! rollout and update code as the distributed run, with no overlap of acting and
 //! learning. The distributed run's speed is measured against this.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use descrl_rl::rollout::Collector;
@@ -12,21 +11,16 @@ use descrl_sim::house::HouseConfig;
 use descrl_sim::vec_env::VecEnv;
 use serde_json::json;
 
-use crate::progress::{self, Progress, RunDir};
+use crate::progress::{self, Progress, Start};
 use crate::RunArgs;
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let config = args.config()?;
-    if let Some(addr) = args.metrics_addr {
-        crate::metrics_export::install(addr, "learner-sync")?;
-    }
-    let run_dir = RunDir::create(&args.run_dir, &config)?;
-    let mut trainer = progress::trainer(&config, &run_dir, args.resume)?;
-    tch::set_num_threads(config.learner.torch_threads);
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, stop.clone())?;
-    }
+    let Start {
+        run_dir,
+        mut trainer,
+        stop,
+    } = progress::start(args, &config, "learner-sync")?;
     let house: HouseConfig = config.house()?;
     let mut collectors = Vec::new();
     for i in 0..config.learner.segments_per_update as u64 {
@@ -74,14 +68,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             &stats,
             json!({"act_s": act_s, "learn_s": learn_s}),
         )?;
-        let every = config.learner.checkpoint_every;
-        if every > 0 && trainer.counters.updates.is_multiple_of(every) {
-            progress::checkpoint(&trainer, &run_dir)?;
-        }
-        progress::maybe_eval(&evaluator, &trainer, &run_dir, &mut progress, false)?;
+        progress::after_update(&trainer, &run_dir, &mut progress, &evaluator, false)?;
     }
-    progress::checkpoint(&trainer, &run_dir)?;
-    progress::maybe_eval(&evaluator, &trainer, &run_dir, &mut progress, true)?;
+    progress::after_update(&trainer, &run_dir, &mut progress, &evaluator, true)?;
     let summary = progress.summary(
         &trainer,
         &run_dir,
