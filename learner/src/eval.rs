@@ -8,7 +8,7 @@
 use std::io::Write;
 use std::sync::Arc;
 
-use descrl_rl::rollout::act;
+use descrl_rl::rollout::{act, reset_done};
 use descrl_rl::{Agent, RunConfig};
 use descrl_sim::episode::{EpisodeSet, EpisodeSetSpec};
 use descrl_sim::metrics::AggregateMetrics;
@@ -117,10 +117,10 @@ fn run_set(
             &mut rng,
         )?;
         let out = env.step(&acted.actions)?;
-        let mut keep = vec![1f32; n];
+        let mut ended = vec![false; n];
         for i in 0..n {
             if out.terminated[i] || out.truncated[i] {
-                keep[i] = 0.0;
+                ended[i] = true;
                 if let Some(r) = &out.reports[i] {
                     if done[i] < quota[i] {
                         writeln!(log, "{}", serde_json::to_string(r)?)?;
@@ -130,11 +130,7 @@ fn run_set(
                 done[i] += 1;
             }
         }
-        state = acted.hidden.map(|h| {
-            h * Tensor::from_slice(&keep)
-                .to_device(agent.device())
-                .view([1, -1, 1])
-        });
+        state = acted.hidden.map(|h| reset_done(&h, &ended));
     }
     Ok(AggregateMetrics::of(&reports))
 }

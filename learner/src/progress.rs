@@ -78,11 +78,28 @@ pub fn after_update(
     evaluator: &Option<crate::eval::Evaluator>,
     last: bool,
 ) -> anyhow::Result<()> {
+    let updates = trainer.counters.updates;
     let every = trainer.config.learner.checkpoint_every;
-    if last || (every > 0 && trainer.counters.updates.is_multiple_of(every)) {
+    let ckpt_due = every > 0 && updates.is_multiple_of(every);
+    let eval_every = trainer.config.eval.every;
+    let eval_due = eval_every > 0 && updates.is_multiple_of(eval_every);
+    if !last {
+        progress.after_update_at = Some(updates);
+        if ckpt_due {
+            checkpoint(trainer, run_dir)?;
+        }
+        return maybe_eval(evaluator, trainer, run_dir, progress, false);
+    }
+    // At the end, skip what the call after the same update already did (it would
+    // write the same checkpoint or evaluation twice).
+    let done_here = progress.after_update_at == Some(updates);
+    if !(done_here && ckpt_due) {
         checkpoint(trainer, run_dir)?;
     }
-    maybe_eval(evaluator, trainer, run_dir, progress, last)
+    if !(done_here && eval_due) {
+        maybe_eval(evaluator, trainer, run_dir, progress, true)?;
+    }
+    Ok(())
 }
 
 /// A trainer for `config`, resumed from the newest good checkpoint if asked.
@@ -144,6 +161,8 @@ pub struct Progress {
     lags: Vec<u64>,
     start_steps: u64,
     last_eval: Option<serde_json::Value>,
+    /// Update count of the last in-loop [`after_update`].
+    after_update_at: Option<u64>,
 }
 
 impl Progress {
@@ -173,6 +192,7 @@ impl Progress {
             lags: Vec::new(),
             start_steps,
             last_eval: None,
+            after_update_at: None,
         })
     }
 

@@ -155,7 +155,7 @@ pub fn act(
 }
 
 /// Zeroes the GRU state `[L, N, H]` of envs whose episode just ended.
-fn reset_done(state: &Tensor, done: &[bool]) -> Tensor {
+pub fn reset_done(state: &Tensor, done: &[bool]) -> Tensor {
     let keep: Vec<f32> = done.iter().map(|&d| if d { 0.0 } else { 1.0 }).collect();
     let keep = Tensor::from_slice(&keep)
         .to_device(state.device())
