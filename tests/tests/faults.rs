@@ -194,12 +194,18 @@ fn an_actor_with_another_protocol_version_exits_with_both_versions() {
     assert!(log.contains("protocol"), "{log}");
 }
 
+/// iceoryx2's dead-node clean-up is machine-wide: a learner of one test would clean
+/// (and count) the node of an actor another test killed. Tests that kill processes
+/// using shared memory take this lock and run one at a time.
+static KILLS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn updates(learner: &Learner) -> f64 {
     metric_value(&learner.metrics(), "descrl_updates_total", "").unwrap_or(0.0)
 }
 
 #[test]
 fn an_actor_killed_with_sigkill_is_counted_and_training_goes_on() {
+    let _one_at_a_time = KILLS.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let learner = Learner::start(
         &cartpole(),
@@ -237,6 +243,7 @@ fn an_actor_killed_with_sigkill_is_counted_and_training_goes_on() {
 
 #[test]
 fn the_learner_killed_and_resumed_goes_on_from_its_checkpoint_and_actors_reconnect() {
+    let _one_at_a_time = KILLS.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let port = descrl_e2e::free_port();
     let args = ["--set", "learner.checkpoint_every=4"];
