@@ -176,8 +176,14 @@ impl Ingest {
             }
         };
         self.stats.count(code);
-        if code != AckCode::Ok {
-            tracing::warn!(actor_id, segment_id, ?code, %reason, "segment refused");
+        match code {
+            AckCode::Ok => {}
+            // Stale segments are the normal cost of acting asynchronously; they are
+            // counted (`descrl_segments_rejected_total{reason="stale"}`), not shouted.
+            AckCode::Stale => {
+                tracing::debug!(actor_id, segment_id, %reason, "stale segment refused")
+            }
+            _ => tracing::warn!(actor_id, segment_id, ?code, %reason, "segment refused"),
         }
         Ack {
             actor_id,

@@ -111,12 +111,13 @@ fn consume(rx: SegmentReceiver) -> std::thread::JoinHandle<u64> {
 /// closes.
 fn run_shm_learner(prefix: &str, size: usize) -> Result<()> {
     let spec = spec_for(size);
-    let (registry, _id) = registry(&spec)?;
+    let (registry, id) = registry(&spec)?;
     let gate: Arc<dyn SegmentGate> = registry;
     let (ingest, rx) = Ingest::new(spec, Some(gate), 8);
     let server = ShmIngest::spawn(shm_config(prefix, size), ingest)?;
     let consumer = consume(rx);
-    println!("ready");
+    // The actor id this process's registry gave out: the sender must use it.
+    println!("ready {id}");
     std::io::stdout().flush()?;
     let mut sink = Vec::new();
     let _ = std::io::stdin().read_to_end(&mut sink);
@@ -231,14 +232,21 @@ fn bench_shm(args: &Args, size: usize, seg: &Segment, count: usize) -> Result<Sa
         .spawn()
         .context("start the learner process")?;
     let out = child.stdout.take().context("child stdout")?;
-    if !BufReader::new(out)
+    let Some(id) = BufReader::new(out)
         .lines()
         .map_while(Result::ok)
-        .any(|l| l == "ready")
-    {
+        .find_map(|l| {
+            l.strip_prefix("ready ")
+                .and_then(|id| id.parse::<u64>().ok())
+        })
+    else {
         bail!("the iceoryx2 learner process did not start");
-    }
-    let mut tx = ShmSegmentSender::new(shm_config(&prefix, size), seg.actor_id)?;
+    };
+    let seg = &Segment {
+        actor_id: id,
+        ..seg.clone()
+    };
+    let mut tx = ShmSegmentSender::new(shm_config(&prefix, size), id)?;
     // Warm-up: touch every slice of the publisher's pool once (window + loan +
     // borrow), so page faults of first use are not timed.
     let warm = 8;
@@ -261,7 +269,12 @@ fn bench_grpc(args: &Args, spec: &SegmentSpec, seg: &Segment, count: usize) -> R
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    let (registry, _id) = registry(spec)?;
+    let (registry, id) = registry(spec)?;
+    // Segments carry the id this run's registry gave out.
+    let seg = &Segment {
+        actor_id: id,
+        ..seg.clone()
+    };
     let gate: Arc<dyn SegmentGate> = registry.clone();
     let (ingest, rx) = Ingest::new(spec.clone(), Some(gate), 8);
     let limits = GrpcLimits::default();

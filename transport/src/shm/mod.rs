@@ -32,6 +32,8 @@
 mod segments;
 mod weights;
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use bytes::BufMut;
@@ -46,7 +48,7 @@ pub use weights::{ShmWeightPublisher, ShmWeightSubscriber};
 
 /// Sizes and names of a run's shared-memory services. Every process of a run must use
 /// the same values (iceoryx2 refuses to open a service with other limits).
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub struct ShmConfig {
     /// Service name prefix, unique per run (e.g. `descrl/<run id>`).
     pub prefix: String,
@@ -60,6 +62,9 @@ pub struct ShmConfig {
     pub timeout: Duration,
     /// Directory whose free space is checked (iceoryx2 maps shared memory there).
     pub shm_dir: String,
+    /// When set and true, blocking waits (for the learner, for acks) give up at once
+    /// with [`TransportError::Closed`]: a process's SIGTERM flag goes here.
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 impl ShmConfig {
@@ -71,7 +76,15 @@ impl ShmConfig {
             initial_slice_bytes: 1 << 20,
             timeout: Duration::from_secs(30),
             shm_dir: "/dev/shm".into(),
+            stop: None,
         }
+    }
+
+    /// Whether [`ShmConfig::stop`] asks blocking waits to give up.
+    pub(crate) fn stopping(&self) -> bool {
+        self.stop
+            .as_ref()
+            .is_some_and(|s| s.load(Ordering::Relaxed))
     }
 
     pub(crate) fn name(&self, suffix: &str) -> Result<ServiceName, TransportError> {

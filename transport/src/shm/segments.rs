@@ -131,6 +131,9 @@ impl ShmSegmentSender {
     fn wait_for_learner(&self) -> Result<(), TransportError> {
         let start = Instant::now();
         while self.service.dynamic_config().number_of_subscribers() == 0 {
+            if self.cfg.stopping() {
+                return Err(TransportError::Closed("sender (stop requested)"));
+            }
             if start.elapsed() > self.cfg.timeout {
                 return Err(TransportError::Shm {
                     what: format!("service `{}/segments`", self.cfg.prefix),
@@ -168,6 +171,13 @@ impl SegmentSender for ShmSegmentSender {
             self.drain()?;
             if self.in_flight < self.cfg.window {
                 break;
+            }
+            if self.service.dynamic_config().number_of_subscribers() == 0 {
+                // The learner's subscriber is gone: it stopped or died.
+                return Err(TransportError::Closed("learner's segment subscriber"));
+            }
+            if self.cfg.stopping() {
+                return Err(TransportError::Closed("sender (stop requested)"));
             }
             if start.elapsed() > self.cfg.timeout {
                 return Err(TransportError::Shm {
