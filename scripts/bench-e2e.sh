@@ -25,7 +25,7 @@ target/$profile/descrl-learner sync --config "$config" --run-dir "$out/sync" \
 grpc=0; [[ "$transport" == grpc ]] && grpc=1
 # One actor must produce a whole update's segments per version to keep the batch.
 deploy/local.sh "${dflag[@]}" --config "$config" --actors 1 --grpc-actors "$grpc" --run-dir "$out/a1" --port 50211 --metrics-port 9411 \
-  -- --total-env-steps "$steps" --progress-every-s 1000 --set actor.max_segments_per_version=3 > /dev/null 2>&1
+  -- --total-env-steps "$steps" --progress-every-s 1000 --set actor.max_segments_per_version=2 > /dev/null 2>&1
 grpc=0; [[ "$transport" == grpc ]] && grpc=2
 deploy/local.sh "${dflag[@]}" --config "$config" --actors 2 --grpc-actors "$grpc" --run-dir "$out/a2" --port 50212 --metrics-port 9421 \
   -- --total-env-steps "$steps" --progress-every-s 1000 > /dev/null 2>&1

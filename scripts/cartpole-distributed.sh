@@ -47,6 +47,7 @@ print("| transport | seed | env steps/s | reached 475 at (s) | at env steps | fi
 print("|---|---|---|---|---|---|---|")
 for r in rows:
     print(f"| {r['transport']} | {r['seed']} | {r['env_steps_per_s']} | {r['reached_475_wall_s']} | {r['reached_475_env_steps']} | {r['final_mean_return_20']:.1f} | {r['policy_lag_median']}/{r['policy_lag_max']} |")
+reached = sum(1 for r in rows if r["reached_475_env_steps"] is not None)
 ok = sum(1 for r in rows if r["final_mean_return_20"] >= 475)
-print(f"\n{ok} of {len(rows)} runs end with mean return(20) >= 475")
+print(f"\n{reached} of {len(rows)} runs reach mean return(20) >= 475 within the run; {ok} end there")
 PY

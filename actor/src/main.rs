@@ -120,7 +120,12 @@ fn register(
 #[error("{0}")]
 struct Fatal(String);
 
-fn connect(runtime: &tokio::runtime::Runtime, cli: &Cli, num_envs: u32) -> anyhow::Result<Link> {
+fn connect(
+    runtime: &tokio::runtime::Runtime,
+    cli: &Cli,
+    num_envs: u32,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<Link> {
     let reg = register(runtime, cli, num_envs)?;
     let learner_started = unix_s().saturating_sub(health_uptime(runtime, &cli.learner)?);
     let (sender, weights): (Box<dyn SegmentSender>, Box<dyn WeightSubscriber>) = match cli.transport
@@ -148,6 +153,7 @@ fn connect(runtime: &tokio::runtime::Runtime, cli: &Cli, num_envs: u32) -> anyho
             }
             let mut cfg = ShmConfig::new(reg.shm_prefix.clone());
             cfg.timeout = Duration::from_secs(30);
+            cfg.stop = Some(stop.clone());
             (
                 Box::new(ShmSegmentSender::new(cfg.clone(), reg.actor_id)?),
                 Box::new(ShmWeightSubscriber::new(cfg, reg.actor_id, 0)?),
@@ -183,7 +189,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     }
     // The first Register gives the run config; envs and network are built once and
     // kept across reconnects.
-    let Some(mut link) = with_backoff(cli, &stop, || connect(&runtime, cli, 0))? else {
+    let Some(mut link) = with_backoff(cli, &stop, || connect(&runtime, cli, 0, &stop))? else {
         return Ok(());
     };
     let config = RunConfig::from_toml(&link.reg.run_config)
@@ -240,7 +246,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                 // weights again rather than keep ours.
                 version = None;
                 let num_envs = collector.num_envs() as u32;
-                match with_backoff(cli, &stop, || connect(&runtime, cli, num_envs))? {
+                match with_backoff(cli, &stop, || connect(&runtime, cli, num_envs, &stop))? {
                     Some(l) => link = l,
                     None => break,
                 }
@@ -292,12 +298,15 @@ fn session(
             *version = Some(w.version);
         }
     }
-    let mut sent_on_version = 0u32;
+    // Segment credit (see `actor.max_segments_per_version`): each new version adds
+    // `max_per_version`, banked up to twice that, one segment costs one.
+    let cap = 2 * max_per_version;
+    let mut credit = cap;
     let mut waiting_since: Option<Instant> = None;
     let mut last_probe = Instant::now();
     while !stop.load(Ordering::Relaxed) {
-        // Throttle: wait for a newer version once enough segments used this one.
-        let wait = max_per_version > 0 && sent_on_version >= max_per_version;
+        // Throttle: with no credit left, wait for a newer version.
+        let wait = max_per_version > 0 && credit == 0;
         let timeout = if wait {
             Duration::from_millis(200)
         } else {
@@ -306,12 +315,14 @@ fn session(
         if let Some(w) = link.weights.latest(timeout)? {
             if Some(w.version) != *version {
                 agent.load_weights_bytes(&w.bytes)?;
+                let newer = w.version.saturating_sub(version.unwrap_or(0)).max(1);
+                credit = (u64::from(credit) + newer * u64::from(max_per_version))
+                    .min(u64::from(cap)) as u32;
                 *version = Some(w.version);
-                sent_on_version = 0;
                 metrics::gauge!("descrl_actor_policy_version").set(w.version as f64);
             }
         }
-        if max_per_version > 0 && sent_on_version >= max_per_version {
+        if max_per_version > 0 && credit == 0 {
             // Shared memory does not tell when the learner died: while waiting for
             // weights, ask its Health now and then (a restart shows as a later start).
             let since = *waiting_since.get_or_insert_with(Instant::now);
@@ -337,7 +348,7 @@ fn session(
         metrics::counter!("descrl_env_steps_total")
             .increment(u64::from(segment.steps) * u64::from(segment.num_envs));
         link.sender.send(segment).map_err(map_closed)?;
-        sent_on_version += 1;
+        credit = credit.saturating_sub(1);
         for ack in link.sender.drain_acks().map_err(map_closed)? {
             if !ack.accepted {
                 *refused += 1;

@@ -148,10 +148,12 @@ pub struct ActorSection {
     pub segment_steps: u32,
     /// Torch intra-op threads for inference.
     pub torch_threads: i32,
-    /// After this many segments on one policy version the actor waits for the next
-    /// version (0: never waits). Keeps fast envs from flooding the learner with
-    /// segments that would go stale; with A actors, `segments_per_update / A + 1`
-    /// lets acting overlap one update.
+    /// Segments the actor may send per policy version (0: no limit). Each new
+    /// version adds this much credit, banked up to twice as much (one update of
+    /// look-ahead, so acting overlaps learning); with none left the actor waits for
+    /// the next version. Keeps fast envs from flooding the learner with segments that
+    /// would go stale; with A actors, `segments_per_update / A` (rounded up) makes
+    /// the actors send what the learner uses.
     pub max_segments_per_version: u32,
 }
 
