@@ -262,8 +262,10 @@ impl Policy {
             goal,
             goal_proj,
             stack: DecoderStack::new(p / "decoder", &c.decoder, &c.attention),
-            actor: nn::linear(p / "actor", d, c.num_actions, Default::default()),
-            critic: nn::linear(p / "critic", d, 1, Default::default()),
+            // As in AV-Nav / SAVi's heads (and CleanRL): a near-uniform policy and an
+            // unscaled value at the start, orthogonal weights with gains 0.01 and 1.
+            actor: nn::linear(p / "actor", d, c.num_actions, head_init(0.01)),
+            critic: nn::linear(p / "critic", d, 1, head_init(1.0)),
             ad_predictor,
             aux: AuxHeads::new(p / "aux", &c.aux, aux_dims)?,
             step_dim,
@@ -449,5 +451,14 @@ impl Policy {
             Memory::Gru(g) => Some(g.zero_state(batch, device)),
             Memory::Smt(_) => None,
         }
+    }
+}
+
+/// A linear head's init: orthogonal weights of `gain`, zero bias.
+fn head_init(gain: f64) -> nn::LinearConfig {
+    nn::LinearConfig {
+        ws_init: nn::Init::Orthogonal { gain },
+        bs_init: Some(nn::Init::Const(0.0)),
+        bias: true,
     }
 }
