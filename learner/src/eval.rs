@@ -4,22 +4,48 @@
 //!
 //! Every env of the evaluation plays its own stride of the set (env i: episodes i,
 //! i + N, ...), so the mean is over exactly the set's episodes, long ones included.
+//!
+//! The same sets also score the paper's Random baseline (§4, baselines): uniform over
+//! MoveForward / TurnLeft / TurnRight, and Stop once within `success_distance` of
+//! the goal (it is told the distance, as in the paper).
 
 use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use anyhow::Context;
+use descrl_rl::checkpoint;
 use descrl_rl::rollout::{act, reset_done};
 use descrl_rl::{Agent, RunConfig};
 use descrl_sim::episode::{EpisodeSet, EpisodeSetSpec};
+use descrl_sim::graph::{Action, NUM_ACTIONS};
 use descrl_sim::metrics::AggregateMetrics;
 use descrl_sim::rng::SimRng;
 use descrl_sim::scene::ScenePool;
 use descrl_sim::split::Split;
 use descrl_sim::vec_env::{VecEnv, VecEnvConfig};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use tch::Tensor;
 
 use crate::progress::RunDir;
+
+/// Who acts in an evaluation.
+#[derive(Clone, Copy)]
+pub enum EvalPolicy<'a> {
+    /// The agent, greedy or sampling as `eval.greedy` says.
+    Agent(&'a Agent),
+    /// The paper's Random baseline.
+    Random,
+}
+
+impl EvalPolicy<'_> {
+    pub fn name(&self) -> &'static str {
+        match self {
+            EvalPolicy::Agent(_) => "agent",
+            EvalPolicy::Random => "random",
+        }
+    }
+}
 
 /// The episode sets of a run, built once.
 pub struct Evaluator {
@@ -50,14 +76,14 @@ impl Evaluator {
     /// Runs every set with `agent`; returns the means per split.
     pub fn run(
         &self,
-        agent: &Agent,
+        policy: EvalPolicy,
         config: &RunConfig,
         run_dir: &RunDir,
         updates: u64,
     ) -> anyhow::Result<Vec<(Split, AggregateMetrics)>> {
         let mut out = Vec::new();
         for (split, set) in &self.sets {
-            let m = run_set(agent, config, set.clone(), run_dir, updates, *split)?;
+            let m = run_set(policy, config, set.clone(), run_dir, updates, *split)?;
             let s = split.name();
             for (k, v) in [
                 ("sr", m.sr),
@@ -69,8 +95,14 @@ impl Evaluator {
                 metrics::gauge!(format!("descrl_eval_{k}"), "split" => s).set(f64::from(v));
             }
             eprintln!(
-                "eval {s} after update {updates}: SR {:.3}  SPL {:.3}  SNA {:.3}  DTG {:.2}  SWS {:.3}  ({} episodes)",
-                m.sr, m.spl, m.sna, m.dtg, m.sws, m.episodes
+                "eval {s} ({}) after update {updates}: SR {:.3}  SPL {:.3}  SNA {:.3}  DTG {:.2}  SWS {:.3}  ({} episodes)",
+                policy.name(),
+                m.sr,
+                m.spl,
+                m.sna,
+                m.dtg,
+                m.sws,
+                m.episodes
             );
             out.push((*split, m));
         }
@@ -79,7 +111,7 @@ impl Evaluator {
 }
 
 fn run_set(
-    agent: &Agent,
+    policy: EvalPolicy,
     config: &RunConfig,
     set: Arc<EpisodeSet>,
     run_dir: &RunDir,
@@ -102,21 +134,38 @@ fn run_set(
     let mut env = VecEnv::from_set(env_config, set)?;
     let quota: Vec<usize> = (0..n).map(|i| (total - i).div_ceil(n)).collect();
     let mut done = vec![0usize; n];
-    let mut state: Option<Tensor> = agent.initial_state(n as i64);
+    let mut state: Option<Tensor> = match policy {
+        EvalPolicy::Agent(agent) => agent.initial_state(n as i64),
+        EvalPolicy::Random => None,
+    };
     let mut rng = SimRng::seed_from_u64(descrl_sim::rng::mix_seed(config.run.seed, updates));
     let mut reports = Vec::with_capacity(total);
     let dir = run_dir.root.join("eval");
     std::fs::create_dir_all(&dir)?;
-    let mut log = std::fs::File::create(dir.join(format!("{}-{updates:08}.jsonl", split.name())))?;
+    let file = match policy {
+        EvalPolicy::Agent(_) => format!("{}-{updates:08}.jsonl", split.name()),
+        EvalPolicy::Random => format!("{}-random.jsonl", split.name()),
+    };
+    let mut log = std::fs::File::create(dir.join(file))?;
+    let success_m = config.env.task_config.success_distance;
     while done.iter().zip(&quota).any(|(d, q)| d < q) {
-        let acted = act(
-            agent,
-            env.obs(),
-            state.as_ref(),
-            config.eval.greedy,
-            &mut rng,
-        )?;
-        let out = env.step(&acted.actions)?;
+        let actions = match policy {
+            EvalPolicy::Agent(agent) => {
+                let acted = act(
+                    agent,
+                    env.obs(),
+                    state.as_ref(),
+                    config.eval.greedy,
+                    &mut rng,
+                )?;
+                state = acted.hidden;
+                acted.actions
+            }
+            EvalPolicy::Random => (0..n)
+                .map(|i| random_action(&env, i, success_m, &mut rng))
+                .collect::<anyhow::Result<Vec<i64>>>()?,
+        };
+        let out = env.step(&actions)?;
         let mut ended = vec![false; n];
         for i in 0..n {
             if out.terminated[i] || out.truncated[i] {
@@ -130,7 +179,121 @@ fn run_set(
                 done[i] += 1;
             }
         }
-        state = acted.hidden.map(|h| reset_done(&h, &ended));
+        state = state.map(|h| reset_done(&h, &ended));
     }
     Ok(AggregateMetrics::of(&reports))
+}
+
+/// The Random baseline's action for env `i`: Stop within `success_m` (geodesic) of
+/// the goal, else uniform over MoveForward, TurnLeft, TurnRight.
+fn random_action(env: &VecEnv, i: usize, success_m: f32, rng: &mut SimRng) -> anyhow::Result<i64> {
+    let nav = env
+        .nav_env(i)
+        .context("the Random baseline needs a navigation task (not CartPole)")?;
+    let d = nav.distances();
+    let moves = d.moves[nav.state().node as usize];
+    if moves != descrl_sim::graph::UNREACHABLE && f32::from(moves) * d.spacing < success_m {
+        Ok(Action::Stop as i64)
+    } else {
+        Ok(rng.random_range(1..NUM_ACTIONS as i64))
+    }
+}
+
+/// `descrl-learner eval`.
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Run config; with --checkpoint it defaults to the checkpoint's own config.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a config field: --set eval.episodes=200 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// A checkpoint directory (ckpt-XXXXXXXX) or a run directory (its newest good
+    /// checkpoint).
+    #[arg(long, conflicts_with = "random", required_unless_present = "random")]
+    pub checkpoint: Option<PathBuf>,
+    /// The Random baseline instead of a checkpoint.
+    #[arg(long)]
+    pub random: bool,
+    /// Directory for eval/<split>-*.jsonl.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Loads the checkpoint (or takes the Random baseline), evaluates, prints JSON lines.
+pub fn command(args: &EvalArgs) -> anyhow::Result<()> {
+    let loaded = match &args.checkpoint {
+        None => None,
+        Some(path) => Some(load_checkpoint(path)?),
+    };
+    let config = match (&args.config, &loaded) {
+        (Some(path), _) => RunConfig::load(path, &args.overrides)
+            .with_context(|| format!("config {}", path.display()))?,
+        (None, Some(l)) => RunConfig::from_toml_with(&l.state.config, &args.overrides)
+            .with_context(|| format!("the config inside {}", l.dir.display()))?,
+        (None, None) => anyhow::bail!("--random needs --config"),
+    };
+    if config.env.task == descrl_sim::task::TaskKind::CartPole {
+        anyhow::bail!("eval scores navigation tasks; CartPole has no episode sets");
+    }
+    let evaluator = Evaluator::new(&config)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let run_dir = RunDir {
+        root: args.out.clone(),
+    };
+    let (agent, updates, source) = match &loaded {
+        Some(l) => {
+            let mut agent = crate::progress::new_agent(&config)?;
+            agent
+                .load_weights_bytes(l.model_bytes())
+                .with_context(|| format!("the weights of {}", l.dir.display()))?;
+            (
+                Some(agent),
+                l.state.counters.updates,
+                l.dir.display().to_string(),
+            )
+        }
+        None => (None, 0, "random".to_string()),
+    };
+    let policy = match &agent {
+        Some(a) => EvalPolicy::Agent(a),
+        None => EvalPolicy::Random,
+    };
+    for (split, m) in evaluator.run(policy, &config, &run_dir, updates)? {
+        println!(
+            "{}",
+            serde_json::json!({
+                "policy": policy.name(),
+                "source": source,
+                "updates": updates,
+                "split": split.name(),
+                "episodes": m.episodes,
+                "sr": m.sr, "spl": m.spl, "sna": m.sna, "dtg": m.dtg, "sws": m.sws,
+            })
+        );
+    }
+    Ok(())
+}
+
+/// A checkpoint directory, or the newest good one of a run directory.
+fn load_checkpoint(path: &Path) -> anyhow::Result<checkpoint::Loaded> {
+    if path.join("state.json").exists() {
+        return Ok(checkpoint::read(path)?);
+    }
+    let root = if path.join("checkpoints").is_dir() {
+        path.join("checkpoints")
+    } else {
+        path.to_path_buf()
+    };
+    let (loaded, refused) = checkpoint::latest(&root);
+    for r in &refused {
+        eprintln!("descrl-learner: {r}");
+    }
+    loaded.with_context(|| {
+        format!(
+            "no readable checkpoint in {} (give a ckpt-XXXXXXXX directory or a run directory)",
+            root.display()
+        )
+    })
 }

@@ -7,6 +7,7 @@
 
 mod eval;
 mod metrics_export;
+mod plot;
 mod progress;
 mod serve;
 mod sync;
@@ -49,9 +50,20 @@ pub struct RunArgs {
     /// Serve Prometheus metrics here (e.g. 127.0.0.1:9100); off when absent.
     #[arg(long)]
     pub metrics_addr: Option<std::net::SocketAddr>,
+    /// Stop after this many minutes of wall time (final checkpoint and evaluation
+    /// as at the end of `run.total_env_steps`).
+    #[arg(long, value_parser = positive_minutes)]
+    pub max_wall_min: Option<f64>,
     /// Print a progress line at most every this many seconds.
     #[arg(long, default_value_t = 5.0)]
     pub progress_every_s: f64,
+}
+
+fn positive_minutes(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(m) if m.is_finite() && m > 0.0 => Ok(m),
+        _ => Err(format!("expected minutes > 0 (e.g. 29.5), got `{s}`")),
+    }
 }
 
 impl RunArgs {
@@ -89,6 +101,17 @@ enum Command {
         #[command(flatten)]
         run: RunArgs,
     },
+    /// Evaluate a checkpoint, or the Random baseline, on the config's episode sets;
+    /// prints one JSON line per split and writes per-episode logs under <out>/eval.
+    Eval {
+        #[command(flatten)]
+        args: eval::EvalArgs,
+    },
+    /// Draw learning curves (evaluation metrics against env steps) as a PNG.
+    Plot {
+        #[command(flatten)]
+        args: plot::PlotArgs,
+    },
     /// Check a config file and print it with every default filled in.
     CheckConfig {
         #[arg(long)]
@@ -99,12 +122,7 @@ enum Command {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    descrl_transport::init_tracing();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Train {
@@ -114,6 +132,8 @@ fn main() {
             no_shm,
         } => serve::train(&run, grpc_addr, shm_prefix, !no_shm),
         Command::Sync { run } => sync::run(&run),
+        Command::Eval { args } => eval::command(&args),
+        Command::Plot { args } => plot::command(&args),
         Command::CheckConfig { config, overrides } => RunConfig::load(&config, &overrides)
             .map(|c| print!("{}", c.to_toml()))
             .with_context(|| format!("config {}", config.display())),

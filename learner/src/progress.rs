@@ -47,6 +47,18 @@ pub struct Start {
     pub trainer: Trainer,
     /// Set by SIGINT / SIGTERM.
     pub stop: Arc<AtomicBool>,
+    /// `--max-wall-min`: when the run ends however far it got.
+    pub deadline: Deadline,
+}
+
+/// The wall-clock budget of a run (`--max-wall-min`).
+#[derive(Clone, Copy)]
+pub struct Deadline(Option<Instant>);
+
+impl Deadline {
+    pub fn passed(&self) -> bool {
+        self.0.is_some_and(|d| Instant::now() >= d)
+    }
 }
 
 /// Metrics endpoint (when asked), run directory, trainer (resumed when asked),
@@ -62,10 +74,15 @@ pub fn start(args: &crate::RunArgs, config: &RunConfig, service: &str) -> anyhow
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, stop.clone())?;
     }
+    let deadline = Deadline(
+        args.max_wall_min
+            .map(|m| Instant::now() + std::time::Duration::from_secs_f64(m * 60.0)),
+    );
     Ok(Start {
         run_dir,
         trainer,
         stop,
+        deadline,
     })
 }
 
@@ -104,15 +121,8 @@ pub fn after_update(
 
 /// A trainer for `config`, resumed from the newest good checkpoint if asked.
 pub fn trainer(config: &RunConfig, run_dir: &RunDir, resume: bool) -> anyhow::Result<Trainer> {
-    let device = config
-        .model
-        .device
-        .parse::<DeviceSpec>()?
-        .resolve()
-        .context("model.device")?;
     tch::manual_seed(config.run.seed as i64);
-    let spec = descrl_rl::obs_spec(config);
-    let agent = Agent::new(config, &spec, descrl_rl::num_actions(config), device)?;
+    let agent = new_agent(config)?;
     let mut trainer = Trainer::new(agent, config.clone());
     if resume {
         let (loaded, refused) = checkpoint::latest(&run_dir.checkpoints());
@@ -387,7 +397,7 @@ pub fn maybe_eval(
     let every = trainer.config.eval.every;
     if force || (every > 0 && trainer.counters.updates.is_multiple_of(every)) {
         let results = ev.run(
-            &trainer.agent,
+            crate::eval::EvalPolicy::Agent(&trainer.agent),
             &trainer.config,
             run_dir,
             trainer.counters.updates,
@@ -395,6 +405,23 @@ pub fn maybe_eval(
         progress.eval_line(trainer, &results)?;
     }
     Ok(())
+}
+
+/// A fresh agent for the config's task and model, on `model.device`.
+pub fn new_agent(config: &RunConfig) -> anyhow::Result<Agent> {
+    let device = config
+        .model
+        .device
+        .parse::<DeviceSpec>()?
+        .resolve()
+        .context("model.device")?;
+    let spec = descrl_rl::obs_spec(config);
+    Ok(Agent::new(
+        config,
+        &spec,
+        descrl_rl::num_actions(config),
+        device,
+    )?)
 }
 
 /// The evaluator of the run, when `eval.every` > 0.

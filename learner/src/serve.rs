@@ -43,6 +43,7 @@ pub fn train(
         run_dir,
         mut trainer,
         stop,
+        deadline,
     } = progress::start(args, &config, "learner")?;
 
     let spec = segment_spec(&config, &trainer.agent);
@@ -123,7 +124,7 @@ pub fn train(
     let mut dropped_stale = 0u64;
     let mut last_dead_check = Instant::now();
     let mut interrupted = false;
-    while trainer.counters.env_steps < config.run.total_env_steps {
+    while trainer.counters.env_steps < config.run.total_env_steps && !deadline.passed() {
         if stop.load(Ordering::Relaxed) {
             interrupted = true;
             break;
@@ -208,6 +209,7 @@ pub fn train(
         json!({
             "mode": "distributed",
             "interrupted": interrupted,
+            "wall_budget_reached": deadline.passed() && !interrupted,
             "wait_s": wait_s,
             "learn_s": learn_s,
             "segments_accepted": ingest.accepted.load(Ordering::Relaxed),

@@ -20,6 +20,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         run_dir,
         mut trainer,
         stop,
+        deadline,
     } = progress::start(args, &config, "learner-sync")?;
     let house: HouseConfig = config.house()?;
     let mut collectors = Vec::new();
@@ -46,7 +47,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         trainer.counters.env_steps,
     )?;
     let (mut act_s, mut learn_s) = (0.0, 0.0);
-    while trainer.counters.env_steps < config.run.total_env_steps && !stop.load(Ordering::Relaxed) {
+    while trainer.counters.env_steps < config.run.total_env_steps
+        && !stop.load(Ordering::Relaxed)
+        && !deadline.passed()
+    {
         let t = Instant::now();
         let version = trainer.counters.policy_version;
         let mut segments = Vec::with_capacity(collectors.len());

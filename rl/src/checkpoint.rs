@@ -199,6 +199,11 @@ pub fn latest(root: &Path) -> (Option<Loaded>, Vec<String>) {
 }
 
 impl Loaded {
+    /// The model's weights as safetensors bytes (for [`crate::Agent::load_weights_bytes`]).
+    pub fn model_bytes(&self) -> &[u8] {
+        &self.model
+    }
+
     /// Puts the weights, Adam's moments and step, and the counters into `trainer`.
     /// Nothing changes if any part does not fit.
     pub fn restore(&self, trainer: &mut Trainer) -> Result<(), CheckpointError> {

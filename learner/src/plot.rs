@@ -1,0 +1,302 @@
+//! `descrl-learner plot`: learning curves as a PNG. One panel per evaluation metric
+//! (val SR and SPL by default) against env steps, one line per run read from its
+//! `metrics.jsonl`, and flat dashed lines for baselines scored by `descrl-learner
+//! eval` (e.g. the Random baseline).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use descrl_sim::image::{Rgb, RgbImage};
+
+/// `descrl-learner plot`.
+#[derive(clap::Args)]
+pub struct PlotArgs {
+    /// A run to draw: LABEL=RUN_DIR (repeatable).
+    #[arg(long = "run", value_name = "LABEL=RUN_DIR", required = true)]
+    pub runs: Vec<String>,
+    /// A flat baseline: LABEL=FILE, FILE holding the JSON lines `descrl-learner eval`
+    /// prints (repeatable).
+    #[arg(long = "baseline", value_name = "LABEL=FILE")]
+    pub baselines: Vec<String>,
+    /// The evaluation split to draw.
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Metrics, one panel each (keys of the evaluation: sr, spl, sna, dtg, sws).
+    #[arg(long, value_delimiter = ',', default_value = "sr,spl")]
+    pub metrics: Vec<String>,
+    /// Title above the panels.
+    #[arg(long, default_value = "")]
+    pub title: String,
+    /// The PNG to write.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+const METRICS: [(&str, &str, bool); 5] = [
+    ("sr", "success rate (SR)", true),
+    ("spl", "SPL", true),
+    ("sna", "SNA", true),
+    ("dtg", "distance to goal (m)", false),
+    ("sws", "SWS", true),
+];
+
+const PALETTE: [Rgb; 6] = [
+    [31, 119, 180],
+    [214, 39, 40],
+    [44, 160, 44],
+    [148, 103, 189],
+    [255, 127, 14],
+    [23, 190, 207],
+];
+const BASELINE_GREYS: [Rgb; 3] = [[110, 110, 110], [160, 120, 60], [90, 140, 140]];
+
+/// One run's curve: (env steps, value) per evaluation, for each metric.
+struct Curve {
+    label: String,
+    points: Vec<Vec<[f64; 2]>>,
+}
+
+fn split_label(arg: &str, what: &str) -> anyhow::Result<(String, PathBuf)> {
+    // The last '=' splits: labels may hold one ("M=1"), paths rarely do.
+    match arg.rsplit_once('=') {
+        Some((l, p)) if !l.is_empty() && !p.is_empty() => Ok((l.to_string(), PathBuf::from(p))),
+        _ => bail!("--{what} {arg:?}: expected LABEL=PATH"),
+    }
+}
+
+fn read_curve(label: String, dir: &Path, split: &str, metrics: &[String]) -> anyhow::Result<Curve> {
+    let path = dir.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let mut points = vec![Vec::new(); metrics.len()];
+    for (n, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not JSON", path.display(), n + 1))?;
+        let Some(ev) = v.get("eval").and_then(|e| e.get(split)) else {
+            continue;
+        };
+        let steps = v["env_steps"].as_f64().unwrap_or(0.0);
+        for (k, m) in metrics.iter().enumerate() {
+            if let Some(y) = ev.get(m).and_then(|y| y.as_f64()) {
+                points[k].push([steps, y]);
+            }
+        }
+    }
+    if points.iter().all(|p| p.is_empty()) {
+        bail!(
+            "{}: no `{split}` evaluation lines (is eval.every > 0, and {split} in eval.splits?)",
+            path.display()
+        );
+    }
+    Ok(Curve { label, points })
+}
+
+fn read_baseline(file: &Path, split: &str, metrics: &[String]) -> anyhow::Result<Vec<f64>> {
+    let text =
+        std::fs::read_to_string(file).with_context(|| format!("cannot read {}", file.display()))?;
+    for line in text.lines().filter(|l| l.trim_start().starts_with('{')) {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{}: not JSON: {line}", file.display()))?;
+        if v["split"].as_str() == Some(split) {
+            return metrics
+                .iter()
+                .map(|m| {
+                    v[m.as_str()]
+                        .as_f64()
+                        .with_context(|| format!("{}: no `{m}`", file.display()))
+                })
+                .collect();
+        }
+    }
+    bail!("{}: no line for split `{split}`", file.display())
+}
+
+/// Reads the runs and baselines and writes the PNG.
+pub fn command(args: &PlotArgs) -> anyhow::Result<()> {
+    for m in &args.metrics {
+        if !METRICS.iter().any(|(k, _, _)| k == m) {
+            bail!("--metrics: unknown `{m}`; allowed: sr, spl, sna, dtg, sws");
+        }
+    }
+    let mut curves = Vec::new();
+    for r in &args.runs {
+        let (label, dir) = split_label(r, "run")?;
+        curves.push(read_curve(label, &dir, &args.split, &args.metrics)?);
+    }
+    let mut baselines = Vec::new();
+    for b in &args.baselines {
+        let (label, file) = split_label(b, "baseline")?;
+        baselines.push((label, read_baseline(&file, &args.split, &args.metrics)?));
+    }
+    let img = draw(args, &curves, &baselines);
+    img.write_png(&args.out)?;
+    eprintln!("descrl-learner: wrote {}", args.out.display());
+    Ok(())
+}
+
+const PANEL_W: i64 = 520;
+const PANEL_H: i64 = 340;
+const MARGIN_L: i64 = 70;
+const MARGIN_R: i64 = 30;
+const TOP: i64 = 80;
+const BOTTOM: i64 = 110;
+const INK: Rgb = [30, 30, 30];
+const GRID: Rgb = [225, 225, 225];
+
+fn draw(args: &PlotArgs, curves: &[Curve], baselines: &[(String, Vec<f64>)]) -> RgbImage {
+    let n = args.metrics.len() as i64;
+    let width = n * (MARGIN_L + PANEL_W + MARGIN_R);
+    let height = TOP + PANEL_H + BOTTOM;
+    let mut img = RgbImage::new(width as u32, height as u32, [255, 255, 255]);
+    if !args.title.is_empty() {
+        let scale = if RgbImage::text_width(&args.title, 2) + MARGIN_L < width {
+            2
+        } else {
+            1
+        };
+        img.text_bold(MARGIN_L, 20, &args.title, scale, INK);
+    }
+    let data_x = curves
+        .iter()
+        .flat_map(|c| c.points.iter().flatten())
+        .map(|p| p[0])
+        .fold(1.0f64, f64::max);
+    let x_step = nice_step(data_x / 4.0);
+    let x_ticks = (data_x / x_step).ceil().max(1.0) as i32;
+    let x_max = x_step * f64::from(x_ticks);
+    for (k, metric) in args.metrics.iter().enumerate() {
+        let &(_, name, unit) = METRICS
+            .iter()
+            .find(|(m, _, _)| m == metric)
+            .expect("checked");
+        let y_max = if unit {
+            1.0
+        } else {
+            let top = curves
+                .iter()
+                .flat_map(|c| c.points[k].iter().map(|p| p[1]))
+                .chain(baselines.iter().map(|b| b.1[k]))
+                .fold(1.0f64, f64::max);
+            (top * 1.1).ceil()
+        };
+        let x0 = k as i64 * (MARGIN_L + PANEL_W + MARGIN_R) + MARGIN_L;
+        let px = |x: f64| x0 as f32 + (x / x_max) as f32 * PANEL_W as f32;
+        let py = |y: f64| (TOP + PANEL_H) as f32 - (y / y_max) as f32 * PANEL_H as f32;
+        // Grid, axes, ticks.
+        for i in 0..=5 {
+            let y = y_max * f64::from(i) / 5.0;
+            let yy = py(y) as i64;
+            img.fill_rect(x0, yy, x0 + PANEL_W, yy + 1, GRID);
+            let label = if y_max <= 1.0 {
+                format!("{y:.1}")
+            } else {
+                format!("{y:.0}")
+            };
+            img.text(
+                x0 - 8 - RgbImage::text_width(&label, 1),
+                yy - 4,
+                &label,
+                1,
+                INK,
+            );
+        }
+        for i in 0..=x_ticks {
+            let x = x_step * f64::from(i);
+            let xx = px(x) as i64;
+            img.fill_rect(xx, TOP, xx + 1, TOP + PANEL_H, GRID);
+            let label = steps_label(x);
+            img.text(
+                xx - RgbImage::text_width(&label, 1) / 2,
+                TOP + PANEL_H + 8,
+                &label,
+                1,
+                INK,
+            );
+        }
+        img.fill_rect(x0, TOP + PANEL_H, x0 + PANEL_W + 1, TOP + PANEL_H + 2, INK);
+        img.fill_rect(x0 - 1, TOP, x0 + 1, TOP + PANEL_H + 1, INK);
+        let xl = "env steps";
+        img.text(
+            x0 + (PANEL_W - RgbImage::text_width(xl, 1)) / 2,
+            TOP + PANEL_H + 24,
+            xl,
+            1,
+            INK,
+        );
+        img.text_bold(x0, TOP - 22, &format!("{} {name}", args.split), 2, INK);
+        // Baselines: dashed, flat.
+        for (b, (_, values)) in baselines.iter().enumerate() {
+            let c = BASELINE_GREYS[b % BASELINE_GREYS.len()];
+            let yy = py(values[k]);
+            let mut x = 0.0;
+            while x < PANEL_W as f32 {
+                let a = x0 as f32 + x;
+                img.line_aa(a, yy, (a + 8.0).min((x0 + PANEL_W) as f32), yy, 2.0, c);
+                x += 14.0;
+            }
+        }
+        // Runs.
+        for (r, curve) in curves.iter().enumerate() {
+            let c = PALETTE[r % PALETTE.len()];
+            let pts: Vec<[f32; 2]> = curve.points[k]
+                .iter()
+                .map(|p| [px(p[0]), py(p[1])])
+                .collect();
+            img.polyline_aa(&pts, 2.5, None, |_| c);
+            for p in &pts {
+                img.disc_aa(p[0], p[1], 3.0, c);
+            }
+        }
+    }
+    // Legend, under the panels.
+    let mut lx = MARGIN_L;
+    let ly = TOP + PANEL_H + 56;
+    for (r, curve) in curves.iter().enumerate() {
+        let c = PALETTE[r % PALETTE.len()];
+        img.line_aa(
+            lx as f32,
+            ly as f32 + 6.0,
+            lx as f32 + 28.0,
+            ly as f32 + 6.0,
+            3.0,
+            c,
+        );
+        lx += 36;
+        lx += img.text(lx, ly, &curve.label, 2, INK) + 30;
+    }
+    for (b, (label, _)) in baselines.iter().enumerate() {
+        let c = BASELINE_GREYS[b % BASELINE_GREYS.len()];
+        for d in [0.0f32, 14.0] {
+            let a = lx as f32 + d;
+            img.line_aa(a, ly as f32 + 6.0, a + 8.0, ly as f32 + 6.0, 2.0, c);
+        }
+        lx += 36;
+        lx += img.text(lx, ly, label, 2, INK) + 30;
+    }
+    img
+}
+
+/// The tick spacing of 1, 2, 2.5 or 5 × 10^k nearest above `raw`.
+fn nice_step(raw: f64) -> f64 {
+    let p = 10f64.powf(raw.max(1e-9).log10().floor());
+    [1.0, 2.0, 2.5, 5.0, 10.0]
+        .into_iter()
+        .map(|m| m * p)
+        .find(|&s| s >= raw)
+        .unwrap_or(10.0 * p)
+}
+
+fn steps_label(x: f64) -> String {
+    if x >= 1e6 {
+        format!("{:.1}M", x / 1e6)
+    } else if x >= 1e3 {
+        let k = x / 1e3;
+        if k.fract() == 0.0 {
+            format!("{k:.0}k")
+        } else {
+            format!("{k:.1}k")
+        }
+    } else {
+        format!("{x:.0}")
+    }
+}
