@@ -60,12 +60,7 @@ struct Cli {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    descrl_transport::init_tracing();
     let cli = Cli::parse();
     if let Err(e) = run(&cli) {
         eprintln!("descrl-actor {}: error: {e:#}", cli.name);
@@ -79,6 +74,8 @@ struct Link {
     /// When the learner started (Unix seconds, from Health at connect): a learner
     /// that answers later with a later start is another one (a restart).
     learner_started: u64,
+    /// When this session registered: a learner up for less time is a new one.
+    registered: Instant,
     sender: Box<dyn SegmentSender>,
     weights: Box<dyn WeightSubscriber>,
 }
@@ -163,6 +160,7 @@ fn connect(
     Ok(Link {
         reg,
         learner_started,
+        registered: Instant::now(),
         sender,
         weights,
     })
@@ -300,10 +298,18 @@ fn session(
     }
     // Segment credit (see `actor.max_segments_per_version`): each new version adds
     // `max_per_version`, banked up to twice that, one segment costs one.
+    // When the next version is late (an actor died, or the learner restarted and now
+    // needs more segments than the live actors' credit gives), one more segment is
+    // allowed: "late" is twice the usual time between versions, learned only from
+    // versions that came without such help.
     let cap = 2 * max_per_version;
     let mut credit = cap;
     let mut waiting_since: Option<Instant> = None;
     let mut last_probe = Instant::now();
+    let mut last_version_at = Instant::now();
+    let mut interval_ema: Option<f64> = None;
+    let mut helped = false;
+    let mut last_help_at = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         // Throttle: with no credit left, wait for a newer version.
         let wait = max_per_version > 0 && credit == 0;
@@ -318,6 +324,12 @@ fn session(
                 let newer = w.version.saturating_sub(version.unwrap_or(0)).max(1);
                 credit = (u64::from(credit) + newer * u64::from(max_per_version))
                     .min(u64::from(cap)) as u32;
+                let dt = last_version_at.elapsed().as_secs_f64();
+                last_version_at = Instant::now();
+                if !helped {
+                    interval_ema = Some(interval_ema.map_or(dt, |e| 0.8 * e + 0.2 * dt));
+                }
+                helped = false;
                 *version = Some(w.version);
                 metrics::gauge!("descrl_actor_policy_version").set(w.version as f64);
             }
@@ -330,15 +342,27 @@ fn session(
                 && last_probe.elapsed() > Duration::from_secs(2)
             {
                 last_probe = Instant::now();
-                let started = unix_s().saturating_sub(probe().context("the learner's Health")?);
-                if started > link.learner_started + 2 {
+                let uptime = probe().context("the learner's Health")?;
+                let started = unix_s().saturating_sub(uptime);
+                // Up for less time than this session has known it: a new learner.
+                if started > link.learner_started + 2
+                    || uptime + 2 < link.registered.elapsed().as_secs()
+                {
                     bail!(
-                        "the learner restarted (started at {started}, this session's at {})",
-                        link.learner_started
+                        "the learner restarted (up for {uptime} s; this session registered {} s ago)",
+                        link.registered.elapsed().as_secs()
                     );
                 }
             }
-            continue;
+            let patience = interval_ema.map_or(2.0, |e| (2.0 * e).max(0.5));
+            if last_help_at.max(last_version_at).elapsed().as_secs_f64() > patience {
+                credit = 1;
+                helped = true;
+                last_help_at = Instant::now();
+                metrics::counter!("descrl_actor_late_version_credits_total").increment(1);
+            } else {
+                continue;
+            }
         }
         waiting_since = None;
         let v = version.unwrap_or(0);

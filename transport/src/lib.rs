@@ -36,3 +36,14 @@ pub use registry::{Registry, RunInfo};
 pub use spec::{LabelSpec, SegmentSpec};
 pub use validate::{validate_segment, ValidationError};
 pub use weights::Weights;
+
+/// Logs of a DescRL service: `tracing` to stderr, filtered by `RUST_LOG` (default
+/// `info`).
+pub fn init_tracing() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
