@@ -1,10 +1,17 @@
 //! The DescRL teacher (DESIGN §1, §3): labels observation windows with action
 //! descriptions for the ADPredictor's auxiliary loss (paper §3.3, `L_RL + λ·L_CE`).
 //!
+//! - [`generator`]: the ADGenerator's phase-1 training on the simulator's speaker
+//!   dataset (paper §3.1), with held-out CE, token accuracy and BLEU-4;
 //! - [`vlm`]: the VLM backend — any OpenAI-compatible chat-completions endpoint as the
 //!   ADGenerator (paper §3.4), with hard targets from its text and soft targets from its
 //!   token log-probabilities.
 //!
-//! Not here (yet): the ADGenerator backend and the `Teacher` gRPC service.
+//! - [`service`]: `descrl-teacher serve`, the `Teacher` gRPC service — checked
+//!   windows, batched across clients onto the backend, cached by content.
+//!
+//! Not here (yet): the VLM behind the service, and the service over iceoryx2.
 
+pub mod generator;
+pub mod service;
 pub mod vlm;

@@ -1,0 +1,285 @@
+//! `descrl-teacher`: the teacher's command line.
+//!
+//! - `train-generator`: phase 1 — trains the ADGenerator on the simulator's speaker
+//!   dataset and writes a checkpoint (weights, config, vocabulary);
+//! - `serve`: the `Teacher` gRPC service with the ADGenerator backend.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use descrl_model::DeviceSpec;
+use descrl_teacher::generator::train::{self, GeneratorSpec};
+
+#[derive(Parser)]
+#[command(name = "descrl-teacher", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Phase 1: train the ADGenerator on speaker data; report held-out CE, token
+    /// accuracy and BLEU-4; write the checkpoint.
+    TrainGenerator(TrainArgs),
+    /// Serve the `Teacher` gRPC service (Label stream, Describe).
+    Serve(ServeArgs),
+    /// Labels/s of the adgen backend at several batch sizes, and the latency a
+    /// label adds through the gRPC service on loopback (p50/p99).
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// ADGenerator checkpoint directory.
+    #[arg(long, default_value = "models/adgen-tiny")]
+    checkpoint: PathBuf,
+    /// Batch sizes for the backend alone.
+    #[arg(long, value_delimiter = ',', default_value = "1,16,64")]
+    batches: Vec<usize>,
+    /// Frames per window (the paper's k + 1 = 20).
+    #[arg(long, default_value_t = 20)]
+    frames: usize,
+    /// Windows labelled per batch size (at least one batch).
+    #[arg(long, default_value_t = 256)]
+    windows: usize,
+    /// Soft targets per token asked for.
+    #[arg(long, default_value_t = 5)]
+    soft_top_k: usize,
+    /// Requests sent through the service for the latency figures.
+    #[arg(long, default_value_t = 256)]
+    requests: usize,
+    /// Torch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    /// One JSON object per line.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Backend: adgen (the phase-1 ADGenerator).
+    #[arg(long, default_value = "adgen", value_parser = ["adgen"])]
+    backend: String,
+    /// ADGenerator checkpoint directory (from train-generator).
+    #[arg(long, default_value = "models/adgen-tiny")]
+    checkpoint: PathBuf,
+    /// gRPC address.
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    addr: std::net::SocketAddr,
+    /// Serve Prometheus metrics here; off when absent.
+    #[arg(long)]
+    metrics_addr: Option<std::net::SocketAddr>,
+    /// Largest batch the backend labels at once.
+    #[arg(long, default_value_t = 64)]
+    max_batch: usize,
+    /// Longest wait for a batch to fill, in milliseconds.
+    #[arg(long, default_value_t = 5.0)]
+    max_delay_ms: f64,
+    /// Requests waiting for the backend, at most (then callers wait).
+    #[arg(long, default_value_t = 1024)]
+    queue: usize,
+    /// Cached answers, at most (0: off).
+    #[arg(long, default_value_t = 4096)]
+    cache: usize,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Torch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+}
+
+fn serve(a: &ServeArgs) -> anyhow::Result<()> {
+    use descrl_teacher::service::{adgen::AdgenBackend, batcher, grpc::TeacherService};
+    if a.max_batch == 0 {
+        anyhow::bail!("--max-batch must be >= 1");
+    }
+    if !(a.max_delay_ms >= 0.0 && a.max_delay_ms.is_finite()) {
+        anyhow::bail!("--max-delay-ms must be >= 0, got {}", a.max_delay_ms);
+    }
+    if let Some(addr) = a.metrics_addr {
+        metrics_exporter_prometheus::PrometheusBuilder::new()
+            .with_http_listener(addr)
+            .add_global_label("service", "teacher")
+            .install()
+            .with_context(|| format!("cannot serve metrics on {addr}"))?;
+    }
+    let device = a
+        .device
+        .parse::<DeviceSpec>()?
+        .resolve()
+        .context("--device")?;
+    let threads = a.threads.max(1);
+    let dir = a.checkpoint.clone();
+    let config = batcher::BatcherConfig {
+        max_batch: a.max_batch,
+        max_delay: std::time::Duration::from_secs_f64(a.max_delay_ms / 1000.0),
+        queue: a.queue,
+        cache_entries: a.cache,
+    };
+    let batcher = batcher::Batcher::start(config, move || {
+        tch::set_num_threads(threads);
+        AdgenBackend::load(&dir, device)
+            .with_context(|| format!("the ADGenerator checkpoint {}", dir.display()))
+    })?;
+    let spec = batcher.spec();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(a.addr)
+            .await
+            .with_context(|| format!("cannot listen on {}", a.addr))?;
+        eprintln!(
+            "descrl-teacher: serving Teacher on {} (backend {}, frames {}×{} px, up to {} per window)",
+            listener.local_addr()?,
+            batcher.backend(),
+            spec.resolution,
+            spec.resolution,
+            spec.max_frames
+        );
+        let stop = async {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                .expect("SIGTERM handler");
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            eprintln!("descrl-teacher: stopping");
+        };
+        tonic::transport::Server::builder()
+            .add_service(
+                descrl_proto::v1::teacher_server::TeacherServer::new(TeacherService::new(batcher))
+                    .max_decoding_message_size(64 << 20)
+                    .max_encoding_message_size(64 << 20),
+            )
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                stop,
+            )
+            .await?;
+        anyhow::Ok(())
+    })
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Checkpoint directory to write (model.safetensors, config.json, vocab.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// A JSON spec (the `spec` of a checkpoint's config.json has this form); default:
+    /// the tiny preset.
+    #[arg(long)]
+    spec: Option<PathBuf>,
+    /// Training steps (overrides the spec).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Training samples (overrides the spec).
+    #[arg(long)]
+    train_samples: Option<usize>,
+    /// Held-out samples (overrides the spec).
+    #[arg(long)]
+    val_samples: Option<usize>,
+    /// Evaluate every this many steps (overrides the spec).
+    #[arg(long)]
+    eval_every: Option<usize>,
+    /// Seed of the weights and the batch order (overrides the spec).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Torch intra-op threads.
+    #[arg(long, default_value_t = 2)]
+    threads: i32,
+    /// Print the final report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+fn train_generator(a: &TrainArgs) -> anyhow::Result<()> {
+    let mut spec = match &a.spec {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read {}", p.display()))?;
+            serde_json::from_str::<GeneratorSpec>(&text)
+                .with_context(|| format!("{} is not a generator spec", p.display()))?
+        }
+        None => GeneratorSpec::tiny(),
+    };
+    if let Some(n) = a.steps {
+        spec.steps = n;
+    }
+    if let Some(n) = a.train_samples {
+        spec.train.samples = n;
+    }
+    if let Some(n) = a.val_samples {
+        spec.val.samples = n;
+    }
+    if let Some(n) = a.eval_every {
+        spec.eval_every = n;
+    }
+    if let Some(s) = a.seed {
+        spec.seed = s;
+    }
+    spec.eval_every = spec.eval_every.max(1);
+    let device = a
+        .device
+        .parse::<DeviceSpec>()?
+        .resolve()
+        .context("--device")?;
+    tch::set_num_threads(a.threads.max(1));
+    let report = train::train(&spec, device, &a.out, |r| {
+        eprintln!(
+            "[{:7.1}s] step {:6}  train CE {:.3}  val CE {:.3}  token acc {:.3}  BLEU-4 {:.3}  (p1..p4 {:.2} {:.2} {:.2} {:.2}; {} examples)",
+            r.elapsed_s,
+            r.step,
+            r.train_ce,
+            r.val_ce,
+            r.val_token_accuracy,
+            r.val_bleu4,
+            r.val_precisions[0],
+            r.val_precisions[1],
+            r.val_precisions[2],
+            r.val_precisions[3],
+            r.val_examples
+        );
+    })?;
+    for c in report.captions.iter().take(4) {
+        eprintln!("  generated: {}\n  reference: {}", c.generated, c.reference);
+    }
+    eprintln!("descrl-teacher: wrote {}", a.out.display());
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+fn main() {
+    descrl_transport::init_tracing();
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::TrainGenerator(a) => train_generator(a),
+        Command::Serve(a) => serve(a),
+        Command::Bench(a) => {
+            descrl_teacher::service::bench::run(&descrl_teacher::service::bench::BenchConfig {
+                checkpoint: a.checkpoint.clone(),
+                batches: a.batches.clone(),
+                frames: a.frames,
+                windows: a.windows,
+                soft_top_k: a.soft_top_k,
+                requests: a.requests,
+                threads: a.threads,
+                json: a.json,
+            })
+        }
+    };
+    if let Err(e) = result {
+        eprintln!("descrl-teacher: error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,239 @@
+//! Batches label requests from every client onto one backend: a worker thread owns
+//! the model, takes the first waiting request, gathers more for at most `max_delay`
+//! or until `max_batch`, groups them by decoding rule and soft-target count, labels
+//! each group in one call, and answers each request on its own channel. The queue in
+//! front is bounded (a full queue makes callers wait: back-pressure to the actors),
+//! and answers are cached by window content, so the same window is labelled once.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use descrl_model::decoding::DecodeStrategy;
+use descrl_proto::v1::Description;
+use tokio::sync::oneshot;
+
+use super::adgen::Backend;
+use super::window::{Window, WindowSpec};
+
+#[derive(Debug, Clone)]
+pub struct BatcherConfig {
+    pub max_batch: usize,
+    pub max_delay: Duration,
+    /// Requests waiting for the worker, at most.
+    pub queue: usize,
+    /// Cached answers, at most (0: no cache).
+    pub cache_entries: usize,
+}
+
+impl Default for BatcherConfig {
+    fn default() -> Self {
+        BatcherConfig {
+            max_batch: 64,
+            max_delay: Duration::from_millis(5),
+            queue: 1024,
+            cache_entries: 4096,
+        }
+    }
+}
+
+struct Job {
+    window: Window,
+    strategy: DecodeStrategy,
+    soft_top_k: usize,
+    /// Torch seed set before a sampled batch (`Describe`'s `seed`, for reproducible
+    /// descriptions).
+    seed: Option<u64>,
+    /// Only greedy answers are cached (sampled ones differ by design).
+    cacheable: bool,
+    enqueued: Instant,
+    reply: oneshot::Sender<Result<Description, String>>,
+}
+
+/// A bounded FIFO map: the oldest entry goes first when full.
+struct Cache {
+    map: HashMap<(u64, usize), Description>,
+    order: VecDeque<(u64, usize)>,
+    cap: usize,
+}
+
+impl Cache {
+    fn get(&self, key: &(u64, usize)) -> Option<Description> {
+        self.map.get(key).cloned()
+    }
+
+    fn put(&mut self, key: (u64, usize), d: Description) {
+        if self.cap == 0 || self.map.contains_key(&key) {
+            return;
+        }
+        if self.map.len() >= self.cap {
+            if let Some(old) = self.order.pop_front() {
+                self.map.remove(&old);
+            }
+        }
+        self.order.push_back(key);
+        self.map.insert(key, d);
+    }
+}
+
+/// The handle clients submit to; cheap to clone.
+#[derive(Clone)]
+pub struct Batcher {
+    jobs: flume::Sender<Job>,
+    cache: Arc<Mutex<Cache>>,
+    spec: WindowSpec,
+    backend: String,
+}
+
+impl Batcher {
+    /// Starts the worker; `make` builds the backend on the worker's thread (tch models
+    /// stay on the thread that made them).
+    pub fn start<B: Backend + 'static>(
+        config: BatcherConfig,
+        make: impl FnOnce() -> anyhow::Result<B> + Send + 'static,
+    ) -> anyhow::Result<Batcher> {
+        let (tx, rx) = flume::bounded::<Job>(config.queue.max(1));
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let cache = Arc::new(Mutex::new(Cache {
+            map: HashMap::new(),
+            order: VecDeque::new(),
+            cap: config.cache_entries,
+        }));
+        let worker_cache = cache.clone();
+        std::thread::Builder::new()
+            .name("teacher-worker".into())
+            .spawn(move || {
+                let mut backend = match make() {
+                    Ok(b) => {
+                        let _ = ready_tx.send(Ok((b.spec(), b.name())));
+                        b
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                work(&mut backend, &rx, &config, &worker_cache);
+            })?;
+        let (spec, backend) = ready_rx
+            .recv()
+            .map_err(|_| anyhow::anyhow!("the teacher worker thread died while starting"))??;
+        Ok(Batcher {
+            jobs: tx,
+            cache,
+            spec,
+            backend,
+        })
+    }
+
+    pub fn spec(&self) -> WindowSpec {
+        self.spec
+    }
+
+    pub fn backend(&self) -> &str {
+        &self.backend
+    }
+
+    /// Labels one window (waits while the queue is full). `seed` makes a sampled
+    /// description reproducible.
+    pub async fn label(
+        &self,
+        window: Window,
+        strategy: DecodeStrategy,
+        soft_top_k: usize,
+        seed: Option<u64>,
+    ) -> Result<Description, String> {
+        let cacheable = strategy == DecodeStrategy::Greedy;
+        let key = (window.key, soft_top_k);
+        if cacheable {
+            if let Some(d) = self.cache.lock().expect("cache lock").get(&key) {
+                metrics::counter!("descrl_teacher_cache_hits_total").increment(1);
+                return Ok(d);
+            }
+        }
+        let (reply, answer) = oneshot::channel();
+        let job = Job {
+            window,
+            strategy,
+            soft_top_k,
+            seed: seed.filter(|_| !cacheable),
+            cacheable,
+            enqueued: Instant::now(),
+            reply,
+        };
+        self.jobs
+            .send_async(job)
+            .await
+            .map_err(|_| "the teacher's worker has stopped".to_string())?;
+        metrics::gauge!("descrl_teacher_queue_depth").set(self.jobs.len() as f64);
+        answer
+            .await
+            .map_err(|_| "the teacher's worker dropped the request".to_string())?
+    }
+}
+
+fn work(
+    backend: &mut dyn Backend,
+    rx: &flume::Receiver<Job>,
+    config: &BatcherConfig,
+    cache: &Mutex<Cache>,
+) {
+    while let Ok(first) = rx.recv() {
+        let deadline = Instant::now() + config.max_delay;
+        let mut jobs = vec![first];
+        while jobs.len() < config.max_batch {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match rx.recv_timeout(left) {
+                Ok(j) => jobs.push(j),
+                Err(_) => break,
+            }
+        }
+        // One backend call per (decoding, soft-target count, seed).
+        let mut groups: Vec<Vec<Job>> = Vec::new();
+        for j in jobs {
+            match groups.iter_mut().find(|g| {
+                g[0].strategy == j.strategy
+                    && g[0].soft_top_k == j.soft_top_k
+                    && g[0].seed == j.seed
+            }) {
+                Some(g) => g.push(j),
+                None => groups.push(vec![j]),
+            }
+        }
+        for group in groups {
+            if let Some(seed) = group[0].seed {
+                tch::manual_seed(seed as i64);
+            }
+            let t = Instant::now();
+            let windows: Vec<&Window> = group.iter().map(|j| &j.window).collect();
+            let out = backend.label(&windows, &group[0].strategy, group[0].soft_top_k);
+            metrics::histogram!("descrl_teacher_batch_size").record(group.len() as f64);
+            metrics::histogram!("descrl_teacher_backend_seconds").record(t.elapsed().as_secs_f64());
+            match out {
+                Ok(descs) => {
+                    for (j, d) in group.into_iter().zip(descs) {
+                        if j.cacheable {
+                            cache
+                                .lock()
+                                .expect("cache lock")
+                                .put((j.window.key, j.soft_top_k), d.clone());
+                        }
+                        metrics::histogram!("descrl_teacher_label_seconds")
+                            .record(j.enqueued.elapsed().as_secs_f64());
+                        metrics::counter!("descrl_teacher_labels_total").increment(1);
+                        let _ = j.reply.send(Ok(d));
+                    }
+                }
+                Err(e) => {
+                    let msg = format!("the backend failed on a batch of {}: {e:#}", group.len());
+                    tracing::error!("{msg}");
+                    metrics::counter!("descrl_teacher_label_errors_total", "reason" => "backend")
+                        .increment(group.len() as u64);
+                    for j in group {
+                        let _ = j.reply.send(Err(msg.clone()));
+                    }
+                }
+            }
+        }
+    }
+}

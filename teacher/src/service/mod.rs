@@ -1,0 +1,12 @@
+//! `descrl-teacher serve`: the `Teacher` gRPC service (DESIGN §1). Windows from any
+//! number of actors are checked ([`window`]), batched onto one backend ([`batcher`]:
+//! max batch, max delay, bounded queue, a cache keyed by window content) and answered
+//! with the backend's description and, when asked, its top-k soft targets.
+//!
+//! Backends: [`adgen::AdgenBackend`], the phase-1 ADGenerator.
+
+pub mod adgen;
+pub mod batcher;
+pub mod bench;
+pub mod grpc;
+pub mod window;

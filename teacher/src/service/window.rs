@@ -1,0 +1,276 @@
+//! Checking and unpacking an `ObservationWindow` for the ADGenerator: the frames
+//! `rgb` u8 [W, R, R, 3], `depth` f32 [W, R, R, 1] (or [W, R, R]), `semantic` u8
+//! [W, R, R], `actions` i64 [W], optional `frame_mask` u8 [W]; 1 ≤ W ≤ the model's
+//! `max_frames`, R its frame size. Every refusal names the field, what was sent and
+//! what is allowed.
+
+use std::hash::{Hash, Hasher};
+
+use descrl_model::ad_generator::FrameWindow;
+use descrl_proto::v1::{Dtype, NamedTensor, ObservationWindow, Tensor as PbTensor, WindowMode};
+use descrl_transport::tensor;
+use tch::{Device, Tensor};
+
+/// What the backend accepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WindowSpec {
+    pub resolution: usize,
+    pub max_frames: usize,
+}
+
+/// A checked window, plain data.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Window {
+    pub frames: usize,
+    pub resolution: usize,
+    pub rgb: Vec<u8>,
+    pub depth: Vec<f32>,
+    pub semantic: Vec<u8>,
+    pub actions: Vec<i64>,
+    pub mask: Vec<bool>,
+    pub mode: WindowMode,
+    /// Hash of the content (frames, actions, mask, mode): the cache key.
+    pub key: u64,
+}
+
+fn dtype_name(raw: i32) -> &'static str {
+    match Dtype::try_from(raw) {
+        Ok(Dtype::U8) => "u8",
+        Ok(Dtype::F32) => "f32",
+        Ok(Dtype::I64) => "i64",
+        _ => "unspecified",
+    }
+}
+
+fn describe(t: &PbTensor) -> String {
+    format!("{} {:?}", dtype_name(t.dtype), t.shape)
+}
+
+fn field<'a>(frames: &'a [NamedTensor], name: &str) -> Result<&'a PbTensor, String> {
+    let mut found = frames.iter().filter(|f| f.name == name);
+    let t = found
+        .next()
+        .ok_or_else(|| {
+            let sent: Vec<&str> = frames.iter().map(|f| f.name.as_str()).collect();
+            format!("window.frames: no `{name}` (sent {sent:?}; needed: rgb, depth, semantic)")
+        })?
+        .tensor
+        .as_ref()
+        .ok_or_else(|| format!("window.frames.{name}: no tensor"))?;
+    if found.next().is_some() {
+        return Err(format!("window.frames: `{name}` appears twice"));
+    }
+    Ok(t)
+}
+
+fn check(
+    t: &PbTensor,
+    name: &str,
+    dtype: Dtype,
+    shapes: &[Vec<u64>],
+    allowed: &str,
+) -> Result<(), String> {
+    if t.dtype != dtype as i32 || !shapes.contains(&t.shape) {
+        return Err(format!("{name}: got {}, expected {allowed}", describe(t)));
+    }
+    let size = match dtype {
+        Dtype::U8 => 1,
+        Dtype::F32 => 4,
+        _ => 8,
+    };
+    let want = t.shape.iter().product::<u64>() as usize * size;
+    if t.bytes.len() != want {
+        return Err(format!(
+            "{name}: {} bytes for shape {:?}, expected {want}",
+            t.bytes.len(),
+            t.shape
+        ));
+    }
+    Ok(())
+}
+
+/// Checks `w` against `spec` and unpacks it.
+pub fn decode(w: &ObservationWindow, spec: WindowSpec) -> Result<Window, String> {
+    let rgb = field(&w.frames, "rgb")?;
+    let n = rgb.shape.first().copied().unwrap_or(0) as usize;
+    if n == 0 || n > spec.max_frames {
+        return Err(format!(
+            "window.frames.rgb: {n} frames; allowed 1..={} (the generator's max_frames)",
+            spec.max_frames
+        ));
+    }
+    let (w_, r) = (n as u64, spec.resolution as u64);
+    let res = spec.resolution;
+    check(
+        rgb,
+        "window.frames.rgb",
+        Dtype::U8,
+        &[vec![w_, r, r, 3]],
+        &format!("u8 [{n}, {res}, {res}, 3]"),
+    )?;
+    let depth = field(&w.frames, "depth")?;
+    check(
+        depth,
+        "window.frames.depth",
+        Dtype::F32,
+        &[vec![w_, r, r, 1], vec![w_, r, r]],
+        &format!("f32 [{n}, {res}, {res}, 1] (as many frames as rgb)"),
+    )?;
+    let semantic = field(&w.frames, "semantic")?;
+    check(
+        semantic,
+        "window.frames.semantic",
+        Dtype::U8,
+        &[vec![w_, r, r]],
+        &format!("u8 [{n}, {res}, {res}]"),
+    )?;
+    let actions = w
+        .actions
+        .as_ref()
+        .ok_or("window.actions: missing (i64 [W], the action taken at each frame)")?;
+    check(
+        actions,
+        "window.actions",
+        Dtype::I64,
+        &[vec![w_]],
+        &format!("i64 [{n}]"),
+    )?;
+    let mask = match &w.frame_mask {
+        None => vec![true; n],
+        Some(m) => {
+            check(
+                m,
+                "window.frame_mask",
+                Dtype::U8,
+                &[vec![w_]],
+                &format!("u8 [{n}]"),
+            )?;
+            m.bytes.iter().map(|&b| b != 0).collect()
+        }
+    };
+    if !mask.iter().any(|&m| m) {
+        return Err("window.frame_mask: every frame is padding; at least one must be real".into());
+    }
+    let mode = WindowMode::try_from(w.mode).unwrap_or(WindowMode::Unspecified);
+    if mode == WindowMode::Unspecified {
+        return Err(format!(
+            "window.mode: {} is not a mode; allowed PAST (1), FUTURE (2), PAST_FUTURE (3)",
+            w.mode
+        ));
+    }
+    let depth_v = tensor::to_f32(depth, "window.frames.depth").map_err(|e| e.to_string())?;
+    if let Some(i) = depth_v.iter().position(|v| !v.is_finite()) {
+        return Err(format!(
+            "window.frames.depth: element {i} is {}; depth must be finite",
+            depth_v[i]
+        ));
+    }
+    let actions_v = tensor::to_i64(actions, "window.actions").map_err(|e| e.to_string())?;
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    rgb.bytes.hash(&mut h);
+    depth.bytes.hash(&mut h);
+    semantic.bytes.hash(&mut h);
+    actions.bytes.hash(&mut h);
+    mask.hash(&mut h);
+    (mode as i32).hash(&mut h);
+    Ok(Window {
+        frames: n,
+        resolution: res,
+        rgb: rgb.bytes.to_vec(),
+        depth: depth_v,
+        semantic: semantic.bytes.to_vec(),
+        actions: actions_v,
+        mask,
+        mode,
+        key: h.finish(),
+    })
+}
+
+/// Packs frames into an `ObservationWindow` (what an actor or a test sends): `n`
+/// frames of `resolution` px, `n` = the number of actions.
+pub fn encode(
+    resolution: usize,
+    rgb: &[u8],
+    depth: &[f32],
+    semantic: &[u8],
+    actions: &[i64],
+    mode: WindowMode,
+) -> Result<ObservationWindow, tensor::TensorError> {
+    let (n, r) = (actions.len(), resolution);
+    let named = |name: &str, t| NamedTensor {
+        name: name.into(),
+        tensor: Some(t),
+    };
+    Ok(ObservationWindow {
+        frames: vec![
+            named("rgb", tensor::from_u8(&[n, r, r, 3], rgb)?),
+            named("depth", tensor::from_f32(&[n, r, r, 1], depth)?),
+            named("semantic", tensor::from_u8(&[n, r, r], semantic)?),
+        ],
+        actions: Some(tensor::from_i64(&[n], actions)?),
+        mode: mode as i32,
+        frame_mask: None,
+    })
+}
+
+/// Windows stacked into the ADGenerator's layout on `device`, padded to the longest
+/// with the mask false after each window's frames.
+pub struct Packed {
+    /// u8 `[B, T, R, R, 3]`.
+    pub rgb: Tensor,
+    /// f32 `[B, T, R, R, 1]`.
+    pub depth: Tensor,
+    /// u8 `[B, T, R, R]`.
+    pub semantic: Tensor,
+    /// i64 `[B, T]`.
+    pub actions: Tensor,
+    /// bool `[B, T]`.
+    pub mask: Tensor,
+}
+
+impl Packed {
+    pub fn new(windows: &[&Window], device: Device) -> Packed {
+        let b = windows.len();
+        let t = windows.iter().map(|w| w.frames).max().unwrap_or(1).max(1);
+        let r = windows.first().map_or(1, |w| w.resolution);
+        let px = r * r;
+        let mut rgb = vec![0u8; b * t * px * 3];
+        let mut depth = vec![0f32; b * t * px];
+        let mut semantic = vec![0u8; b * t * px];
+        let mut actions = vec![0i64; b * t];
+        let mut mask = vec![false; b * t];
+        for (i, w) in windows.iter().enumerate() {
+            let k = i * t;
+            rgb[k * px * 3..(k + w.frames) * px * 3].copy_from_slice(&w.rgb);
+            depth[k * px..(k + w.frames) * px].copy_from_slice(&w.depth);
+            semantic[k * px..(k + w.frames) * px].copy_from_slice(&w.semantic);
+            actions[k..k + w.frames].copy_from_slice(&w.actions);
+            mask[k..k + w.frames].copy_from_slice(&w.mask);
+        }
+        let (b, t, r) = (b as i64, t as i64, r as i64);
+        Packed {
+            rgb: Tensor::from_slice(&rgb)
+                .view([b, t, r, r, 3])
+                .to_device(device),
+            depth: Tensor::from_slice(&depth)
+                .view([b, t, r, r, 1])
+                .to_device(device),
+            semantic: Tensor::from_slice(&semantic)
+                .view([b, t, r, r])
+                .to_device(device),
+            actions: Tensor::from_slice(&actions).view([b, t]).to_device(device),
+            mask: Tensor::from_slice(&mask).view([b, t]).to_device(device),
+        }
+    }
+
+    /// The ADGenerator's view of the batch.
+    pub fn window(&self) -> FrameWindow<'_> {
+        FrameWindow {
+            rgb: &self.rgb,
+            depth: &self.depth,
+            semantic: &self.semantic,
+            actions: &self.actions,
+            mask: &self.mask,
+        }
+    }
+}

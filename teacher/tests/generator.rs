@@ -1,0 +1,97 @@
+//! Phase 1 end to end on a small speaker set: CE falls, the held-out report is
+//! consistent, and the checkpoint reads back into a model that scores the same.
+
+use descrl_sim::split::Split;
+use descrl_teacher::generator::data::Dataset;
+use descrl_teacher::generator::train::{self, GeneratorSpec};
+use tch::Device;
+
+fn small_spec() -> GeneratorSpec {
+    let mut spec = GeneratorSpec::tiny();
+    spec.train.samples = 64;
+    spec.train.scenes = 4;
+    spec.val.samples = 16;
+    spec.val.scenes = 2;
+    spec.steps = 60;
+    spec.batch_size = 16;
+    spec.eval_every = 30;
+    spec.lr = 3e-3;
+    spec
+}
+
+#[test]
+fn training_lowers_ce_and_the_checkpoint_reads_back() {
+    tch::set_num_threads(1);
+    let spec = small_spec();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut reports = Vec::new();
+    let last =
+        train::train(&spec, Device::Cpu, dir.path(), |r| reports.push(r.clone())).expect("trains");
+    assert_eq!(reports.len(), 2, "evaluations at steps 30 and 60");
+    assert_eq!(last.step, 60);
+    assert_eq!(last.val_examples, 16);
+    // An untrained decoder over ~300 words starts near ln(300) ≈ 5.7 nats.
+    assert!(
+        last.train_ce < 4.0,
+        "train CE after 60 steps: {}",
+        last.train_ce
+    );
+    assert!(last.val_token_accuracy > 0.1 && last.val_token_accuracy <= 1.0);
+    assert!((0.0..=1.0).contains(&last.val_bleu4));
+    assert!(!last.captions.is_empty());
+
+    let loaded = train::load(dir.path(), Device::Cpu).expect("loads");
+    assert_eq!(loaded.checkpoint.spec, spec);
+    let val = Dataset::build(
+        &spec.val,
+        Split::Val,
+        spec.model.max_frames as usize,
+        spec.model.max_len as usize,
+    )
+    .expect("val data");
+    let again = train::evaluate(&loaded.model, &val, Device::Cpu).expect("evaluates");
+    assert!(
+        (again.val_ce - last.val_ce).abs() < 1e-4,
+        "reloaded val CE {} vs {}",
+        again.val_ce,
+        last.val_ce
+    );
+    assert_eq!(again.val_bleu4, last.val_bleu4);
+
+    // A vocabulary that is not this build's is refused, naming both sizes.
+    let path = dir.path().join("vocab.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).expect("vocab")).expect("json");
+    v["words"].as_array_mut().expect("words").pop();
+    std::fs::write(&path, v.to_string()).expect("write");
+    let err = match train::load(dir.path(), Device::Cpu) {
+        Ok(_) => panic!("a checkpoint with another vocabulary loaded"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(
+        err.contains("is not this build's speaker vocabulary"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_spec_that_does_not_fit_the_model_is_refused_with_the_field_named() {
+    let mut spec = small_spec();
+    spec.train.resolution = 64;
+    let err = spec.validate().expect_err("refused").to_string();
+    assert!(err.contains("train.resolution 64"), "{err}");
+    let mut spec = small_spec();
+    spec.model.vocab_size = 10;
+    let err = spec.validate().expect_err("refused").to_string();
+    assert!(err.contains("model.vocab_size 10"), "{err}");
+}
+
+#[test]
+fn a_directory_without_a_checkpoint_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let err = match train::load(dir.path(), Device::Cpu) {
+        Ok(_) => panic!("an empty directory loaded"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("is not an ADGenerator checkpoint"), "{err}");
+}
