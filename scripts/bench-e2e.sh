@@ -20,7 +20,7 @@ done
 source scripts/setup.sh
 if [[ "$profile" == release ]]; then cargo build --release -q -p descrl-learner -p descrl-actor; else cargo build -q -p descrl-learner -p descrl-actor; fi
 out="$(mktemp -d)"
-target/$profile/descrl-learner sync --config "$config" --run-dir "$out/sync" \
+"${CARGO_TARGET_DIR:-target}/$profile/descrl-learner" sync --config "$config" --run-dir "$out/sync" \
   --total-env-steps "$steps" --progress-every-s 1000 > /dev/null 2>&1
 grpc=0; [[ "$transport" == grpc ]] && grpc=1
 # One actor must produce a whole update's segments per version to keep the batch.

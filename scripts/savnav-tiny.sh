@@ -15,7 +15,7 @@ episodes="${3:-500}"
 mkdir -p "$out"
 source scripts/setup.sh
 cargo build --release -q -p descrl-learner -p descrl-actor
-bin=target/release
+bin="${CARGO_TARGET_DIR:-target}/release"
 
 # Samples VmRSS (KiB) of every process that talks to the learner on $1 into $2.
 rss_trace() {

@@ -9,5 +9,5 @@ cd "$(dirname "$0")/.."
 out="${1:-models/adgen-tiny}"; shift || true
 source scripts/setup.sh
 cargo build --release -q -p descrl-teacher
-target/release/descrl-teacher train-generator --out "$out" --json "$@" > "$out.report.tmp"
+"${CARGO_TARGET_DIR:-target}/release/descrl-teacher" train-generator --out "$out" --json "$@" > "$out.report.tmp"
 mv "$out.report.tmp" "$out/report.json"
