@@ -332,6 +332,9 @@ pub struct Counters {
     pub policy_version: u64,
 }
 
+/// Takes one minibatch's steps out of a `[T, B, ...]` batch tensor.
+type Pick<'a> = Box<dyn Fn(&Tensor) -> Tensor + 'a>;
+
 /// The agent, its optimiser and the counters: what the learner (and the synchronous
 /// loop) updates.
 pub struct Trainer {
@@ -407,7 +410,10 @@ impl Trainer {
             order.shuffle(&mut rng);
             for chunk in order.chunks(((units + mb_count - 1) / mb_count) as usize) {
                 let idx = Tensor::from_slice(chunk).to_device(device);
-                let (fwd, actions, old_logp, old_v, adv, ret, labels) = if self.recurrent {
+                // `pick` takes this minibatch's steps out of a `[T, B, ...]` tensor as
+                // `[N, ...]`, in the order the forward pass returns them: whole env
+                // sequences (T-major) for the GRU, single steps otherwise.
+                let (fwd, pick): (_, Pick) = if self.recurrent {
                     let obs = ObsTensors {
                         fields: batch
                             .obs
@@ -419,22 +425,9 @@ impl Trainer {
                     let h0 = batch.h0.as_ref().map(|h| h.index_select(1, &idx));
                     let nd = batch.not_done.index_select(1, &idx);
                     let fwd = self.agent.forward(&obs, h0.as_ref(), Some(&nd), true)?;
-                    let sel = |x: &Tensor| x.index_select(1, &idx).reshape([-1]);
-                    let labels = batch.labels.as_ref().map(|(ids, m)| {
-                        let l = ids.size()[2];
-                        (
-                            ids.index_select(1, &idx).reshape([-1, l]),
-                            m.index_select(1, &idx).reshape([-1]),
-                        )
-                    });
                     (
                         fwd,
-                        sel(&batch.actions),
-                        sel(&batch.old_log_probs),
-                        sel(&batch.old_values),
-                        sel(&batch.advantages),
-                        sel(&batch.returns),
-                        labels,
+                        Box::new(|x: &Tensor| x.index_select(1, &idx).flatten(0, 1)),
                     )
                 } else {
                     let flat = flat.as_ref().expect("flat obs");
@@ -446,24 +439,19 @@ impl Trainer {
                             .collect(),
                     };
                     let fwd = self.agent.forward(&obs, None, None, true)?;
-                    let sel = |x: &Tensor| x.reshape([-1]).index_select(0, &idx);
-                    let labels = batch.labels.as_ref().map(|(ids, m)| {
-                        let l = ids.size()[2];
-                        (
-                            ids.reshape([-1, l]).index_select(0, &idx),
-                            m.reshape([-1]).index_select(0, &idx),
-                        )
-                    });
                     (
                         fwd,
-                        sel(&batch.actions),
-                        sel(&batch.old_log_probs),
-                        sel(&batch.old_values),
-                        sel(&batch.advantages),
-                        sel(&batch.returns),
-                        labels,
+                        Box::new(|x: &Tensor| x.flatten(0, 1).index_select(0, &idx)),
                     )
                 };
+                let (actions, old_logp, old_v, adv, ret) = (
+                    pick(&batch.actions),
+                    pick(&batch.old_log_probs),
+                    pick(&batch.old_values),
+                    pick(&batch.advantages),
+                    pick(&batch.returns),
+                );
+                let labels = batch.labels.as_ref().map(|(ids, m)| (pick(ids), pick(m)));
                 let logp_all = fwd.logits.log_softmax(-1, Kind::Float);
                 let new_logp = logp_all
                     .gather(1, &actions.unsqueeze(1), false)
