@@ -296,24 +296,12 @@ fn session(
             *version = Some(w.version);
         }
     }
-    // Segment credit (see `actor.max_segments_per_version`): each new version adds
-    // `max_per_version`, banked up to twice that, one segment costs one.
-    // When the next version is late (an actor died, or the learner restarted and now
-    // needs more segments than the live actors' credit gives), one more segment is
-    // allowed: "late" is twice the usual time between versions, learned only from
-    // versions that came without such help.
-    let cap = 2 * max_per_version;
-    let mut credit = cap;
+    let mut credit = Credit::new(max_per_version, Instant::now());
     let mut waiting_since: Option<Instant> = None;
     let mut last_probe = Instant::now();
-    let mut last_version_at = Instant::now();
-    let mut interval_ema: Option<f64> = None;
-    let mut helped = false;
-    let mut last_help_at = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         // Throttle: with no credit left, wait for a newer version.
-        let wait = max_per_version > 0 && credit == 0;
-        let timeout = if wait {
+        let timeout = if !credit.can_send() {
             Duration::from_millis(200)
         } else {
             Duration::ZERO
@@ -322,19 +310,12 @@ fn session(
             if Some(w.version) != *version {
                 agent.load_weights_bytes(&w.bytes)?;
                 let newer = w.version.saturating_sub(version.unwrap_or(0)).max(1);
-                credit = (u64::from(credit) + newer * u64::from(max_per_version))
-                    .min(u64::from(cap)) as u32;
-                let dt = last_version_at.elapsed().as_secs_f64();
-                last_version_at = Instant::now();
-                if !helped {
-                    interval_ema = Some(interval_ema.map_or(dt, |e| 0.8 * e + 0.2 * dt));
-                }
-                helped = false;
+                credit.on_version(newer, Instant::now());
                 *version = Some(w.version);
                 metrics::gauge!("descrl_actor_policy_version").set(w.version as f64);
             }
         }
-        if max_per_version > 0 && credit == 0 {
+        if !credit.can_send() {
             // Shared memory does not tell when the learner died: while waiting for
             // weights, ask its Health now and then (a restart shows as a later start).
             let since = *waiting_since.get_or_insert_with(Instant::now);
@@ -354,15 +335,10 @@ fn session(
                     );
                 }
             }
-            let patience = interval_ema.map_or(2.0, |e| (2.0 * e).max(0.5));
-            if last_help_at.max(last_version_at).elapsed().as_secs_f64() > patience {
-                credit = 1;
-                helped = true;
-                last_help_at = Instant::now();
-                metrics::counter!("descrl_actor_late_version_credits_total").increment(1);
-            } else {
+            if !credit.help_if_late(Instant::now()) {
                 continue;
             }
+            metrics::counter!("descrl_actor_late_version_credits_total").increment(1);
         }
         waiting_since = None;
         let v = version.unwrap_or(0);
@@ -372,7 +348,7 @@ fn session(
         metrics::counter!("descrl_env_steps_total")
             .increment(u64::from(segment.steps) * u64::from(segment.num_envs));
         link.sender.send(segment).map_err(map_closed)?;
-        credit = credit.saturating_sub(1);
+        credit.sent();
         for ack in link.sender.drain_acks().map_err(map_closed)? {
             if !ack.accepted {
                 *refused += 1;
@@ -387,6 +363,67 @@ fn session(
         }
     }
     Ok(())
+}
+
+/// Segment credit (see `actor.max_segments_per_version`): each new version adds
+/// `per_version`, banked up to twice that; one segment costs one; 0 means no limit.
+/// When the next version is late (an actor died, or the learner restarted and now
+/// needs more segments than the live actors' credit gives), one more segment is
+/// allowed: "late" is twice the usual time between versions, learned only from
+/// versions that came without such help.
+struct Credit {
+    per_version: u32,
+    left: u32,
+    last_version_at: Instant,
+    last_help_at: Instant,
+    interval_ema: Option<f64>,
+    helped: bool,
+}
+
+impl Credit {
+    fn new(per_version: u32, now: Instant) -> Credit {
+        Credit {
+            per_version,
+            left: 2 * per_version,
+            last_version_at: now,
+            last_help_at: now,
+            interval_ema: None,
+            helped: false,
+        }
+    }
+
+    fn can_send(&self) -> bool {
+        self.per_version == 0 || self.left > 0
+    }
+
+    /// A version `newer` versions after the last one came.
+    fn on_version(&mut self, newer: u64, now: Instant) {
+        let cap = u64::from(2 * self.per_version);
+        self.left = (u64::from(self.left) + newer * u64::from(self.per_version)).min(cap) as u32;
+        let dt = now.duration_since(self.last_version_at).as_secs_f64();
+        self.last_version_at = now;
+        if !self.helped {
+            self.interval_ema = Some(self.interval_ema.map_or(dt, |e| 0.8 * e + 0.2 * dt));
+        }
+        self.helped = false;
+    }
+
+    fn sent(&mut self) {
+        self.left = self.left.saturating_sub(1);
+    }
+
+    /// With no credit: grants one segment if the next version is late; says whether.
+    fn help_if_late(&mut self, now: Instant) -> bool {
+        let patience = self.interval_ema.map_or(2.0, |e| (2.0 * e).max(0.5));
+        let since = now.duration_since(self.last_help_at.max(self.last_version_at));
+        if since.as_secs_f64() <= patience {
+            return false;
+        }
+        self.left = 1;
+        self.helped = true;
+        self.last_help_at = now;
+        true
+    }
 }
 
 fn unix_s() -> u64 {
@@ -447,5 +484,40 @@ fn with_backoff<T>(
                 delay = (delay * 2.0).min(5.0);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn credit_banks_two_versions_and_helps_once_per_late_interval() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let mut c = Credit::new(1, t0);
+        c.sent();
+        c.sent();
+        assert!(!c.can_send(), "two segments banked, then none");
+        // Versions every 100 ms teach the usual interval.
+        c.on_version(1, at(100));
+        c.on_version(5, at(200));
+        assert_eq!(c.left, 2, "the bank holds two versions' worth at most");
+        c.sent();
+        c.sent();
+        // 0.5 s (the least patience) has not passed since the last version: wait.
+        assert!(!c.help_if_late(at(600)));
+        assert!(c.help_if_late(at(701)));
+        assert!(c.can_send());
+        c.sent();
+        assert!(
+            !c.help_if_late(at(1100)),
+            "patience counts from the last help"
+        );
+        assert!(c.help_if_late(at(1202)));
+        // A version that came after help does not teach the interval.
+        c.on_version(1, at(3000));
+        assert!((c.interval_ema.expect("learned") - 0.1).abs() < 1e-3);
+        assert!(Credit::new(0, t0).can_send(), "0 means no limit");
     }
 }
