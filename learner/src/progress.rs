@@ -424,8 +424,26 @@ pub fn new_agent(config: &RunConfig) -> anyhow::Result<Agent> {
     )?)
 }
 
+/// The evaluator (when `eval.every` > 0) and the progress reporter of a run, its
+/// counts starting from where `trainer` is.
+pub fn reporting(
+    args: &crate::RunArgs,
+    config: &RunConfig,
+    run_dir: &RunDir,
+    trainer: &Trainer,
+) -> anyhow::Result<(Option<crate::eval::Evaluator>, Progress)> {
+    let evaluator = evaluator(config)?;
+    let progress = Progress::new(
+        run_dir,
+        args.progress_every_s,
+        return_target(config),
+        trainer.counters.env_steps,
+    )?;
+    Ok((evaluator, progress))
+}
+
 /// The evaluator of the run, when `eval.every` > 0.
-pub fn evaluator(config: &RunConfig) -> anyhow::Result<Option<crate::eval::Evaluator>> {
+fn evaluator(config: &RunConfig) -> anyhow::Result<Option<crate::eval::Evaluator>> {
     if config.eval.every == 0 {
         return Ok(None);
     }

@@ -20,7 +20,7 @@ use descrl_transport::spec::obs_spec_to_proto;
 use descrl_transport::{Ingest, Registry, RunInfo, SegmentGate, Via, WeightPublisher, Weights};
 use serde_json::json;
 
-use crate::progress::{self, Progress, Start};
+use crate::progress::{self, Start};
 use crate::RunArgs;
 
 /// Format tag of weight blobs (safetensors, every variable by name).
@@ -110,13 +110,7 @@ pub fn train(
         run_dir.root.display()
     );
 
-    let evaluator = progress::evaluator(&config)?;
-    let mut progress = Progress::new(
-        &run_dir,
-        args.progress_every_s,
-        progress::return_target(&config),
-        trainer.counters.env_steps,
-    )?;
+    let (evaluator, mut progress) = progress::reporting(args, &config, &run_dir, &trainer)?;
     let need = config.learner.segments_per_update;
     let max_lag = config.learner.max_policy_lag;
     let mut batch = Vec::with_capacity(need);

@@ -11,7 +11,7 @@ use descrl_sim::house::HouseConfig;
 use descrl_sim::vec_env::VecEnv;
 use serde_json::json;
 
-use crate::progress::{self, Progress, Start};
+use crate::progress::{self, Start};
 use crate::RunArgs;
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -39,13 +39,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             &trainer.agent,
         ));
     }
-    let evaluator = progress::evaluator(&config)?;
-    let mut progress = Progress::new(
-        &run_dir,
-        args.progress_every_s,
-        progress::return_target(&config),
-        trainer.counters.env_steps,
-    )?;
+    let (evaluator, mut progress) = progress::reporting(args, &config, &run_dir, &trainer)?;
     let (mut act_s, mut learn_s) = (0.0, 0.0);
     while trainer.counters.env_steps < config.run.total_env_steps
         && !stop.load(Ordering::Relaxed)
