@@ -7,6 +7,9 @@
 //! exponential backoff and jitter, keeps its envs, and takes the learner's weights
 //! again; SIGINT/SIGTERM stop it between segments.
 
+mod labels;
+mod teacher_link;
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -14,15 +17,19 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use clap::{Parser, ValueEnum};
 use descrl_proto::v1::learner_client::LearnerClient;
+use descrl_proto::v1::Segment;
 use descrl_proto::v1::{AckCode, DataPlane, RegisterRequest, RegisterResponse};
 use descrl_proto::PROTOCOL_VERSION;
-use descrl_rl::rollout::Collector;
+use descrl_rl::config::Variant;
+use descrl_rl::rollout::{Collector, StepHook};
 use descrl_rl::{Agent, RunConfig};
 use descrl_sim::vec_env::VecEnv;
 use descrl_transport::grpc::{GrpcLimits, GrpcSegmentSender, GrpcWeightSubscriber};
 use descrl_transport::shm::{ShmConfig, ShmSegmentSender, ShmWeightSubscriber};
 use descrl_transport::{SegmentSender, TransportError, WeightSubscriber};
+use labels::Labeler;
 use rand::Rng;
+use teacher_link::TeacherLink;
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Transport {
@@ -54,6 +61,10 @@ struct Cli {
     /// Give up after the learner has been unreachable this long (seconds).
     #[arg(long, default_value_t = 120.0)]
     give_up_after_s: f64,
+    /// The teacher's gRPC address (runs with a description variant; overrides the
+    /// config's `descrl.teacher`).
+    #[arg(long)]
+    teacher: Option<String>,
     /// Protocol version to announce (for testing the learner's refusal only).
     #[arg(long, default_value_t = PROTOCOL_VERSION, hide = true)]
     protocol_version: u32,
@@ -209,6 +220,31 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         tch::Device::Cpu,
     )?;
     let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
+    let mut labeler = match config.descrl.variant {
+        Variant::None => None,
+        _ => {
+            let (vocab, max_len) = agent.ad_dims().ok_or_else(|| {
+                anyhow::Error::new(Fatal(
+                    "descrl.variant needs the ADPredictor (model.preset_overrides.ad_predictor.enabled)".into(),
+                ))
+            })?;
+            let endpoint = cli
+                .teacher
+                .clone()
+                .unwrap_or_else(|| config.descrl.teacher.clone());
+            tracing::info!(teacher = %endpoint, variant = config.descrl.variant.name(), "labelling windows");
+            let link = TeacherLink::start(runtime.handle(), endpoint, config.descrl.max_in_flight);
+            Some(Labeler::new(
+                &config.descrl,
+                env.spec(),
+                config.actor.segment_steps,
+                env.num_envs(),
+                max_len as usize,
+                vocab,
+                link,
+            )?)
+        }
+    };
     let mut collector = Collector::new(env, config.actor.segment_steps, seed, &agent);
     tracing::info!(
         actor_id = link.reg.actor_id,
@@ -228,6 +264,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             &mut collector,
             &mut version,
             &mut refused,
+            labeler.as_mut(),
             &Control {
                 stop: &stop,
                 max_per_version: per_version,
@@ -259,6 +296,14 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64(),
         refused
     );
+    if let Some(l) = &labeler {
+        let s = &l.stats;
+        let (p50, p99) = s.wait_percentiles_ms();
+        eprintln!(
+            "descrl-actor {}: labels requested {} labelled {} failed {} unavailable {} busy {} timed_out {} late {}; segment wait for labels p50 {p50:.1} ms p99 {p99:.1} ms over {} segments",
+            cli.name, s.requested, s.labelled, s.failed, s.unavailable, s.busy, s.timed_out, s.late, s.waits.len()
+        );
+    }
     Ok(())
 }
 
@@ -278,6 +323,7 @@ fn session(
     collector: &mut Collector,
     version: &mut Option<u64>,
     refused: &mut u64,
+    mut labeler: Option<&mut Labeler>,
     control: &Control,
 ) -> anyhow::Result<()> {
     let Control {
@@ -286,6 +332,9 @@ fn session(
         probe,
     } = *control;
     let actor_id = link.reg.actor_id;
+    if let Some(l) = labeler.as_mut() {
+        l.reset(actor_id);
+    }
     // Wait for the learner's weights before acting.
     while version.is_none() {
         if stop.load(Ordering::Relaxed) {
@@ -302,7 +351,11 @@ fn session(
     while !stop.load(Ordering::Relaxed) {
         // Throttle: with no credit left, wait for a newer version.
         let timeout = if !credit.can_send() {
-            Duration::from_millis(200)
+            // Segments waiting for labels are looked at every 20 ms.
+            match labeler.as_ref().is_some_and(|l| l.waiting() > 0) {
+                true => Duration::from_millis(20),
+                false => Duration::from_millis(200),
+            }
         } else {
             Duration::ZERO
         };
@@ -313,6 +366,11 @@ fn session(
                 credit.on_version(newer, Instant::now());
                 *version = Some(w.version);
                 metrics::gauge!("descrl_actor_policy_version").set(w.version as f64);
+            }
+        }
+        if let Some(l) = labeler.as_mut() {
+            for seg in l.ready(Instant::now()) {
+                link.sender.send(seg).map_err(map_closed)?;
             }
         }
         if !credit.can_send() {
@@ -343,11 +401,34 @@ fn session(
         waiting_since = None;
         let v = version.unwrap_or(0);
         let t = Instant::now();
-        let segment = collector.collect(agent, actor_id, v)?;
+        let segment = match labeler.as_mut() {
+            None => collector.collect(agent, actor_id, v)?,
+            Some(l) => {
+                // Segments whose labels come in while stepping ship from the hook.
+                let mut hook = Shipping {
+                    labeler: l,
+                    sender: link.sender.as_mut(),
+                    error: None,
+                };
+                let segment = collector.collect_with(agent, actor_id, v, Some(&mut hook))?;
+                if let Some(e) = hook.error {
+                    return Err(map_closed(e));
+                }
+                segment
+            }
+        };
         metrics::histogram!("descrl_actor_segment_seconds").record(t.elapsed().as_secs_f64());
         metrics::counter!("descrl_env_steps_total")
             .increment(u64::from(segment.steps) * u64::from(segment.num_envs));
-        link.sender.send(segment).map_err(map_closed)?;
+        match labeler.as_mut() {
+            None => link.sender.send(segment).map_err(map_closed)?,
+            Some(l) => {
+                l.finish(segment);
+                for seg in l.ready(Instant::now()) {
+                    link.sender.send(seg).map_err(map_closed)?;
+                }
+            }
+        }
         credit.sent();
         for ack in link.sender.drain_acks().map_err(map_closed)? {
             if !ack.accepted {
@@ -363,6 +444,39 @@ fn session(
         }
     }
     Ok(())
+}
+
+/// The labeler's step hook, which also ships segments whose labels are complete.
+struct Shipping<'a> {
+    labeler: &'a mut Labeler,
+    sender: &'a mut dyn SegmentSender,
+    error: Option<TransportError>,
+}
+
+impl StepHook for Shipping<'_> {
+    fn before_step(
+        &mut self,
+        segment_id: u64,
+        step: usize,
+        env: &VecEnv,
+        actions: &[i64],
+    ) -> Result<(), String> {
+        self.labeler.before_step(segment_id, step, env, actions)?;
+        if self.error.is_none() {
+            let ready: Vec<Segment> = self.labeler.ready(Instant::now());
+            for seg in ready {
+                if let Err(e) = self.sender.send(seg) {
+                    self.error = Some(e);
+                    break;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn after_step(&mut self, done: &[bool]) {
+        self.labeler.after_step(done);
+    }
 }
 
 /// Segment credit (see `actor.max_segments_per_version`): each new version adds

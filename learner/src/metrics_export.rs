@@ -83,6 +83,11 @@ fn describe() {
     describe_gauge!("descrl_loss_value", "value loss of the last update");
     describe_gauge!("descrl_loss_entropy", "policy entropy of the last update");
     describe_gauge!("descrl_loss_ce", "action-description CE of the last update");
+    describe_counter!(
+        "descrl_labelled_steps_total",
+        Unit::Count,
+        "steps trained on with a teacher label (L_CE)"
+    );
     describe_gauge!(
         "descrl_episode_return_mean",
         "mean return of the last 20 episodes"

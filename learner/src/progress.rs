@@ -271,6 +271,7 @@ impl Progress {
         if let Some(ce) = stats.ce_loss {
             metrics::gauge!("descrl_loss_ce").set(ce);
         }
+        metrics::counter!("descrl_labelled_steps_total").increment(stats.labelled_steps);
         metrics::gauge!("descrl_grad_norm").set(stats.grad_norm);
         metrics::gauge!("descrl_learning_rate").set(stats.lr);
         if let Some(r) = ret {

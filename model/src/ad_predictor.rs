@@ -77,7 +77,21 @@ impl AdPredictor {
                     },
                 )
             }),
-            out: nn::linear(&p / "out", d_model, c.vocab_size, Default::default()),
+            // Small output weights: L_CE starts near ln V instead of tens of nats,
+            // so λ·CE does not swamp PPO's first updates.
+            out: nn::linear(
+                &p / "out",
+                d_model,
+                c.vocab_size,
+                nn::LinearConfig {
+                    ws_init: nn::Init::Randn {
+                        mean: 0.0,
+                        stdev: 0.01,
+                    },
+                    bs_init: Some(nn::Init::Const(0.0)),
+                    bias: true,
+                },
+            ),
             positions: sinusoidal_positions(c.max_len, d_model, p.device()),
             max_len: c.max_len,
         }

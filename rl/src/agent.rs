@@ -303,6 +303,21 @@ impl Agent {
         }
     }
 
+    /// The ADPredictor's descriptions (word ids, EOS excluded) of every sample of
+    /// `fwd`, decoded with `strategy`; None without an ADPredictor.
+    pub fn describe(
+        &self,
+        fwd: &Forward,
+        strategy: &descrl_model::decoding::DecodeStrategy,
+    ) -> Result<Option<Vec<Vec<i64>>>> {
+        match (&self.net, &fwd.policy) {
+            (Net::Nav(p), Some(out)) if p.ad_predictor.is_some() => {
+                Ok(Some(tch::no_grad(|| p.describe(out, strategy))?))
+            }
+            _ => Ok(None),
+        }
+    }
+
     /// Variables that the optimiser updates (frozen ones excluded), sorted by name.
     pub fn trainable(&self) -> Vec<(String, Tensor)> {
         self.vars

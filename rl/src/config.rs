@@ -52,6 +52,7 @@ pub struct RunConfig {
     pub actor: ActorSection,
     pub learner: LearnerSection,
     pub eval: EvalSection,
+    pub descrl: DescrlSection,
 }
 
 /// Name, seed and length of the run.
@@ -194,6 +195,66 @@ pub struct EvalSection {
     pub greedy: bool,
     /// Envs stepped together.
     pub num_envs: usize,
+}
+
+/// Which windows the teacher describes (paper §3.3).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// No descriptions: plain PPO.
+    #[default]
+    None,
+    /// P-DescRL: the past k+1 frames and actions.
+    Past,
+    /// F-DescRL: the next k+1 frames along the shortest path (oracle).
+    Future,
+    /// PF-DescRL: past and future.
+    PastFuture,
+}
+
+impl Variant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::None => "none",
+            Variant::Past => "past",
+            Variant::Future => "future",
+            Variant::PastFuture => "past_future",
+        }
+    }
+}
+
+/// The description path (paper §3.3): what windows the actors send to the teacher,
+/// how often, and how long a segment waits for its labels. λ is `ppo.ce_coef`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DescrlSection {
+    /// none, past, future, past_future.
+    pub variant: Variant,
+    /// Window of k+1 frames (paper: k+1 = 20 on SAVNav).
+    pub k: usize,
+    /// Label every this many steps of each env (1: every step).
+    pub label_stride: u32,
+    /// A finished segment waits at most this long for its labels, then ships with
+    /// the missing ones masked.
+    pub label_deadline_ms: u64,
+    /// Label requests in flight per actor; beyond this a window is not sent (masked,
+    /// counted) so the actor never waits on the teacher.
+    pub max_in_flight: usize,
+    /// The teacher's gRPC address (an actor's `--teacher` overrides it).
+    pub teacher: String,
+}
+
+impl Default for DescrlSection {
+    fn default() -> Self {
+        DescrlSection {
+            variant: Variant::None,
+            k: 9,
+            label_stride: 4,
+            label_deadline_ms: 500,
+            max_in_flight: 256,
+            teacher: "http://127.0.0.1:50061".into(),
+        }
+    }
 }
 
 impl Default for RunSection {
@@ -523,6 +584,7 @@ impl RunConfig {
         if self.env.num_scenes == 0 {
             return Err(bad("env.num_scenes", 0, "must be >= 1"));
         }
+        self.validate_descrl()?;
         if self.eval.every > 0 {
             if self.eval.episodes == 0 {
                 return Err(bad("eval.episodes", 0, "must be >= 1 when eval.every > 0"));
@@ -537,6 +599,68 @@ impl RunConfig {
                     "evaluation on episode sets needs a navigation task; use 0 for cartpole",
                 ));
             }
+        }
+        Ok(())
+    }
+}
+
+impl RunConfig {
+    /// With a description variant: a navigation policy with an ADPredictor, λ > 0,
+    /// and the RGB, depth and semantic sensors the teacher reads.
+    fn validate_descrl(&self) -> Result<(), ConfigError> {
+        let d = &self.descrl;
+        if d.variant == Variant::None {
+            return Ok(());
+        }
+        let v = d.variant.name();
+        if self.model.kind != "policy" {
+            return Err(bad(
+                "descrl.variant",
+                v,
+                "needs model.kind = policy (descriptions are of navigation)",
+            ));
+        }
+        if !self.policy_config()?.ad_predictor.enabled {
+            return Err(bad(
+                "descrl.variant",
+                v,
+                "needs model.preset_overrides.ad_predictor.enabled = true",
+            ));
+        }
+        if self.ppo.ce_coef <= 0.0 {
+            return Err(bad(
+                "descrl.variant",
+                v,
+                "needs ppo.ce_coef (λ) > 0, e.g. 0.1 as in the paper",
+            ));
+        }
+        let s = &self.env.obs.sensors;
+        if !(s.rgb && s.depth && s.semantic) {
+            return Err(bad(
+                "descrl.variant",
+                v,
+                "needs env.obs.sensors rgb, depth and semantic on (the teacher's frames)",
+            ));
+        }
+        if !(1..=63).contains(&d.k) {
+            return Err(bad(
+                "descrl.k",
+                d.k,
+                "must lie in 1..=63 (window of k+1 frames)",
+            ));
+        }
+        if d.label_stride == 0 {
+            return Err(bad("descrl.label_stride", 0, "must be >= 1"));
+        }
+        if d.max_in_flight == 0 {
+            return Err(bad("descrl.max_in_flight", 0, "must be >= 1"));
+        }
+        if !(d.teacher.starts_with("http://") || d.teacher.starts_with("https://")) {
+            return Err(bad(
+                "descrl.teacher",
+                &d.teacher,
+                "must be an http:// or https:// address",
+            ));
         }
         Ok(())
     }

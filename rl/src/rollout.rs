@@ -31,6 +31,8 @@ pub enum RolloutError {
     Tensor(#[from] TensorError),
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
+    #[error("step hook: {0}")]
+    Hook(String),
 }
 
 type Result<T> = std::result::Result<T, RolloutError>;
@@ -109,6 +111,17 @@ pub fn act(
     greedy: bool,
     rng: &mut SimRng,
 ) -> Result<Acted> {
+    act_with_forward(agent, obs, state, greedy, rng).map(|(a, _)| a)
+}
+
+/// [`act`], also returning the network's output (for the ADPredictor's descriptions).
+pub fn act_with_forward(
+    agent: &Agent,
+    obs: &ObsBatch,
+    state: Option<&Tensor>,
+    greedy: bool,
+    rng: &mut SimRng,
+) -> Result<(Acted, crate::agent::Forward)> {
     tch::no_grad(|| {
         let t = ObsTensors::from_batch(obs, agent.device())?;
         let t = ObsTensors {
@@ -145,12 +158,16 @@ pub fn act(
             actions.push(i as i64);
             log_probs.push(row[i]);
         }
-        Ok(Acted {
-            actions,
-            log_probs,
-            values,
-            hidden: fwd.hidden,
-        })
+        let hidden = fwd.hidden.as_ref().map(|h| h.shallow_clone());
+        Ok((
+            Acted {
+                actions,
+                log_probs,
+                values,
+                hidden,
+            },
+            fwd,
+        ))
     })
 }
 
@@ -161,6 +178,21 @@ pub fn reset_done(state: &Tensor, done: &[bool]) -> Tensor {
         .to_device(state.device())
         .view([1, -1, 1]);
     state * keep
+}
+
+/// Sees every step of a rollout (the actor's description windows hang on this).
+pub trait StepHook {
+    /// Before the envs step: `env.obs()` is what the policy saw at step `step` of
+    /// segment `segment_id`, `actions` what it chose.
+    fn before_step(
+        &mut self,
+        segment_id: u64,
+        step: usize,
+        env: &VecEnv,
+        actions: &[i64],
+    ) -> std::result::Result<(), String>;
+    /// After the envs stepped: `done[i]` when env i's episode ended on that action.
+    fn after_step(&mut self, done: &[bool]);
 }
 
 /// The actor's rollout state over its vector env.
@@ -216,6 +248,17 @@ impl Collector {
         actor_id: u64,
         policy_version: u64,
     ) -> Result<Segment> {
+        self.collect_with(agent, actor_id, policy_version, None)
+    }
+
+    /// [`Collector::collect`], with `hook` called around every step.
+    pub fn collect_with(
+        &mut self,
+        agent: &Agent,
+        actor_id: u64,
+        policy_version: u64,
+        mut hook: Option<&mut dyn StepHook>,
+    ) -> Result<Segment> {
         let t_len = self.steps as usize;
         let n = self.env.num_envs();
         let initial_state = match &self.state {
@@ -256,6 +299,10 @@ impl Collector {
                 false,
                 &mut self.rng,
             )?;
+            if let Some(h) = hook.as_mut() {
+                h.before_step(self.next_segment_id, step, &self.env, &acted.actions)
+                    .map_err(RolloutError::Hook)?;
+            }
             let out = self.env.step(&acted.actions)?;
             let mut done = vec![false; n];
             for (i, d) in done.iter_mut().enumerate() {
@@ -287,6 +334,9 @@ impl Collector {
             log_probs.extend_from_slice(&acted.log_probs);
             values.extend_from_slice(&acted.values);
             self.state = acted.hidden.map(|h| reset_done(&h, &done));
+            if let Some(h) = hook.as_mut() {
+                h.after_step(&done);
+            }
         }
         self.env_steps += (t_len * n) as u64;
         let boot = act(

@@ -282,6 +282,10 @@ impl NavEnv {
         self
     }
 
+    /// The scene's sensors, when the env renders views.
+    pub fn sensors(&self) -> Option<&Arc<SceneSensors>> {
+        self.sensors.as_ref()
+    }
     pub fn episode(&self) -> &Episode {
         &self.episode
     }

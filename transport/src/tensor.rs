@@ -318,6 +318,34 @@ pub(crate) fn with_field(e: TensorError, name: &str) -> TensorError {
     }
 }
 
+/// Packs frames into an `ObservationWindow` (what an actor or a test sends to the
+/// teacher): `n` frames of `resolution` px — `rgb` u8 [n, R, R, 3], `depth` f32
+/// [n, R, R, 1], `semantic` u8 [n, R, R] — with `n` = the number of actions.
+pub fn observation_window(
+    resolution: usize,
+    rgb: &[u8],
+    depth: &[f32],
+    semantic: &[u8],
+    actions: &[i64],
+    mode: descrl_proto::v1::WindowMode,
+) -> Result<descrl_proto::v1::ObservationWindow, TensorError> {
+    let (n, r) = (actions.len(), resolution);
+    let named = |name: &str, t| NamedTensor {
+        name: name.into(),
+        tensor: Some(t),
+    };
+    Ok(descrl_proto::v1::ObservationWindow {
+        frames: vec![
+            named("rgb", from_u8(&[n, r, r, 3], rgb)?),
+            named("depth", from_f32(&[n, r, r, 1], depth)?),
+            named("semantic", from_u8(&[n, r, r], semantic)?),
+        ],
+        actions: Some(from_i64(&[n], actions)?),
+        mode: mode as i32,
+        frame_mask: None,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -186,32 +186,7 @@ pub fn decode(w: &ObservationWindow, spec: WindowSpec) -> Result<Window, String>
     })
 }
 
-/// Packs frames into an `ObservationWindow` (what an actor or a test sends): `n`
-/// frames of `resolution` px, `n` = the number of actions.
-pub fn encode(
-    resolution: usize,
-    rgb: &[u8],
-    depth: &[f32],
-    semantic: &[u8],
-    actions: &[i64],
-    mode: WindowMode,
-) -> Result<ObservationWindow, tensor::TensorError> {
-    let (n, r) = (actions.len(), resolution);
-    let named = |name: &str, t| NamedTensor {
-        name: name.into(),
-        tensor: Some(t),
-    };
-    Ok(ObservationWindow {
-        frames: vec![
-            named("rgb", tensor::from_u8(&[n, r, r, 3], rgb)?),
-            named("depth", tensor::from_f32(&[n, r, r, 1], depth)?),
-            named("semantic", tensor::from_u8(&[n, r, r], semantic)?),
-        ],
-        actions: Some(tensor::from_i64(&[n], actions)?),
-        mode: mode as i32,
-        frame_mask: None,
-    })
-}
+pub use descrl_transport::tensor::observation_window as encode;
 
 /// Windows stacked into the ADGenerator's layout on `device`, padded to the longest
 /// with the mask false after each window's frames.

@@ -1,0 +1,550 @@
+//! Description windows and their labels (paper §3.3, DESIGN §2).
+//!
+//! Per env a ring of the last k+1 frames (RGB, depth, semantic) and actions is kept:
+//! one frame is written per step in place, nothing shifts. Every `label_stride`-th
+//! step the window is sent to the teacher:
+//! - past (P-DescRL): the ring's frames V_{t-k..t} (fewer after an episode start);
+//! - future (F-DescRL): V_t and the next k frames along the oracle's shortest path,
+//!   rendered from the scene without touching the episode;
+//! - past-future (PF): V_{t-k..t+k}.
+//!
+//! A finished segment waits for its labels at most `label_deadline_ms`, then ships
+//! with what came; missing labels stay masked. Everything that can go wrong with a
+//! label is counted by reason (`descrl_actor_labels_total{outcome}`).
+
+use std::collections::{HashMap, VecDeque};
+use std::time::{Duration, Instant};
+
+use descrl_proto::v1::{LabelRequest, LabelResponse, LabelSlots, Segment, WindowMode};
+use descrl_rl::config::{DescrlSection, Variant};
+use descrl_rl::rollout::StepHook;
+use descrl_sim::graph::Action;
+use descrl_sim::obs::{Buffer, ObsSpec};
+use descrl_sim::oracle::lookahead;
+use descrl_sim::render::ViewMut;
+use descrl_sim::vec_env::VecEnv;
+use descrl_transport::tensor::{from_i64, from_u8, observation_window};
+
+use crate::teacher_link::{NotSent, TeacherLink};
+
+/// What becomes of label requests, for the summary line and the metrics.
+#[derive(Debug, Default, Clone)]
+pub struct LabelStats {
+    pub requested: u64,
+    pub labelled: u64,
+    /// The teacher answered with an error (e.g. a window it cannot read).
+    pub failed: u64,
+    /// Not sent: no stream to the teacher.
+    pub unavailable: u64,
+    /// Not sent: too many in flight.
+    pub busy: u64,
+    /// Sent, but the segment shipped (deadline) before the answer.
+    pub timed_out: u64,
+    /// Answers for segments already shipped.
+    pub late: u64,
+    /// Seconds each segment waited for its labels after its last step.
+    pub waits: Vec<f64>,
+}
+
+impl LabelStats {
+    /// p50 and p99 of the waits, in milliseconds.
+    pub fn wait_percentiles_ms(&self) -> (f64, f64) {
+        let mut w = self.waits.clone();
+        if w.is_empty() {
+            return (0.0, 0.0);
+        }
+        w.sort_by(f64::total_cmp);
+        let at = |q: f64| w[((w.len() - 1) as f64 * q).round() as usize] * 1e3;
+        (at(0.5), at(0.99))
+    }
+}
+
+fn count(outcome: &'static str) {
+    metrics::counter!("descrl_actor_labels_total", "outcome" => outcome).increment(1);
+}
+
+/// The last `w` frames of one env, written in place.
+struct Ring {
+    w: usize,
+    px: usize,
+    rgb: Vec<u8>,
+    depth: Vec<f32>,
+    semantic: Vec<u8>,
+    actions: Vec<i64>,
+    /// Slot the next frame goes to.
+    next: usize,
+    /// Frames since the episode began, at most `w`.
+    len: usize,
+}
+
+impl Ring {
+    fn new(w: usize, px: usize) -> Ring {
+        Ring {
+            w,
+            px,
+            rgb: vec![0; w * px * 3],
+            depth: vec![0.0; w * px],
+            semantic: vec![0; w * px],
+            actions: vec![0; w],
+            next: 0,
+            len: 0,
+        }
+    }
+
+    fn push(&mut self, rgb: &[u8], depth: &[f32], semantic: &[u8], action: i64) {
+        let (s, px) = (self.next, self.px);
+        self.rgb[s * px * 3..(s + 1) * px * 3].copy_from_slice(rgb);
+        self.depth[s * px..(s + 1) * px].copy_from_slice(depth);
+        self.semantic[s * px..(s + 1) * px].copy_from_slice(semantic);
+        self.actions[s] = action;
+        self.next = (s + 1) % self.w;
+        self.len = (self.len + 1).min(self.w);
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    /// Appends the frames oldest first.
+    fn copy_into(&self, out: &mut Frames) {
+        let px = self.px;
+        for j in 0..self.len {
+            let s = (self.next + self.w - self.len + j) % self.w;
+            out.rgb
+                .extend_from_slice(&self.rgb[s * px * 3..(s + 1) * px * 3]);
+            out.depth
+                .extend_from_slice(&self.depth[s * px..(s + 1) * px]);
+            out.semantic
+                .extend_from_slice(&self.semantic[s * px..(s + 1) * px]);
+            out.actions.push(self.actions[s]);
+        }
+    }
+}
+
+/// A window being put together.
+#[derive(Default)]
+struct Frames {
+    rgb: Vec<u8>,
+    depth: Vec<f32>,
+    semantic: Vec<u8>,
+    actions: Vec<i64>,
+}
+
+impl Frames {
+    fn clear(&mut self) {
+        self.rgb.clear();
+        self.depth.clear();
+        self.semantic.clear();
+        self.actions.clear();
+    }
+}
+
+/// Labels of one segment as they come in: `[T, N, L]`.
+struct Slots {
+    ids: Vec<i64>,
+    mask: Vec<u8>,
+    /// Requests sent and not answered yet.
+    outstanding: usize,
+}
+
+struct Finished {
+    segment: Segment,
+    at: Instant,
+}
+
+/// Where the frames of the observation live.
+struct Fields {
+    rgb: usize,
+    depth: usize,
+    semantic: usize,
+    resolution: usize,
+}
+
+/// Windows, requests and label slots of one actor.
+pub struct Labeler {
+    variant: Variant,
+    k: usize,
+    stride: usize,
+    deadline: Duration,
+    max_in_flight: usize,
+    /// L and the vocabulary size of the ADPredictor.
+    max_len: usize,
+    vocab: i64,
+    steps: usize,
+    num_envs: usize,
+    fields: Fields,
+    rings: Vec<Ring>,
+    scratch: Frames,
+    link: TeacherLink,
+    actor_id: u64,
+    next_request: u64,
+    /// Request id → (segment id, step, env).
+    in_flight: HashMap<u64, (u64, usize, usize)>,
+    slots: HashMap<u64, Slots>,
+    finished: VecDeque<Finished>,
+    pub stats: LabelStats,
+    warned: u32,
+}
+
+impl Labeler {
+    /// For an actor stepping `num_envs` envs with observations `spec`, T = `steps`,
+    /// an ADPredictor of `max_len` tokens over `vocab` words.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        c: &DescrlSection,
+        spec: &ObsSpec,
+        steps: u32,
+        num_envs: usize,
+        max_len: usize,
+        vocab: i64,
+        link: TeacherLink,
+    ) -> anyhow::Result<Labeler> {
+        let find = |name: &str| {
+            spec.fields
+                .iter()
+                .position(|f| f.name == name)
+                .ok_or_else(|| anyhow::anyhow!("descrl: the observation has no `{name}` field (needed for the teacher's windows)"))
+        };
+        let fields = Fields {
+            rgb: find("rgb")?,
+            depth: find("depth")?,
+            semantic: find("semantic")?,
+            resolution: spec.fields[find("rgb")?].shape[0],
+        };
+        let px = fields.resolution * fields.resolution;
+        Ok(Labeler {
+            variant: c.variant,
+            k: c.k,
+            stride: c.label_stride as usize,
+            deadline: Duration::from_millis(c.label_deadline_ms),
+            max_in_flight: c.max_in_flight,
+            max_len,
+            vocab,
+            steps: steps as usize,
+            num_envs,
+            fields,
+            rings: (0..num_envs).map(|_| Ring::new(c.k + 1, px)).collect(),
+            scratch: Frames::default(),
+            link,
+            actor_id: 0,
+            next_request: 0,
+            in_flight: HashMap::new(),
+            slots: HashMap::new(),
+            finished: VecDeque::new(),
+            stats: LabelStats::default(),
+            warned: 0,
+        })
+    }
+
+    /// A new session with the learner: segments not shipped are dropped (their actor
+    /// id is gone), windows start afresh.
+    pub fn reset(&mut self, actor_id: u64) {
+        self.actor_id = actor_id;
+        self.in_flight.clear();
+        self.slots.clear();
+        self.finished.clear();
+        for r in &mut self.rings {
+            r.clear();
+        }
+    }
+
+    /// Segments waiting for labels.
+    pub fn waiting(&self) -> usize {
+        self.finished.len()
+    }
+
+    /// A segment has its last step: it waits for its labels from now.
+    pub fn finish(&mut self, segment: Segment) {
+        self.finished.push_back(Finished {
+            segment,
+            at: Instant::now(),
+        });
+    }
+
+    /// Segments whose labels are all in or whose deadline has passed, oldest first,
+    /// with their label slots filled.
+    pub fn ready(&mut self, now: Instant) -> Vec<Segment> {
+        self.absorb();
+        let mut out = Vec::new();
+        while let Some(f) = self.finished.front() {
+            let id = f.segment.segment_id;
+            let outstanding = self.slots.get(&id).map_or(0, |s| s.outstanding);
+            if outstanding > 0 && now.duration_since(f.at) < self.deadline {
+                break;
+            }
+            let mut f = self.finished.pop_front().expect("front exists");
+            self.stats
+                .waits
+                .push(now.duration_since(f.at).as_secs_f64());
+            metrics::histogram!("descrl_actor_label_wait_seconds")
+                .record(now.duration_since(f.at).as_secs_f64());
+            if outstanding > 0 {
+                self.stats.timed_out += outstanding as u64;
+                metrics::counter!("descrl_actor_labels_total", "outcome" => "timed_out")
+                    .increment(outstanding as u64);
+                self.in_flight.retain(|_, (s, _, _)| *s != id);
+            }
+            if let Some(s) = self.slots.remove(&id) {
+                f.segment.labels = self.slots_to_wire(s);
+            }
+            out.push(f.segment);
+        }
+        out
+    }
+
+    fn slots_to_wire(&self, s: Slots) -> Option<LabelSlots> {
+        let shape = [self.steps, self.num_envs, self.max_len];
+        Some(LabelSlots {
+            token_ids: Some(from_i64(&shape, &s.ids).ok()?),
+            mask: Some(from_u8(&shape, &s.mask).ok()?),
+            soft_ids: None,
+            soft_probs: None,
+        })
+    }
+
+    /// Takes in the answers that have come.
+    fn absorb(&mut self) {
+        let answers: Vec<LabelResponse> = self.link.drain().collect();
+        for a in answers {
+            self.answer(a);
+        }
+    }
+
+    fn answer(&mut self, a: LabelResponse) {
+        let Some((seg, step, env)) = self.in_flight.remove(&a.request_id) else {
+            self.stats.late += 1;
+            count("late");
+            return;
+        };
+        let Some(slots) = self.slots.get_mut(&seg) else {
+            self.stats.late += 1;
+            count("late");
+            return;
+        };
+        slots.outstanding -= 1;
+        let tokens = match (a.ok, a.description) {
+            (true, Some(d)) => d.token_ids,
+            (_, _) => {
+                self.fail(&format!("the teacher refused a window: {}", a.error));
+                return;
+            }
+        };
+        if let Some(bad) = tokens.iter().find(|&&t| t < 0 || t >= self.vocab) {
+            self.fail(&format!(
+                "token id {bad} outside the ADPredictor's vocabulary of {} (is the teacher's vocabulary the project's?)",
+                self.vocab
+            ));
+            return;
+        }
+        let l = self.max_len;
+        let at = (step * self.num_envs + env) * l;
+        for (j, &t) in tokens.iter().take(l).enumerate() {
+            slots.ids[at + j] = t;
+            slots.mask[at + j] = 1;
+        }
+        self.stats.labelled += 1;
+        count("ok");
+    }
+
+    fn fail(&mut self, why: &str) {
+        self.stats.failed += 1;
+        count("failed");
+        if self.warned < 5 {
+            self.warned += 1;
+            tracing::warn!(reason = %why, "label failed; the step stays masked");
+        }
+    }
+
+    /// Sends env `i`'s window for `step` of segment `seg`.
+    fn request(&mut self, seg: u64, step: usize, env: usize, vec: &VecEnv) -> Result<(), String> {
+        self.stats.requested += 1;
+        if !self.link.connected() {
+            self.stats.unavailable += 1;
+            count("unavailable");
+            return Ok(());
+        }
+        if self.in_flight.len() >= self.max_in_flight {
+            self.stats.busy += 1;
+            count("busy");
+            return Ok(());
+        }
+        let mut frames = std::mem::take(&mut self.scratch);
+        frames.clear();
+        let mode = match self.variant {
+            Variant::Past => {
+                self.rings[env].copy_into(&mut frames);
+                WindowMode::Past
+            }
+            Variant::Future => {
+                self.future_into(env, vec, &mut frames, false)?;
+                WindowMode::Future
+            }
+            Variant::PastFuture => {
+                self.rings[env].copy_into(&mut frames);
+                self.future_into(env, vec, &mut frames, true)?;
+                WindowMode::PastFuture
+            }
+            Variant::None => return Ok(()),
+        };
+        let window = observation_window(
+            self.fields.resolution,
+            &frames.rgb,
+            &frames.depth,
+            &frames.semantic,
+            &frames.actions,
+            mode,
+        )
+        .map_err(|e| e.to_string())?;
+        self.scratch = frames;
+        let id = self.next_request;
+        self.next_request += 1;
+        let req = LabelRequest {
+            request_id: id,
+            actor_id: self.actor_id,
+            segment_id: seg,
+            step: step as u32,
+            env: env as u32,
+            window: Some(window),
+            soft_top_k: 0,
+        };
+        match self.link.try_send(req) {
+            Ok(()) => {
+                self.in_flight.insert(id, (seg, step, env));
+                if let Some(s) = self.slots.get_mut(&seg) {
+                    s.outstanding += 1;
+                }
+            }
+            Err(NotSent::Unavailable) => {
+                self.stats.unavailable += 1;
+                count("unavailable");
+            }
+            Err(NotSent::Busy) => {
+                self.stats.busy += 1;
+                count("busy");
+            }
+        }
+        Ok(())
+    }
+
+    /// Appends V_t (unless `after_now`) and the next frames along the oracle's path,
+    /// k+1 frames in all (fewer when the path ends), with the oracle's actions.
+    fn future_into(
+        &self,
+        env: usize,
+        vec: &VecEnv,
+        out: &mut Frames,
+        after_now: bool,
+    ) -> Result<(), String> {
+        let nav = vec
+            .nav_env(env)
+            .ok_or("descrl.variant future needs a navigation task")?;
+        let sensors = nav
+            .sensors()
+            .ok_or("descrl.variant future needs the camera sensors on")?;
+        let now = nav.state();
+        let path = lookahead(&nav.scene().graph, nav.distances(), now, self.k);
+        // (state, action taken there): now with the first move, then each state
+        // reached with the move after it; the last one STOP or the window's end.
+        let mut states = vec![now];
+        states.extend(path.iter().map(|(_, s)| *s));
+        let mut actions: Vec<i64> = path.iter().map(|(a, _)| *a as i64).collect();
+        actions.push(Action::Stop as i64);
+        let px = self.fields.resolution * self.fields.resolution;
+        let skip = usize::from(after_now);
+        for (s, a) in states.iter().zip(&actions).take(self.k + 1).skip(skip) {
+            let (r0, d0, s0) = (out.rgb.len(), out.depth.len(), out.semantic.len());
+            out.rgb.resize(r0 + px * 3, 0);
+            out.depth.resize(d0 + px, 0.0);
+            out.semantic.resize(s0 + px, 0);
+            sensors
+                .view(
+                    nav.scene(),
+                    *s,
+                    ViewMut {
+                        rgb: Some(&mut out.rgb[r0..]),
+                        depth: Some(&mut out.depth[d0..]),
+                        semantic: Some(&mut out.semantic[s0..]),
+                    },
+                )
+                .map_err(|e| e.to_string())?;
+            out.actions.push(*a);
+        }
+        Ok(())
+    }
+}
+
+impl StepHook for Labeler {
+    fn before_step(
+        &mut self,
+        segment_id: u64,
+        step: usize,
+        env: &VecEnv,
+        actions: &[i64],
+    ) -> Result<(), String> {
+        self.absorb();
+        let (t, n, l) = (self.steps, self.num_envs, self.max_len);
+        self.slots.entry(segment_id).or_insert_with(|| Slots {
+            ids: vec![0; t * n * l],
+            mask: vec![0; t * n * l],
+            outstanding: 0,
+        });
+        let obs = env.obs();
+        let px = self.fields.resolution * self.fields.resolution;
+        let (Buffer::U8(rgb), Buffer::F32(depth), Buffer::U8(sem)) = (
+            &obs.buffers[self.fields.rgb],
+            &obs.buffers[self.fields.depth],
+            &obs.buffers[self.fields.semantic],
+        ) else {
+            return Err("descrl: rgb must be u8, depth f32 and semantic u8".into());
+        };
+        for (i, ring) in self.rings.iter_mut().enumerate() {
+            ring.push(
+                &rgb[i * px * 3..(i + 1) * px * 3],
+                &depth[i * px..(i + 1) * px],
+                &sem[i * px..(i + 1) * px],
+                actions[i],
+            );
+        }
+        if step.is_multiple_of(self.stride) {
+            for i in 0..self.num_envs {
+                self.request(segment_id, step, i, env)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn after_step(&mut self, done: &[bool]) {
+        for (r, &d) in self.rings.iter_mut().zip(done) {
+            if d {
+                r.clear();
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ring_keeps_the_last_w_frames_oldest_first() {
+        let mut r = Ring::new(3, 1);
+        let mut f = Frames::default();
+        for a in 0..5i64 {
+            r.push(&[a as u8; 3], &[a as f32], &[a as u8], a);
+        }
+        r.copy_into(&mut f);
+        assert_eq!(f.actions, vec![2, 3, 4]);
+        assert_eq!(f.depth, vec![2.0, 3.0, 4.0]);
+        assert_eq!(f.rgb, vec![2, 2, 2, 3, 3, 3, 4, 4, 4]);
+        r.clear();
+        r.push(&[9; 3], &[9.0], &[9], 9);
+        f.clear();
+        r.copy_into(&mut f);
+        assert_eq!(
+            f.actions,
+            vec![9],
+            "an episode start forgets the old frames"
+        );
+    }
+}

@@ -1,0 +1,146 @@
+//! The description path end to end: a learner on the P-DescRL config, an actor and
+//! the teacher serving the shipped ADGenerator. Labels reach the learner and L_CE is
+//! trained; the teacher killed mid-run leaves actor and learner going (labels masked
+//! and counted); labelling resumes when it comes back on the same port.
+
+use std::path::Path;
+use std::time::Duration;
+
+use descrl_e2e::{
+    actor, bin, free_port, metric_value, repo_root, scrape, wait_until, Learner, Service,
+};
+
+fn teacher(port: u16, dir: &Path) -> Service {
+    let args: Vec<String> = vec![
+        "serve".into(),
+        "--addr".into(),
+        format!("127.0.0.1:{port}"),
+        "--checkpoint".into(),
+        repo_root().join("models/adgen-tiny").display().to_string(),
+        "--max-delay-ms".into(),
+        "2".into(),
+    ];
+    let log = dir.join(format!("teacher-{}.log", free_port()));
+    let t = Service::start("teacher", &bin("descrl-teacher"), &args, log);
+    assert!(
+        descrl_e2e::wait_port(port, Duration::from_secs(60)),
+        "the teacher did not listen on {port}:\n{}",
+        t.log_text()
+    );
+    t
+}
+
+fn labels(actor_metrics: u16, outcome: &str) -> f64 {
+    metric_value(
+        &scrape(actor_metrics),
+        "descrl_actor_labels_total",
+        &format!("outcome=\"{outcome}\""),
+    )
+    .unwrap_or(0.0)
+}
+
+fn labelled_steps(learner: &Learner) -> f64 {
+    metric_value(&learner.metrics(), "descrl_labelled_steps_total", "").unwrap_or(0.0)
+}
+
+fn updates(learner: &Learner) -> f64 {
+    metric_value(&learner.metrics(), "descrl_updates_total", "").unwrap_or(0.0)
+}
+
+#[test]
+fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let tport = free_port();
+    let mut teacher_proc = teacher(tport, dir.path());
+    let learner = Learner::start(
+        &repo_root().join("configs/pdescrl-tiny.toml"),
+        dir.path(),
+        &[
+            "--no-shm",
+            "--total-env-steps",
+            "100000000",
+            "--set",
+            "actor.num_envs=2",
+            "--set",
+            "actor.segment_steps=16",
+            "--set",
+            "actor.max_segments_per_version=0",
+            "--set",
+            "learner.segments_per_update=1",
+            "--set",
+            "learner.checkpoint_every=0",
+            "--set",
+            "ppo.minibatches=1",
+            "--set",
+            "ppo.epochs=1",
+            "--set",
+            "eval.every=0",
+            "--set",
+            "env.num_scenes=4",
+            "--set",
+            "descrl.label_stride=2",
+            "--set",
+            "descrl.label_deadline_ms=3000",
+        ],
+        None,
+    );
+    let ametrics = free_port();
+    let teacher_url = format!("http://127.0.0.1:{tport}");
+    let a = actor(
+        learner.port,
+        "grpc",
+        0,
+        dir.path(),
+        &[
+            "--teacher",
+            &teacher_url,
+            "--metrics-addr",
+            &format!("127.0.0.1:{ametrics}"),
+        ],
+    );
+    // Labels come back and the learner trains on them.
+    assert!(
+        wait_until(Duration::from_secs(240), || labelled_steps(&learner)
+            >= 40.0),
+        "no labelled steps reached the learner:\nlearner:\n{}\nactor:\n{}\nteacher:\n{}",
+        learner.service.log_text(),
+        a.log_text(),
+        teacher_proc.log_text()
+    );
+    assert!(labels(ametrics, "ok") >= 40.0);
+    let ce = metric_value(&learner.metrics(), "descrl_loss_ce", "").expect("an L_CE gauge");
+    assert!(ce.is_finite() && ce > 0.0, "L_CE = {ce}");
+
+    // The teacher dies: actor and learner go on; the actor counts what it cannot get.
+    teacher_proc.signal("KILL");
+    let _ = teacher_proc.wait_timeout(Duration::from_secs(10));
+    let before = updates(&learner);
+    assert!(
+        wait_until(Duration::from_secs(240), || updates(&learner)
+            >= before + 5.0
+            && labels(ametrics, "unavailable") >= 10.0),
+        "training or counting stopped without the teacher:\nlearner:\n{}\nactor:\n{}",
+        learner.service.log_text(),
+        a.log_text()
+    );
+    let ok_before = labels(ametrics, "ok");
+
+    // It comes back on the same port: labelling resumes.
+    let _teacher_again = teacher(tport, dir.path());
+    assert!(
+        wait_until(Duration::from_secs(240), || labels(ametrics, "ok")
+            >= ok_before + 20.0),
+        "labelling did not resume:\nactor:\n{}",
+        a.log_text()
+    );
+    assert!(
+        metric_value(
+            &scrape(ametrics),
+            "descrl_actor_teacher_reconnects_total",
+            ""
+        )
+        .is_some_and(|v| v >= 1.0),
+        "{}",
+        scrape(ametrics)
+    );
+}
