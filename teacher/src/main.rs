@@ -60,9 +60,35 @@ struct BenchArgs {
 
 #[derive(clap::Args)]
 struct ServeArgs {
-    /// Backend: adgen (the phase-1 ADGenerator).
-    #[arg(long, default_value = "adgen", value_parser = ["adgen"])]
+    /// Backend: adgen (the phase-1 ADGenerator) or vlm (an OpenAI-compatible
+    /// chat-completions endpoint, --vlm-url / --vlm-model).
+    #[arg(long, default_value = "adgen", value_parser = ["adgen", "vlm"])]
     backend: String,
+    /// vlm: base URL of the API, e.g. http://127.0.0.1:8080/v1.
+    #[arg(long)]
+    vlm_url: Option<String>,
+    /// vlm: the `model` of each request.
+    #[arg(long)]
+    vlm_model: Option<String>,
+    /// vlm: environment variable that holds the API key (sent as a Bearer token).
+    #[arg(long)]
+    vlm_api_key_env: Option<String>,
+    /// vlm: what the model sees: images (PNG parts; needs a vision model) or
+    /// scene-text (a text account of each frame; any LLM).
+    #[arg(long, default_value = "images", value_parser = ["images", "scene-text"])]
+    vlm_input: String,
+    /// vlm: `max_tokens` per request.
+    #[arg(long, default_value_t = 48)]
+    vlm_max_tokens: u32,
+    /// vlm: requests in flight at once.
+    #[arg(long, default_value_t = 8)]
+    vlm_concurrency: usize,
+    /// vlm: limit on one HTTP attempt, in seconds.
+    #[arg(long, default_value_t = 30.0)]
+    vlm_timeout_s: f64,
+    /// vlm: side of the frames the actors send, in pixels.
+    #[arg(long, default_value_t = 32)]
+    frame_size: usize,
     /// ADGenerator checkpoint directory (from train-generator).
     #[arg(long, default_value = "models/adgen-tiny")]
     checkpoint: PathBuf,
@@ -90,6 +116,27 @@ struct ServeArgs {
     /// Torch intra-op threads.
     #[arg(long, default_value_t = 1)]
     threads: i32,
+}
+
+/// The endpoint config of `--backend vlm`, checked.
+fn vlm_config(a: &ServeArgs) -> anyhow::Result<descrl_teacher::vlm::VlmConfig> {
+    use descrl_teacher::vlm::{InputMode, VlmConfig};
+    let (Some(url), Some(model)) = (&a.vlm_url, &a.vlm_model) else {
+        anyhow::bail!("--backend vlm needs --vlm-url URL and --vlm-model NAME");
+    };
+    let mut c = VlmConfig::new(url.clone(), model.clone());
+    c.api_key_env = a.vlm_api_key_env.clone();
+    c.input_mode = match a.vlm_input.as_str() {
+        "scene-text" => InputMode::SceneText,
+        _ => InputMode::Images,
+    };
+    c.max_tokens = a.vlm_max_tokens;
+    c.max_concurrency = a.vlm_concurrency;
+    c.timeout_s = a.vlm_timeout_s;
+    c.frame_height = a.frame_size;
+    c.frame_width = a.frame_size;
+    c.validate()?;
+    Ok(c)
 }
 
 fn serve(a: &ServeArgs) -> anyhow::Result<()> {
@@ -120,17 +167,26 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
         queue: a.queue,
         cache_entries: a.cache,
     };
-    let batcher = batcher::Batcher::start(config, move || {
-        tch::set_num_threads(threads);
-        AdgenBackend::load(&dir, device)
-            .with_context(|| format!("the ADGenerator checkpoint {}", dir.display()))
-    })?;
+    let batcher = match a.backend.as_str() {
+        "vlm" => {
+            let vc = vlm_config(a)?;
+            batcher::Batcher::start(config, move || {
+                descrl_teacher::service::vlm_backend::VlmBackend::new(vc)
+            })?
+        }
+        _ => batcher::Batcher::start(config, move || {
+            tch::set_num_threads(threads);
+            AdgenBackend::load(&dir, device)
+                .with_context(|| format!("the ADGenerator checkpoint {}", dir.display()))
+        })?,
+    };
     let spec = batcher.spec();
+    let worker = batcher.clone();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()?;
-    runtime.block_on(async move {
+    let served = runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(a.addr)
             .await
             .with_context(|| format!("cannot listen on {}", a.addr))?;
@@ -163,7 +219,9 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
             )
             .await?;
         anyhow::Ok(())
-    })
+    });
+    worker.shutdown();
+    served
 }
 
 #[derive(clap::Args)]

@@ -249,5 +249,99 @@ async fn llama_server_labels_scene_text_windows_with_soft_targets() {
     assert!(s.failures_of(FailureReason::Http5xx) + s.failures_of(FailureReason::Http4xx) >= 1);
     assert_eq!((s.labels, s.dropped), (0, 1));
 
+    service_backend_labels_actor_windows(&server).await;
     server.stop().await;
+}
+
+/// The same server behind the Teacher service (what `descrl-teacher serve --backend
+/// vlm --vlm-input scene-text` runs): actor-style windows of RGB, depth and semantic
+/// frames become scene-text accounts; answers come back as `w_1 .. EOS` in the
+/// project vocabulary with soft targets.
+async fn service_backend_labels_actor_windows(server: &LlamaServer) {
+    use descrl_model::decoding::DecodeStrategy;
+    use descrl_proto::v1::WindowMode;
+    use descrl_sim::category::Category;
+    use descrl_teacher::service::batcher::{Batcher, BatcherConfig};
+    use descrl_teacher::service::vlm_backend::VlmBackend;
+    use descrl_teacher::service::window;
+
+    let r = 32;
+    let vc = VlmConfig {
+        frame_height: r,
+        frame_width: r,
+        ..config(server.url(), InputMode::SceneText)
+    };
+    let batcher = Batcher::start(
+        BatcherConfig {
+            max_batch: 4,
+            max_delay: Duration::from_millis(5),
+            queue: 16,
+            cache_entries: 16,
+        },
+        move || VlmBackend::new(vc),
+    )
+    .expect("the vlm backend starts");
+    assert_eq!(batcher.backend(), "vlm:gemma3-270m");
+    // Three frames: a chair on the left, coming closer; a bed on the right.
+    let (n, px) = (3, r * r);
+    let mut semantic = vec![0u8; n * px];
+    let mut depth = vec![0.8f32; n * px];
+    let chair = Category::from_name("chair").unwrap().semantic_id();
+    let bed = Category::from_name("bed").unwrap().semantic_id();
+    for f in 0..n {
+        for y in 8..24 {
+            for x in 0..8 {
+                semantic[f * px + y * r + x] = chair;
+                depth[f * px + y * r + x] = 0.3 - 0.1 * f as f32;
+            }
+            for x in 26..32 {
+                semantic[f * px + y * r + x] = bed;
+                depth[f * px + y * r + x] = 0.4;
+            }
+        }
+    }
+    let rgb = vec![90u8; n * px * 3];
+    let mut ok = 0;
+    for (mode, actions) in [
+        (WindowMode::Past, [1i64, 1, 2]),
+        (WindowMode::Future, [1, 3, 0]),
+    ] {
+        let wire = window::encode(r, &rgb, &depth, &semantic, &actions, mode).unwrap();
+        let w = window::decode(&wire, batcher.spec()).expect("a well-formed window");
+        match batcher.label(w, DecodeStrategy::Greedy, 5, None).await {
+            Ok(d) => {
+                ok += 1;
+                eprintln!(
+                    "service, {mode:?}: {:?} -> {:?}",
+                    d.text,
+                    detokenize(&d.token_ids)
+                );
+                assert_eq!(d.backend, "vlm:gemma3-270m");
+                assert_ne!(d.token_ids[0], BOS, "targets start at w_1");
+                assert_eq!(d.token_ids.last(), Some(&EOS));
+                let soft = d.soft_targets.expect("soft targets from logprobs");
+                let ids = soft.ids.unwrap();
+                assert_eq!(ids.shape, vec![d.token_ids.len() as u64, 5]);
+            }
+            // A small base model may answer with no known word: refused, not a crash.
+            Err(e) => {
+                assert!(e.contains("known"), "{e}");
+                eprintln!("service, {mode:?}: {e}");
+            }
+        }
+    }
+    assert!(ok >= 1, "the service labelled at least one window");
+    // A window of the wrong frame size is refused with the sizes named.
+    let wire = window::encode(
+        16,
+        &rgb[..n * 256 * 3],
+        &depth[..n * 256],
+        &semantic[..n * 256],
+        &[1, 1, 1],
+        WindowMode::Past,
+    )
+    .unwrap();
+    let err = window::decode(&wire, batcher.spec()).unwrap_err();
+    assert!(err.contains("32"), "{err}");
+    batcher.shutdown();
 }

@@ -21,13 +21,14 @@ pub trait Backend {
     /// Its name in `Description.backend`.
     fn name(&self) -> String;
     /// One description per window (same order), decoded with `strategy`, with
-    /// `soft_top_k` soft targets per token when > 0.
+    /// `soft_top_k` soft targets per token when > 0; a window that got none says why.
+    /// Err: the whole batch failed.
     fn label(
         &mut self,
         windows: &[&Window],
         strategy: &DecodeStrategy,
         soft_top_k: usize,
-    ) -> anyhow::Result<Vec<Description>>;
+    ) -> anyhow::Result<Vec<Result<Description, String>>>;
 }
 
 pub struct AdgenBackend {
@@ -62,7 +63,7 @@ impl Backend for AdgenBackend {
         windows: &[&Window],
         strategy: &DecodeStrategy,
         soft_top_k: usize,
-    ) -> anyhow::Result<Vec<Description>> {
+    ) -> anyhow::Result<Vec<Result<Description, String>>> {
         let _guard = tch::no_grad_guard();
         let b = windows.len();
         let dev = self.device;
@@ -114,12 +115,12 @@ impl Backend for AdgenBackend {
                         probs: tensor::from_f32(&[n, *k], &p[from..from + n * k]).ok(),
                     }
                 });
-                Description {
+                Ok(Description {
                     token_ids: s.clone(),
                     text: speaker::detokenize(s),
                     soft_targets,
                     backend: backend.clone(),
-                }
+                })
             })
             .collect())
     }

@@ -6,6 +6,7 @@
 //! and answers are cached by window content, so the same window is labelled once.
 
 use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -83,6 +84,13 @@ pub struct Batcher {
     cache: Arc<Mutex<Cache>>,
     spec: WindowSpec,
     backend: String,
+    worker: Arc<Worker>,
+}
+
+/// The worker thread, stopped and joined by [`Batcher::shutdown`].
+struct Worker {
+    stop: Arc<AtomicBool>,
+    handle: Mutex<Option<std::thread::JoinHandle<()>>>,
 }
 
 impl Batcher {
@@ -100,7 +108,9 @@ impl Batcher {
             cap: config.cache_entries,
         }));
         let worker_cache = cache.clone();
-        std::thread::Builder::new()
+        let stop = Arc::new(AtomicBool::new(false));
+        let worker_stop = stop.clone();
+        let handle = std::thread::Builder::new()
             .name("teacher-worker".into())
             .spawn(move || {
                 let mut backend = match make() {
@@ -113,7 +123,7 @@ impl Batcher {
                         return;
                     }
                 };
-                work(&mut backend, &rx, &config, &worker_cache);
+                work(&mut backend, &rx, &config, &worker_cache, &worker_stop);
             })?;
         let (spec, backend) = ready_rx
             .recv()
@@ -123,7 +133,21 @@ impl Batcher {
             cache,
             spec,
             backend,
+            worker: Arc::new(Worker {
+                stop,
+                handle: Mutex::new(Some(handle)),
+            }),
         })
+    }
+
+    /// Stops the worker after its current batch and waits for it (so that the
+    /// backend is not mid-batch when the process tears libtorch down). Requests still
+    /// queued are answered with an error.
+    pub fn shutdown(&self) {
+        self.worker.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.worker.handle.lock().expect("worker lock").take() {
+            let _ = h.join();
+        }
     }
 
     pub fn spec(&self) -> WindowSpec {
@@ -177,8 +201,14 @@ fn work(
     rx: &flume::Receiver<Job>,
     config: &BatcherConfig,
     cache: &Mutex<Cache>,
+    stop: &AtomicBool,
 ) {
-    while let Ok(first) = rx.recv() {
+    while !stop.load(Ordering::Relaxed) {
+        let first = match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(j) => j,
+            Err(flume::RecvTimeoutError::Timeout) => continue,
+            Err(flume::RecvTimeoutError::Disconnected) => break,
+        };
         let deadline = Instant::now() + config.max_delay;
         let mut jobs = vec![first];
         while jobs.len() < config.max_batch {
@@ -212,16 +242,25 @@ fn work(
             match out {
                 Ok(descs) => {
                     for (j, d) in group.into_iter().zip(descs) {
-                        if j.cacheable {
-                            cache
-                                .lock()
-                                .expect("cache lock")
-                                .put((j.window.key, j.soft_top_k), d.clone());
+                        match d {
+                            Ok(d) => {
+                                if j.cacheable {
+                                    cache
+                                        .lock()
+                                        .expect("cache lock")
+                                        .put((j.window.key, j.soft_top_k), d.clone());
+                                }
+                                metrics::histogram!("descrl_teacher_label_seconds")
+                                    .record(j.enqueued.elapsed().as_secs_f64());
+                                metrics::counter!("descrl_teacher_labels_total").increment(1);
+                                let _ = j.reply.send(Ok(d));
+                            }
+                            Err(e) => {
+                                metrics::counter!("descrl_teacher_label_errors_total", "reason" => "backend_window")
+                                    .increment(1);
+                                let _ = j.reply.send(Err(e));
+                            }
                         }
-                        metrics::histogram!("descrl_teacher_label_seconds")
-                            .record(j.enqueued.elapsed().as_secs_f64());
-                        metrics::counter!("descrl_teacher_labels_total").increment(1);
-                        let _ = j.reply.send(Ok(d));
                     }
                 }
                 Err(e) => {

@@ -3,10 +3,12 @@
 //! max batch, max delay, bounded queue, a cache keyed by window content) and answered
 //! with the backend's description and, when asked, its top-k soft targets.
 //!
-//! Backends: [`adgen::AdgenBackend`], the phase-1 ADGenerator.
+//! Backends: [`adgen::AdgenBackend`], the phase-1 ADGenerator, and
+//! [`vlm_backend::VlmBackend`], any OpenAI-compatible chat-completions endpoint.
 
 pub mod adgen;
 pub mod batcher;
 pub mod bench;
 pub mod grpc;
+pub mod vlm_backend;
 pub mod window;
