@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Starts a DescRL run on this machine: the learner and N actors, each with its own
-# log and Prometheus port. Ctrl-C (or SIGTERM) stops everything; the learner writes a
+# Starts a DescRL run on this machine: the learner, N actors and (for the description
+# variants) the teacher, each with its own log and Prometheus port. Ctrl-C (or SIGTERM) stops everything; the learner writes a
 # final checkpoint first. At the end it says where the run directory is.
 #
 # Usage: deploy/local.sh --config configs/cartpole.toml [options] [-- learner flags]
@@ -13,11 +13,20 @@
 #   --metrics-port P   learner metrics port; actor i uses P+1+i (default 9100)
 #   --resume           continue from the run directory's newest good checkpoint
 #   --debug            use debug builds (faster to build, slower to run)
+#   --bin-dir DIR      use the descrl-* binaries in DIR as they are (no build)
+#   --teacher adgen|vlm  also start the teacher service and point the actors at it:
+#                      adgen serves the ADGenerator (--teacher-checkpoint, default
+#                      models/adgen-tiny); vlm an OpenAI-compatible endpoint
+#                      (--vlm-url URL --vlm-model NAME [--vlm-api-key-env VAR]
+#                      [--vlm-input scene-text|images])
+#   --teacher-port P   the teacher's gRPC port (default: learner port + 10); its
+#                      metrics are on metrics port + 90
 # Everything after `--` goes to `descrl-learner train` (e.g. --set ppo.lr=3e-4).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-config="" actors=2 grpc_actors=0 run_dir="" port=50051 mport=9100 resume="" profile=release
+config="" actors=2 grpc_actors=0 run_dir="" port=50051 mport=9100 resume="" profile=release bin_dir=""
+teacher="" tport="" tckpt="models/adgen-tiny" vlm_url="" vlm_model="" vlm_key_env="" vlm_input="scene-text"
 extra=()
 while [[ $# -gt 0 ]]; do
   case "$1" in
@@ -29,8 +38,16 @@ while [[ $# -gt 0 ]]; do
     --metrics-port) mport="$2"; shift 2 ;;
     --resume) resume="--resume"; shift ;;
     --debug) profile=debug; shift ;;
+    --bin-dir) bin_dir="$2"; shift 2 ;;
+    --teacher) teacher="$2"; shift 2 ;;
+    --teacher-port) tport="$2"; shift 2 ;;
+    --teacher-checkpoint) tckpt="$2"; shift 2 ;;
+    --vlm-url) vlm_url="$2"; shift 2 ;;
+    --vlm-model) vlm_model="$2"; shift 2 ;;
+    --vlm-api-key-env) vlm_key_env="$2"; shift 2 ;;
+    --vlm-input) vlm_input="$2"; shift 2 ;;
     --) shift; extra=("$@"); break ;;
-    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,25p' "$0"; exit 0 ;;
     *) echo "deploy/local.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -38,17 +55,31 @@ done
 [[ -f "$config" ]] || { echo "deploy/local.sh: no config file $config" >&2; exit 2; }
 [[ "$actors" =~ ^[0-9]+$ && "$actors" -ge 1 ]] || { echo "deploy/local.sh: --actors must be >= 1, got $actors" >&2; exit 2; }
 [[ "$grpc_actors" =~ ^[0-9]+$ && "$grpc_actors" -le "$actors" ]] || { echo "deploy/local.sh: --grpc-actors must lie in 0..=$actors, got $grpc_actors" >&2; exit 2; }
+case "$teacher" in
+  ""|adgen) ;;
+  vlm) [[ -n "$vlm_url" && -n "$vlm_model" ]] || { echo "deploy/local.sh: --teacher vlm needs --vlm-url URL and --vlm-model NAME" >&2; exit 2; } ;;
+  *) echo "deploy/local.sh: --teacher must be adgen or vlm, got $teacher" >&2; exit 2 ;;
+esac
+tport="${tport:-$((port + 10))}"
 name="$(basename "$config" .toml)"
 run_dir="${run_dir:-runs/$name-$(date +%Y%m%d-%H%M%S)}"
 mkdir -p "$run_dir"
 
 source scripts/setup.sh
-if [[ "$profile" == release ]]; then
-  cargo build --release -q -p descrl-learner -p descrl-actor
+if [[ -n "$bin_dir" ]]; then
+  [[ -x "$bin_dir/descrl-learner" && -x "$bin_dir/descrl-actor" ]] \
+    || { echo "deploy/local.sh: --bin-dir $bin_dir holds no descrl-learner and descrl-actor" >&2; exit 2; }
+  [[ -z "$teacher" || -x "$bin_dir/descrl-teacher" ]] \
+    || { echo "deploy/local.sh: --bin-dir $bin_dir holds no descrl-teacher" >&2; exit 2; }
+  bin="$bin_dir"
 else
-  cargo build -q -p descrl-learner -p descrl-actor
+  flags=()
+  [[ "$profile" == release ]] && flags=(--release)
+  cargo build "${flags[@]}" -q -p descrl-learner -p descrl-actor
+  # Its own build: built together, features would unify into a third set.
+  [[ -n "$teacher" ]] && cargo build "${flags[@]}" -q -p descrl-teacher
+  bin="${CARGO_TARGET_DIR:-target}/$profile"
 fi
-bin="${CARGO_TARGET_DIR:-target}/$profile"
 
 pids=()
 stop_all() {
@@ -58,10 +89,31 @@ stop_all() {
   [[ -n "${learner:-}" ]] && wait "$learner" 2>/dev/null || true
   for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
   for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
+  [[ -n "${teacher_pid:-}" ]] && kill -TERM "$teacher_pid" 2>/dev/null || true
   echo "deploy/local.sh: run directory $run_dir" >&2
   exit 130
 }
 trap stop_all INT TERM
+
+actor_flags=()
+if [[ -n "$teacher" ]]; then
+  targs=(serve --addr "127.0.0.1:$tport" --metrics-addr "127.0.0.1:$((mport + 90))")
+  if [[ "$teacher" == adgen ]]; then
+    targs+=(--backend adgen --checkpoint "$tckpt")
+  else
+    targs+=(--backend vlm --vlm-url "$vlm_url" --vlm-model "$vlm_model" --vlm-input "$vlm_input")
+    [[ -n "$vlm_key_env" ]] && targs+=(--vlm-api-key-env "$vlm_key_env")
+  fi
+  "$bin/descrl-teacher" "${targs[@]}" > "$run_dir/teacher.log" 2>&1 &
+  teacher_pid=$!
+  for _ in $(seq 1 600); do
+    if (exec 3<>"/dev/tcp/127.0.0.1/$tport") 2>/dev/null; then break; fi
+    kill -0 "$teacher_pid" 2>/dev/null || { echo "deploy/local.sh: the teacher exited; see $run_dir/teacher.log" >&2; exit 1; }
+    sleep 0.1
+  done
+  actor_flags=(--teacher "http://127.0.0.1:$tport")
+  echo "deploy/local.sh: teacher ($teacher) on :$tport (metrics :$((mport + 90)))" >&2
+fi
 
 "$bin/descrl-learner" train --config "$config" --run-dir "$run_dir" \
   --grpc-addr "127.0.0.1:$port" --metrics-addr "127.0.0.1:$mport" \
@@ -81,7 +133,7 @@ for ((i = 0; i < actors; i++)); do
   (( i >= actors - grpc_actors )) && transport=grpc
   "$bin/descrl-actor" --learner "http://127.0.0.1:$port" --transport "$transport" \
     --name "actor$i" --index "$i" --metrics-addr "127.0.0.1:$((mport + 1 + i))" \
-    > "$run_dir/actor$i.log" 2>&1 &
+    "${actor_flags[@]}" > "$run_dir/actor$i.log" 2>&1 &
   pids+=($!)
   echo "deploy/local.sh: actor$i over $transport (metrics :$((mport + 1 + i)))" >&2
 done
@@ -91,6 +143,7 @@ status=0
 wait "$learner" || status=$?
 for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
 for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
+[[ -n "${teacher_pid:-}" ]] && { kill -TERM "$teacher_pid" 2>/dev/null || true; wait "$teacher_pid" 2>/dev/null || true; }
 cat "$run_dir/learner.out"
 echo "deploy/local.sh: run directory $run_dir" >&2
 exit "$status"

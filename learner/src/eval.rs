@@ -277,7 +277,7 @@ pub fn command(args: &EvalArgs) -> anyhow::Result<()> {
 }
 
 /// A checkpoint directory, or the newest good one of a run directory.
-fn load_checkpoint(path: &Path) -> anyhow::Result<checkpoint::Loaded> {
+pub(crate) fn load_checkpoint(path: &Path) -> anyhow::Result<checkpoint::Loaded> {
     if path.join("state.json").exists() {
         return Ok(checkpoint::read(path)?);
     }

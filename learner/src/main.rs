@@ -5,6 +5,7 @@
 //! `descrl-learner sync` runs the same rollout and update code in one process,
 //! alternating (the baseline the distributed run is measured against).
 
+mod describe;
 mod eval;
 mod metrics_export;
 mod plot;
@@ -107,6 +108,12 @@ enum Command {
         #[command(flatten)]
         args: eval::EvalArgs,
     },
+    /// Play episodes with a trained agent and write, per step, its ADPredictor's
+    /// description into the episode log and onto each episode's top-down map.
+    Describe {
+        #[command(flatten)]
+        args: describe::DescribeArgs,
+    },
     /// Draw learning curves (evaluation metrics against env steps) as a PNG.
     Plot {
         #[command(flatten)]
@@ -133,6 +140,7 @@ fn main() {
         } => serve::train(&run, grpc_addr, shm_prefix, !no_shm),
         Command::Sync { run } => sync::run(&run),
         Command::Eval { args } => eval::command(&args),
+        Command::Describe { args } => describe::command(&args),
         Command::Plot { args } => plot::command(&args),
         Command::CheckConfig { config, overrides } => RunConfig::load(&config, &overrides)
             .map(|c| print!("{}", c.to_toml()))

@@ -1,0 +1,96 @@
+#!/usr/bin/env bash
+# P-DescRL against the SAVi baseline on SAVNav tiny, on CPU: for each seed, one
+# distributed run of each arm (learner + 2 iceoryx2 actors; the P-DescRL arm also a
+# teacher serving the shipped ADGenerator), all of the same length in env steps; then
+# each final checkpoint scored on 500 val episodes and a table of mean and spread.
+#
+# - savi:    SMT encoder, memory 1 (SAVi's stage 1), configs/savnav-tiny.toml.
+# - pdescrl: the same network plus the ADPredictor, trained with PPO + λ·CE on the
+#            ADGenerator's descriptions of the past k+1 frames (configs/pdescrl-tiny.toml).
+#
+# Usage: scripts/descrl-vs-savi.sh [out dir (default runs/descrl-vs-savi)] [env steps (default 250000)]
+# ARMS="savi pdescrl" and SEEDS="1 2 3" pick what runs; PORT=P the first learner port; BIN_DIR=DIR uses prebuilt
+# binaries; SKIP_RUNS=1 only scores and tabulates what is in the out dir.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out="${1:-runs/descrl-vs-savi}"
+steps="${2:-250000}"
+episodes="${EPISODES:-500}"
+arms="${ARMS:-savi pdescrl}"
+seeds="${SEEDS:-1 2 3}"
+mkdir -p "$out"
+source scripts/setup.sh
+if [[ -n "${BIN_DIR:-}" ]]; then
+  bin="$BIN_DIR"
+  bin_flag=(--bin-dir "$BIN_DIR")
+else
+  cargo build --release -q -p descrl-learner -p descrl-actor -p descrl-teacher
+  bin="${CARGO_TARGET_DIR:-target}/release"
+  bin_flag=()
+fi
+
+smt=(--set 'model.preset_overrides.memory.kind="smt"' --set model.preset_overrides.memory.memory_size=1)
+
+one() {
+  local arm="$1" seed="$2" port="$3"
+  local dir="$out/$arm-s$seed"
+  rm -rf "$dir"
+  mkdir -p "$dir"
+  local args=(--actors 2 --run-dir "$dir" --port "$port" --metrics-port $((port - 50300 + 9500)) "${bin_flag[@]}")
+  case "$arm" in
+    savi) args+=(--config configs/savnav-tiny.toml) ;;
+    pdescrl) args+=(--config configs/pdescrl-tiny.toml --teacher adgen --teacher-port $((port + 1))) ;;
+    *) echo "descrl-vs-savi.sh: unknown arm $arm (allowed: savi, pdescrl)" >&2; exit 2 ;;
+  esac
+  deploy/local.sh "${args[@]}" -- --total-env-steps "$steps" --progress-every-s 30 \
+    --set "run.seed=$seed" "${smt[@]}" > /dev/null
+}
+
+if [[ -z "${SKIP_RUNS:-}" ]]; then
+  port="${PORT:-50301}"
+  for seed in $seeds; do
+    for arm in $arms; do
+      one "$arm" "$seed" "$port"
+      port=$((port + 10))
+    done
+  done
+fi
+
+for dir in "$out"/*-s*/; do
+  dir="${dir%/}"
+  [[ -f "$dir/summary.json" ]] || continue
+  mkdir -p "$dir/final"
+  [[ -s "$dir/final/eval.jsonl" ]] && continue
+  "$bin/descrl-learner" eval --checkpoint "$dir" --out "$dir/final" \
+    --set "eval.episodes=$episodes" > "$dir/final/eval.jsonl"
+done
+
+python3 - "$out" <<'PY'
+import json, sys, glob, os, statistics as st
+out = sys.argv[1]
+arms = {}
+for d in sorted(glob.glob(f"{out}/*-s*")):
+    ev = f"{d}/final/eval.jsonl"
+    if not os.path.exists(ev) or os.path.getsize(ev) == 0:
+        continue
+    arm, seed = os.path.basename(d).rsplit("-s", 1)
+    e = json.loads(open(ev).read().splitlines()[-1])
+    s = json.load(open(f"{d}/summary.json"))
+    arms.setdefault(arm, []).append((int(seed), e, s))
+print("| arm | seed | env steps | wall (s) | val SR | val SPL | final CE |")
+print("|---|---|---|---|---|---|---|")
+for arm, rows in arms.items():
+    for seed, e, s in sorted(rows, key=lambda r: r[0]):
+        ce = s.get("last_ce_loss")
+        ce = f"{ce:.3f}" if isinstance(ce, (int, float)) else "-"
+        print(f"| {arm} | {seed} | {s['env_steps']} | {s['wall_s']:.0f} | {e['sr']:.3f} | {e['spl']:.3f} | {ce} |")
+print()
+print("| arm | seeds | val SR mean ± sd (min–max) | val SPL mean ± sd (min–max) |")
+print("|---|---|---|---|")
+for arm, rows in arms.items():
+    sr = [e["sr"] for _, e, _ in rows]
+    spl = [e["spl"] for _, e, _ in rows]
+    sd = lambda v: st.stdev(v) if len(v) > 1 else 0.0
+    print(f"| {arm} | {len(rows)} | {st.mean(sr):.3f} ± {sd(sr):.3f} ({min(sr):.3f}–{max(sr):.3f}) "
+          f"| {st.mean(spl):.3f} ± {sd(spl):.3f} ({min(spl):.3f}–{max(spl):.3f}) |")
+PY
