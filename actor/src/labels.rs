@@ -23,7 +23,7 @@ use descrl_sim::obs::{Buffer, ObsSpec};
 use descrl_sim::oracle::lookahead;
 use descrl_sim::render::ViewMut;
 use descrl_sim::vec_env::VecEnv;
-use descrl_transport::tensor::{from_i64, from_u8, observation_window};
+use descrl_transport::tensor::{from_f32, from_i64, from_u8, observation_window, to_f32, to_i64};
 
 use crate::teacher_link::{NotSent, TeacherLink};
 
@@ -139,10 +139,12 @@ impl Frames {
     }
 }
 
-/// Labels of one segment as they come in: `[T, N, L]`.
+/// Labels of one segment as they come in: `[T, N, L]`, soft targets `[T, N, L, K]`.
 struct Slots {
     ids: Vec<i64>,
     mask: Vec<u8>,
+    soft_ids: Vec<i64>,
+    soft_probs: Vec<f32>,
     /// Requests sent and not answered yet.
     outstanding: usize,
 }
@@ -170,6 +172,8 @@ pub struct Labeler {
     /// L and the vocabulary size of the ADPredictor.
     max_len: usize,
     vocab: i64,
+    /// K of the soft targets (0: hard only).
+    soft_k: usize,
     steps: usize,
     num_envs: usize,
     fields: Fields,
@@ -220,6 +224,7 @@ impl Labeler {
             max_in_flight: c.max_in_flight,
             max_len,
             vocab,
+            soft_k: c.soft_top_k as usize,
             steps: steps as usize,
             num_envs,
             fields,
@@ -294,11 +299,20 @@ impl Labeler {
 
     fn slots_to_wire(&self, s: Slots) -> Option<LabelSlots> {
         let shape = [self.steps, self.num_envs, self.max_len];
+        let (soft_ids, soft_probs) = if self.soft_k > 0 {
+            let k = [self.steps, self.num_envs, self.max_len, self.soft_k];
+            (
+                Some(from_i64(&k, &s.soft_ids).ok()?),
+                Some(from_f32(&k, &s.soft_probs).ok()?),
+            )
+        } else {
+            (None, None)
+        };
         Some(LabelSlots {
             token_ids: Some(from_i64(&shape, &s.ids).ok()?),
             mask: Some(from_u8(&shape, &s.mask).ok()?),
-            soft_ids: None,
-            soft_probs: None,
+            soft_ids,
+            soft_probs,
         })
     }
 
@@ -322,8 +336,8 @@ impl Labeler {
             return;
         };
         slots.outstanding -= 1;
-        let tokens = match (a.ok, a.description) {
-            (true, Some(d)) => d.token_ids,
+        let (tokens, soft) = match (a.ok, a.description) {
+            (true, Some(d)) => (d.token_ids, d.soft_targets),
             (_, _) => {
                 self.fail(&format!("the teacher refused a window: {}", a.error));
                 return;
@@ -336,11 +350,58 @@ impl Labeler {
             ));
             return;
         }
-        let l = self.max_len;
+        let (l, k) = (self.max_len, self.soft_k);
+        // Soft targets [n, K'] (K' ≤ K); ids outside the vocabulary fail the label.
+        let soft = match soft.filter(|_| k > 0) {
+            Some(st) => {
+                let ids = st
+                    .ids
+                    .as_ref()
+                    .and_then(|t| to_i64(t, "soft_targets.ids").ok());
+                let probs = st
+                    .probs
+                    .as_ref()
+                    .and_then(|t| to_f32(t, "soft_targets.probs").ok());
+                match (ids, probs) {
+                    (Some(i), Some(p))
+                        if !i.is_empty()
+                            && i.len() == p.len()
+                            && i.len() % tokens.len().max(1) == 0 =>
+                    {
+                        if i.iter().any(|&t| t < 0 || t >= self.vocab) {
+                            self.fail("a soft-target id outside the ADPredictor's vocabulary");
+                            return;
+                        }
+                        Some((i.len() / tokens.len().max(1), i, p))
+                    }
+                    _ => None,
+                }
+            }
+            None => None,
+        };
+        let Some(slots) = self.slots.get_mut(&seg) else {
+            return;
+        };
         let at = (step * self.num_envs + env) * l;
         for (j, &t) in tokens.iter().take(l).enumerate() {
             slots.ids[at + j] = t;
             slots.mask[at + j] = 1;
+            if k > 0 {
+                let row = (at + j) * k;
+                match &soft {
+                    Some((kk, i, p)) => {
+                        for c in 0..(*kk).min(k) {
+                            slots.soft_ids[row + c] = i[j * kk + c];
+                            slots.soft_probs[row + c] = p[j * kk + c];
+                        }
+                    }
+                    // No distribution from the teacher: the hard target, one-hot.
+                    None => {
+                        slots.soft_ids[row] = t;
+                        slots.soft_probs[row] = 1.0;
+                    }
+                }
+            }
         }
         self.stats.labelled += 1;
         count("ok");
@@ -405,7 +466,7 @@ impl Labeler {
             step: step as u32,
             env: env as u32,
             window: Some(window),
-            soft_top_k: 0,
+            soft_top_k: self.soft_k as u32,
         };
         match self.link.try_send(req) {
             Ok(()) => {
@@ -483,9 +544,12 @@ impl StepHook for Labeler {
     ) -> Result<(), String> {
         self.absorb();
         let (t, n, l) = (self.steps, self.num_envs, self.max_len);
+        let k = self.soft_k;
         self.slots.entry(segment_id).or_insert_with(|| Slots {
             ids: vec![0; t * n * l],
             mask: vec![0; t * n * l],
+            soft_ids: vec![0; t * n * l * k],
+            soft_probs: vec![0.0; t * n * l * k],
             outstanding: 0,
         });
         let obs = env.obs();

@@ -283,21 +283,25 @@ impl Agent {
     }
 
     /// The ADPredictor's CE against `targets [n, L]` (PAD-padded word ids, EOS
-    /// included) for samples where `sample_mask [n]` is true; None without one.
+    /// included) for samples where `sample_mask [n]` is true — or, with `soft`
+    /// (`[n, L, K]` ids and probabilities), against the teacher's top-k
+    /// distributions (knowledge distillation); None without an ADPredictor.
     pub fn description_ce(
         &self,
         fwd: &Forward,
         targets: &Tensor,
         sample_mask: &Tensor,
+        soft: Option<(&Tensor, &Tensor)>,
     ) -> Result<Option<Tensor>> {
         match (&self.net, &fwd.policy) {
             (Net::Nav(p), Some(out)) if p.ad_predictor.is_some() => {
                 let logits = p.describe_logits(out, targets, true)?;
-                Ok(Some(descrl_model::loss::ce_hard(
-                    &logits,
-                    targets,
-                    sample_mask,
-                )))
+                Ok(Some(match soft {
+                    Some((ids, probs)) => {
+                        descrl_model::loss::ce_soft(&logits, ids, probs, sample_mask)
+                    }
+                    None => descrl_model::loss::ce_hard(&logits, targets, sample_mask),
+                }))
             }
             _ => Ok(None),
         }

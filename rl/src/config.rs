@@ -240,6 +240,9 @@ pub struct DescrlSection {
     /// Label requests in flight per actor; beyond this a window is not sent (masked,
     /// counted) so the actor never waits on the teacher.
     pub max_in_flight: usize,
+    /// Top-k soft targets asked per token (knowledge distillation: L_CE against the
+    /// teacher's distributions); 0: hard targets only.
+    pub soft_top_k: u32,
     /// The teacher's gRPC address (an actor's `--teacher` overrides it).
     pub teacher: String,
 }
@@ -252,6 +255,7 @@ impl Default for DescrlSection {
             label_stride: 4,
             label_deadline_ms: 500,
             max_in_flight: 256,
+            soft_top_k: 0,
             teacher: "http://127.0.0.1:50061".into(),
         }
     }
@@ -651,6 +655,9 @@ impl RunConfig {
         }
         if d.label_stride == 0 {
             return Err(bad("descrl.label_stride", 0, "must be >= 1"));
+        }
+        if d.soft_top_k > 20 {
+            return Err(bad("descrl.soft_top_k", d.soft_top_k, "must lie in 0..=20"));
         }
         if d.max_in_flight == 0 {
             return Err(bad("descrl.max_in_flight", 0, "must be >= 1"));

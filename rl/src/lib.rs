@@ -57,7 +57,7 @@ pub fn segment_spec(config: &RunConfig, agent: &Agent) -> SegmentSpec {
             .map(|(vocab, len)| descrl_transport::LabelSpec {
                 max_tokens: len as u32,
                 vocab_size: vocab as u32,
-                soft_top_k: None,
+                soft_top_k: (config.descrl.soft_top_k > 0).then_some(config.descrl.soft_top_k),
             }),
     }
 }

@@ -98,6 +98,9 @@ pub struct Batch {
     pub h0: Option<Tensor>,
     /// Description targets `[T, B, L]` and which steps have one `[T, B]`.
     pub labels: Option<(Tensor, Tensor)>,
+    /// Soft targets `[T, B, L, K]` (ids, probabilities), when some segment has them;
+    /// steps with only hard labels get them one-hot, padding zero probability.
+    pub soft: Option<(Tensor, Tensor)>,
 }
 
 fn wire_to_tch(t: &descrl_proto::v1::Tensor, field: &str, device: Device) -> Result<Tensor> {
@@ -141,6 +144,7 @@ impl Batch {
         let mut h0 = Vec::new();
         let mut label_ids = Vec::new();
         let mut label_mask = Vec::new();
+        let mut label_soft = Vec::new();
         let mut envs = 0;
         for seg in segments {
             if seg.steps as usize != t {
@@ -238,6 +242,14 @@ impl Batch {
                 };
                 label_ids.push(ids);
                 label_mask.push(mask);
+                let soft = match seg.labels.as_ref().map(|l| (&l.soft_ids, &l.soft_probs)) {
+                    Some((Some(i), Some(p))) => Some((
+                        wire_to_tch(i, "labels.soft_ids", device)?,
+                        wire_to_tch(p, "labels.soft_probs", device)?,
+                    )),
+                    _ => None,
+                };
+                label_soft.push(soft);
             }
         }
         let obs = ObsTensors {
@@ -246,6 +258,7 @@ impl Batch {
                 .map(|(k, v)| (k, Tensor::cat(&v, 1)))
                 .collect(),
         };
+        let mut soft = None;
         let labels = if with_labels && label_ids.iter().any(|x| x.is_some()) {
             // Segments without labels get an all-PAD, all-masked block of the same L.
             let l = label_ids
@@ -254,21 +267,47 @@ impl Batch {
                 .next()
                 .map(|x| x.size()[2])
                 .unwrap_or(1);
+            let k = label_soft.iter().flatten().next().map(|(i, _)| i.size()[3]);
             let mut ids = Vec::new();
             let mut have = Vec::new();
-            for ((i, m), seg) in label_ids.into_iter().zip(label_mask).zip(segments) {
+            let (mut sids, mut sprobs) = (Vec::new(), Vec::new());
+            for (((i, m), sf), seg) in label_ids
+                .into_iter()
+                .zip(label_mask)
+                .zip(label_soft)
+                .zip(segments)
+            {
                 let n = seg.num_envs as i64;
-                match (i, m) {
+                let (i, m) = match (i, m) {
                     (Some(i), Some(m)) => {
                         let m = m.to_kind(Kind::Bool);
-                        ids.push(i.masked_fill(&m.logical_not(), 0));
-                        have.push(m.any_dim(2, false));
+                        (i.masked_fill(&m.logical_not(), 0), m)
                     }
-                    _ => {
-                        ids.push(Tensor::zeros([t as i64, n, l], (Kind::Int64, device)));
-                        have.push(Tensor::zeros([t as i64, n], (Kind::Bool, device)));
-                    }
+                    _ => (
+                        Tensor::zeros([t as i64, n, l], (Kind::Int64, device)),
+                        Tensor::zeros([t as i64, n, l], (Kind::Bool, device)),
+                    ),
+                };
+                if let Some(k) = k {
+                    let (si, sp) = match sf {
+                        Some((si, sp)) => (si, sp * m.unsqueeze(3).to_kind(Kind::Float)),
+                        None => {
+                            // One-hot from the hard targets, in slot 0 of K.
+                            let si = i.unsqueeze(3).repeat([1, 1, 1, k]);
+                            let sp = Tensor::zeros([t as i64, n, l, k], (Kind::Float, device));
+                            sp.narrow(3, 0, 1)
+                                .copy_(&m.unsqueeze(3).to_kind(Kind::Float));
+                            (si, sp)
+                        }
+                    };
+                    sids.push(si);
+                    sprobs.push(sp);
                 }
+                have.push(m.any_dim(2, false));
+                ids.push(i);
+            }
+            if k.is_some() {
+                soft = Some((Tensor::cat(&sids, 1), Tensor::cat(&sprobs, 1)));
             }
             Some((Tensor::cat(&ids, 1), Tensor::cat(&have, 1)))
         } else {
@@ -290,6 +329,7 @@ impl Batch {
                 Some(Tensor::cat(&h0, 1))
             },
             labels,
+            soft,
         })
     }
 
@@ -452,6 +492,7 @@ impl Trainer {
                     pick(&batch.returns),
                 );
                 let labels = batch.labels.as_ref().map(|(ids, m)| (pick(ids), pick(m)));
+                let soft = batch.soft.as_ref().map(|(i, p)| (pick(i), pick(p)));
                 let logp_all = fwd.logits.log_softmax(-1, Kind::Float);
                 let new_logp = logp_all
                     .gather(1, &actions.unsqueeze(1), false)
@@ -482,7 +523,8 @@ impl Trainer {
                     &pg_loss + &v_loss * f64::from(p.value_coef) - &ent * f64::from(p.entropy_coef);
                 if let Some((ids, have)) = &labels {
                     if have.any().int64_value(&[]) != 0 {
-                        if let Some(ce) = self.agent.description_ce(&fwd, ids, have)? {
+                        let soft = soft.as_ref().map(|(i, p)| (i, p));
+                        if let Some(ce) = self.agent.description_ce(&fwd, ids, have, soft)? {
                             ce_sum += ce.double_value(&[]);
                             ce_n += 1.0;
                             loss += ce * f64::from(p.ce_coef);

@@ -1,6 +1,6 @@
 //! The description path end to end: a learner on the P-DescRL config, an actor and
-//! the teacher serving the shipped ADGenerator. Labels reach the learner and L_CE is
-//! trained; the teacher killed mid-run leaves actor and learner going (labels masked
+//! the teacher serving the shipped ADGenerator. Labels with top-5 soft targets reach
+//! the learner and L_CE is trained; the teacher killed mid-run leaves actor and learner going (labels masked
 //! and counted); labelling resumes when it comes back on the same port.
 
 use std::path::Path;
@@ -81,6 +81,9 @@ fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
             "descrl.label_stride=2",
             "--set",
             "descrl.label_deadline_ms=3000",
+            // Knowledge distillation: L_CE against the ADGenerator's top-5.
+            "--set",
+            "descrl.soft_top_k=5",
         ],
         None,
     );
