@@ -10,7 +10,7 @@
 #
 # Usage: scripts/descrl-vs-savi.sh [out dir (default runs/descrl-vs-savi)] [env steps (default 250000)]
 # ARMS="savi pdescrl" and SEEDS="1 2 3" pick what runs; PORT=P the first learner port; BIN_DIR=DIR uses prebuilt
-# binaries; SKIP_RUNS=1 only scores and tabulates what is in the out dir.
+# binaries; SKIP_RUNS=1 only scores, plots (curve.png) and tabulates what is in the out dir.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-runs/descrl-vs-savi}"
@@ -65,6 +65,15 @@ for dir in "$out"/*-s*/; do
     --set "eval.episodes=$episodes" > "$dir/final/eval.jsonl"
 done
 
+plot_args=()
+for dir in "$out"/*-s*/; do
+  dir="${dir%/}"
+  [[ -f "$dir/summary.json" ]] && plot_args+=(--run "$(basename "$dir")=$dir")
+done
+[[ ${#plot_args[@]} -gt 0 ]] && "$bin/descrl-learner" plot --out "$out/curve.png" \
+  --title "SAVNav tiny: P-DescRL and the SAVi baseline, $steps env steps per run (50 val episodes per point)" \
+  "${plot_args[@]}"
+
 python3 - "$out" <<'PY'
 import json, sys, glob, os, statistics as st
 out = sys.argv[1]
@@ -77,12 +86,13 @@ for d in sorted(glob.glob(f"{out}/*-s*")):
     e = json.loads(open(ev).read().splitlines()[-1])
     s = json.load(open(f"{d}/summary.json"))
     arms.setdefault(arm, []).append((int(seed), e, s))
-print("| arm | seed | env steps | wall (s) | val SR | val SPL | final CE |")
+print("| arm | seed | env steps | wall (s) | val SR | val SPL | L_CE first → last 10 updates |")
 print("|---|---|---|---|---|---|---|")
 for arm, rows in arms.items():
     for seed, e, s in sorted(rows, key=lambda r: r[0]):
-        ce = s.get("last_ce_loss")
-        ce = f"{ce:.3f}" if isinstance(ce, (int, float)) else "-"
+        ces = [json.loads(l)["stats"].get("ce_loss") for l in open(f"{out}/{arm}-s{seed}/metrics.jsonl") if '"stats"' in l]
+        ces = [c for c in ces if c is not None]
+        ce = f"{sum(ces[:10]) / len(ces[:10]):.2f} → {sum(ces[-10:]) / len(ces[-10:]):.2f}" if ces else "-"
         print(f"| {arm} | {seed} | {s['env_steps']} | {s['wall_s']:.0f} | {e['sr']:.3f} | {e['spl']:.3f} | {ce} |")
 print()
 print("| arm | seeds | val SR mean ± sd (min–max) | val SPL mean ± sd (min–max) |")

@@ -188,6 +188,9 @@ pub struct Labeler {
     finished: VecDeque<Finished>,
     pub stats: LabelStats,
     warned: u32,
+    /// Seconds per step (EMA), to tell the teacher when a label comes too late.
+    step_s: f64,
+    last_step: Option<Instant>,
 }
 
 impl Labeler {
@@ -238,6 +241,8 @@ impl Labeler {
             finished: VecDeque::new(),
             stats: LabelStats::default(),
             warned: 0,
+            step_s: 0.005,
+            last_step: None,
         })
     }
 
@@ -467,6 +472,10 @@ impl Labeler {
             env: env as u32,
             window: Some(window),
             soft_top_k: self.soft_k as u32,
+            // The segment ships after its remaining steps plus the deadline.
+            deadline_unix_ms: descrl_rl::rollout::unix_ms()
+                + self.deadline.as_millis() as u64
+                + ((self.steps - 1 - step) as f64 * self.step_s * 1e3) as u64,
         };
         match self.link.try_send(req) {
             Ok(()) => {
@@ -543,6 +552,12 @@ impl StepHook for Labeler {
         actions: &[i64],
     ) -> Result<(), String> {
         self.absorb();
+        let now = Instant::now();
+        if let Some(prev) = self.last_step.replace(now) {
+            // Pauses (waiting for weights) are not steps: clamp before averaging.
+            let dt = now.duration_since(prev).as_secs_f64().min(0.1);
+            self.step_s = 0.95 * self.step_s + 0.05 * dt;
+        }
         let (t, n, l) = (self.steps, self.num_envs, self.max_len);
         let k = self.soft_k;
         self.slots.entry(segment_id).or_insert_with(|| Slots {

@@ -98,6 +98,7 @@ async fn labels_describe_and_refusals() {
             env: 0,
             window: Some(w),
             soft_top_k: 5,
+            deadline_unix_ms: 0,
         })
         .collect();
     let mut answers = client
@@ -150,6 +151,21 @@ async fn labels_describe_and_refusals() {
         got[&100].description, got[&102].description,
         "identical windows give the identical label"
     );
+
+    // A request whose deadline has passed is dropped unlabelled, saying so.
+    let late = LabelRequest {
+        request_id: 200,
+        window: Some(random_window(9, 3, res)),
+        deadline_unix_ms: 1,
+        ..Default::default()
+    };
+    let mut answers = client
+        .label(tokio_stream::iter(vec![late]))
+        .await
+        .expect("stream opens")
+        .into_inner();
+    let a = answers.next().await.expect("an answer").expect("ok status");
+    assert!(!a.ok && a.error.contains("deadline"), "{a:?}");
 
     // Describe: a bad mode is INVALID_ARGUMENT naming the field.
     let mut w = random_window(5, 4, res);

@@ -48,6 +48,8 @@ struct Job {
     /// Only greedy answers are cached (sampled ones differ by design).
     cacheable: bool,
     enqueued: Instant,
+    /// Not started by then: dropped unlabelled.
+    deadline: Option<Instant>,
     reply: oneshot::Sender<Result<Description, String>>,
 }
 
@@ -167,6 +169,20 @@ impl Batcher {
         soft_top_k: usize,
         seed: Option<u64>,
     ) -> Result<Description, String> {
+        self.label_by(window, strategy, soft_top_k, seed, None)
+            .await
+    }
+
+    /// [`Batcher::label`], dropped (an error, counted `reason="deadline"`) if the
+    /// worker has not started on it by `deadline`.
+    pub async fn label_by(
+        &self,
+        window: Window,
+        strategy: DecodeStrategy,
+        soft_top_k: usize,
+        seed: Option<u64>,
+        deadline: Option<Instant>,
+    ) -> Result<Description, String> {
         let cacheable = strategy == DecodeStrategy::Greedy;
         let key = (window.key, soft_top_k);
         if cacheable {
@@ -183,6 +199,7 @@ impl Batcher {
             seed: seed.filter(|_| !cacheable),
             cacheable,
             enqueued: Instant::now(),
+            deadline,
             reply,
         };
         self.jobs
@@ -217,6 +234,19 @@ fn work(
                 Ok(j) => jobs.push(j),
                 Err(_) => break,
             }
+        }
+        // Requests whose caller has given up are not labelled.
+        let now = Instant::now();
+        let (jobs, expired): (Vec<Job>, Vec<Job>) = jobs
+            .into_iter()
+            .partition(|j| j.deadline.is_none_or(|d| d > now));
+        for j in expired {
+            metrics::counter!("descrl_teacher_label_errors_total", "reason" => "deadline")
+                .increment(1);
+            let waited = j.enqueued.elapsed().as_millis();
+            let _ = j.reply.send(Err(format!(
+                "dropped unlabelled: its deadline passed while it waited {waited} ms in the queue"
+            )));
         }
         // One backend call per (decoding, soft-target count, seed).
         let mut groups: Vec<Vec<Job>> = Vec::new();

@@ -32,6 +32,20 @@ impl TeacherService {
     }
 }
 
+/// A Unix-epoch deadline in milliseconds as an `Instant` (0: none; past: now).
+fn instant_of(unix_ms: u64) -> Option<std::time::Instant> {
+    if unix_ms == 0 {
+        return None;
+    }
+    let now_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
+    Some(
+        std::time::Instant::now()
+            + std::time::Duration::from_millis(unix_ms.saturating_sub(now_ms)),
+    )
+}
+
 fn refuse(reason: &str) {
     metrics::counter!("descrl_teacher_label_errors_total", "reason" => reason.to_string())
         .increment(1);
@@ -76,8 +90,9 @@ impl Teacher for TeacherService {
                         }
                         (Some(w), k) => match window::decode(w, batcher.spec()) {
                             Ok(w) => {
+                                let deadline = instant_of(req.deadline_unix_ms);
                                 batcher
-                                    .label(w, DecodeStrategy::Greedy, k as usize, None)
+                                    .label_by(w, DecodeStrategy::Greedy, k as usize, None, deadline)
                                     .await
                             }
                             Err(e) => {
