@@ -95,6 +95,16 @@ stop_all() {
 }
 trap stop_all INT TERM
 
+# Waits (up to 60 s) until something listens on port $1; exits if process $2 (named
+# $3, logging to $4) dies first.
+wait_listening() {
+  for _ in $(seq 1 600); do
+    if (exec 3<>"/dev/tcp/127.0.0.1/$1") 2>/dev/null; then return 0; fi
+    kill -0 "$2" 2>/dev/null || { echo "deploy/local.sh: the $3 exited; see $4" >&2; exit 1; }
+    sleep 0.1
+  done
+}
+
 actor_flags=()
 if [[ -n "$teacher" ]]; then
   targs=(serve --addr "127.0.0.1:$tport" --metrics-addr "127.0.0.1:$((mport + 90))")
@@ -106,11 +116,7 @@ if [[ -n "$teacher" ]]; then
   fi
   "$bin/descrl-teacher" "${targs[@]}" > "$run_dir/teacher.log" 2>&1 &
   teacher_pid=$!
-  for _ in $(seq 1 600); do
-    if (exec 3<>"/dev/tcp/127.0.0.1/$tport") 2>/dev/null; then break; fi
-    kill -0 "$teacher_pid" 2>/dev/null || { echo "deploy/local.sh: the teacher exited; see $run_dir/teacher.log" >&2; exit 1; }
-    sleep 0.1
-  done
+  wait_listening "$tport" "$teacher_pid" teacher "$run_dir/teacher.log"
   actor_flags=(--teacher "http://127.0.0.1:$tport")
   echo "deploy/local.sh: teacher ($teacher) on :$tport (metrics :$((mport + 90)))" >&2
 fi
@@ -121,12 +127,7 @@ fi
   > "$run_dir/learner.out" 2> >(tee "$run_dir/learner.log" >&2) &
 learner=$!
 
-# Wait for the learner's port.
-for _ in $(seq 1 600); do
-  if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then break; fi
-  kill -0 "$learner" 2>/dev/null || { echo "deploy/local.sh: the learner exited; see $run_dir/learner.log" >&2; exit 1; }
-  sleep 0.1
-done
+wait_listening "$port" "$learner" learner "$run_dir/learner.log"
 
 for ((i = 0; i < actors; i++)); do
   transport=shm

@@ -212,11 +212,12 @@ impl Labeler {
                 .position(|f| f.name == name)
                 .ok_or_else(|| anyhow::anyhow!("descrl: the observation has no `{name}` field (needed for the teacher's windows)"))
         };
+        let rgb = find("rgb")?;
         let fields = Fields {
-            rgb: find("rgb")?,
+            rgb,
             depth: find("depth")?,
             semantic: find("semantic")?,
-            resolution: spec.fields[find("rgb")?].shape[0],
+            resolution: spec.fields[rgb].shape[0],
         };
         let px = fields.resolution * fields.resolution;
         Ok(Labeler {

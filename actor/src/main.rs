@@ -17,7 +17,6 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use clap::{Parser, ValueEnum};
 use descrl_proto::v1::learner_client::LearnerClient;
-use descrl_proto::v1::Segment;
 use descrl_proto::v1::{AckCode, DataPlane, RegisterRequest, RegisterResponse};
 use descrl_proto::PROTOCOL_VERSION;
 use descrl_rl::config::Variant;
@@ -369,9 +368,7 @@ fn session(
             }
         }
         if let Some(l) = labeler.as_mut() {
-            for seg in l.ready(Instant::now()) {
-                link.sender.send(seg).map_err(map_closed)?;
-            }
+            ship_ready(l, link.sender.as_mut()).map_err(map_closed)?;
         }
         if !credit.can_send() {
             // Shared memory does not tell when the learner died: while waiting for
@@ -424,9 +421,7 @@ fn session(
             None => link.sender.send(segment).map_err(map_closed)?,
             Some(l) => {
                 l.finish(segment);
-                for seg in l.ready(Instant::now()) {
-                    link.sender.send(seg).map_err(map_closed)?;
-                }
+                ship_ready(l, link.sender.as_mut()).map_err(map_closed)?;
             }
         }
         credit.sent();
@@ -442,6 +437,14 @@ fn session(
                 tracing::debug!(reason = %ack.reason, ?code, "segment refused");
             }
         }
+    }
+    Ok(())
+}
+
+/// Sends the segments whose labels are in or whose deadline has passed.
+fn ship_ready(labeler: &mut Labeler, sender: &mut dyn SegmentSender) -> Result<(), TransportError> {
+    for seg in labeler.ready(Instant::now()) {
+        sender.send(seg)?;
     }
     Ok(())
 }
@@ -463,13 +466,7 @@ impl StepHook for Shipping<'_> {
     ) -> Result<(), String> {
         self.labeler.before_step(segment_id, step, env, actions)?;
         if self.error.is_none() {
-            let ready: Vec<Segment> = self.labeler.ready(Instant::now());
-            for seg in ready {
-                if let Err(e) = self.sender.send(seg) {
-                    self.error = Some(e);
-                    break;
-                }
-            }
+            self.error = ship_ready(self.labeler, self.sender).err();
         }
         Ok(())
     }
