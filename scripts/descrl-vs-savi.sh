@@ -7,6 +7,8 @@
 # - savi:    SMT encoder, memory 1 (SAVi's stage 1), configs/savnav-tiny.toml.
 # - pdescrl: the same network plus the ADPredictor, trained with PPO + λ·CE on the
 #            ADGenerator's descriptions of the past k+1 frames (configs/pdescrl-tiny.toml).
+# - pdescrl_pt: pdescrl from the step-1 (PT) weights in $PT_DIR (default
+#            models/pdescrl-tiny-pt, made by scripts/pretrain-tiny.sh).
 #
 # Usage: scripts/descrl-vs-savi.sh [out dir (default runs/descrl-vs-savi)] [env steps (default 250000)]
 # ARMS="savi pdescrl" and SEEDS="1 2 3" pick what runs; PORT=P the first learner port; BIN_DIR=DIR uses prebuilt
@@ -36,14 +38,19 @@ one() {
   local dir="$out/$arm-s$seed"
   rm -rf "$dir"
   mkdir -p "$dir"
+  local extra=()
   local args=(--actors 2 --run-dir "$dir" --port "$port" --metrics-port $((port - 50300 + 9500)) "${bin_flag[@]}")
   case "$arm" in
     savi) args+=(--config configs/savnav-tiny.toml) ;;
     pdescrl) args+=(--config configs/pdescrl-tiny.toml --teacher adgen --teacher-port $((port + 1))) ;;
-    *) echo "descrl-vs-savi.sh: unknown arm $arm (allowed: savi, pdescrl)" >&2; exit 2 ;;
+    pdescrl_pt)
+      args+=(--config configs/pdescrl-tiny.toml --teacher adgen --teacher-port $((port + 1)))
+      extra+=(--set "run.init_from=\"$(cd "${PT_DIR:-models/pdescrl-tiny-pt}" && pwd)\"")
+      ;;
+    *) echo "descrl-vs-savi.sh: unknown arm $arm (allowed: savi, pdescrl, pdescrl_pt)" >&2; exit 2 ;;
   esac
   deploy/local.sh "${args[@]}" -- --total-env-steps "$steps" --progress-every-s 30 \
-    --set "run.seed=$seed" "${smt[@]}" > /dev/null
+    --set "run.seed=$seed" "${smt[@]}" "${extra[@]}" > /dev/null
 }
 
 if [[ -z "${SKIP_RUNS:-}" ]]; then

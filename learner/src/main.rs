@@ -9,6 +9,7 @@ mod describe;
 mod eval;
 mod metrics_export;
 mod plot;
+mod pretrain;
 mod progress;
 mod serve;
 mod sync;
@@ -114,6 +115,13 @@ enum Command {
         #[command(flatten)]
         args: describe::DescribeArgs,
     },
+    /// Step 1 (PT): train the ADPredictor, the encoders and the shared transformer on
+    /// a `descrl-teacher build-dataset` set, without RL; step 2 starts from the output
+    /// with `--set run.init_from=DIR`.
+    Pretrain {
+        #[command(flatten)]
+        args: pretrain::PretrainArgs,
+    },
     /// Draw learning curves (evaluation metrics against env steps) as a PNG.
     Plot {
         #[command(flatten)]
@@ -142,6 +150,7 @@ fn main() {
         Command::Eval { args } => eval::command(&args),
         Command::Describe { args } => describe::command(&args),
         Command::Plot { args } => plot::command(&args),
+        Command::Pretrain { args } => pretrain::command(&args),
         Command::CheckConfig { config, overrides } => RunConfig::load(&config, &overrides)
             .map(|c| print!("{}", c.to_toml()))
             .with_context(|| format!("config {}", config.display())),

@@ -148,10 +148,23 @@ pub fn trainer(config: &RunConfig, run_dir: &RunDir, resume: bool) -> anyhow::Re
             }
             None => {
                 tracing::warn!(dir = %run_dir.checkpoints().display(), "--resume: no usable checkpoint, starting fresh");
+                init_weights(config, &mut trainer)?;
             }
         }
+    } else {
+        init_weights(config, &mut trainer)?;
     }
     Ok(trainer)
+}
+
+/// `run.init_from` (step 2 after PT): the pretrained weights, when the run names them.
+fn init_weights(config: &RunConfig, trainer: &mut Trainer) -> anyhow::Result<()> {
+    if let Some(dir) = &config.run.init_from {
+        descrl_rl::pretrain::init_from(&mut trainer.agent, std::path::Path::new(dir))?;
+        eprintln!("descrl-learner: initial weights from {dir}");
+        tracing::info!(init_from = %dir, "initial weights loaded");
+    }
+    Ok(())
 }
 
 /// Progress figures and their outputs.
@@ -271,6 +284,13 @@ impl Progress {
         if let Some(ce) = stats.ce_loss {
             metrics::gauge!("descrl_loss_ce").set(ce);
         }
+        for (task, l) in &stats.aux_losses {
+            metrics::gauge!("descrl_loss_aux", "task" => task.clone()).set(*l);
+        }
+        if let (Some(loc), Some(cat)) = (stats.goal_location_loss, stats.goal_category_loss) {
+            metrics::gauge!("descrl_loss_goal", "part" => "location").set(loc);
+            metrics::gauge!("descrl_loss_goal", "part" => "category").set(cat);
+        }
         metrics::counter!("descrl_labelled_steps_total").increment(stats.labelled_steps);
         metrics::gauge!("descrl_grad_norm").set(stats.grad_norm);
         metrics::gauge!("descrl_learning_rate").set(stats.lr);
@@ -300,6 +320,12 @@ impl Progress {
             );
             if let Some(ce) = stats.ce_loss {
                 msg += &format!("  ce {ce:.3}");
+            }
+            for (task, l) in &stats.aux_losses {
+                msg += &format!("  {task} {l:.3}");
+            }
+            if let Some(loc) = stats.goal_location_loss {
+                msg += &format!("  goal {loc:.3}");
             }
             eprintln!("{msg}");
         }

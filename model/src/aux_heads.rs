@@ -110,23 +110,37 @@ impl AuxHeads {
         targets: &BTreeMap<AuxTask, Tensor>,
         mask: &Tensor,
     ) -> Result<BTreeMap<AuxTask, Tensor>> {
-        let w = mask.to_kind(Kind::Float).view([-1]);
+        let with_masks = targets
+            .iter()
+            .map(|(&k, t)| (k, (t.shallow_clone(), mask.shallow_clone())))
+            .collect();
+        self.losses_masked(features, &with_masks)
+    }
+
+    /// As [`AuxHeads::losses`], each head with its own row mask: `targets[task] =
+    /// (target, mask [N] bool)` (e.g. next-step targets do not exist at an episode's
+    /// last step).
+    pub fn losses_masked(
+        &self,
+        features: &Tensor,
+        targets: &BTreeMap<AuxTask, (Tensor, Tensor)>,
+    ) -> Result<BTreeMap<AuxTask, Tensor>> {
         let mut out = BTreeMap::new();
         for (&task, head) in &self.heads {
-            let target = targets.get(&task).ok_or_else(|| {
+            let (target, mask) = targets.get(&task).ok_or_else(|| {
                 ModelError::input(task.name(), "an auxiliary target", "none given")
             })?;
+            let mut w = mask.to_kind(Kind::Float).view([-1]);
             let y = head.forward(features);
             let per_row = match task {
                 AuxTask::NextAction | AuxTask::GoalCategory => {
+                    // -1: no class here (e.g. VLN's goal); not counted.
                     let t = target.view([-1]);
-                    let valid = t.ge(0).to_kind(Kind::Float);
-                    let ce = y
-                        .log_softmax(-1, Kind::Float)
+                    w *= t.ge(0).to_kind(Kind::Float);
+                    y.log_softmax(-1, Kind::Float)
                         .gather(1, &t.clamp_min(0).unsqueeze(1), false)
                         .squeeze_dim(1)
-                        .neg();
-                    ce * valid
+                        .neg()
                 }
                 AuxTask::Progress => (y.squeeze_dim(1).sigmoid() - target.view([-1])).square(),
                 _ => (y - target.reshape([features.size()[0], -1]))

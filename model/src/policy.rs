@@ -288,28 +288,37 @@ impl Policy {
         }
     }
 
+    /// The visual encoder's embedding `[N, visual.out_dim]` of observations `[N, ...]`
+    /// (the next-frame auxiliary task's target); None without a visual encoder.
+    pub fn visual_embedding(&self, obs: &ObsTensors) -> Result<Option<Tensor>> {
+        let Some(v) = &self.visual else {
+            return Ok(None);
+        };
+        let rgb = if self.config.visual.use_rgb {
+            Some(obs.get(names::RGB)?)
+        } else {
+            None
+        };
+        let depth = if self.config.visual.use_depth {
+            Some(obs.get(names::DEPTH)?)
+        } else {
+            None
+        };
+        let frames = rgbd_frames(rgb, depth)
+            .ok_or_else(|| ModelError::input("rgb/depth", "frames", "none"))?;
+        check_shape(
+            "rgb/depth",
+            &frames,
+            &[None, None, None, Some(self.config.visual.in_channels())],
+        )?;
+        Ok(Some(v.forward(&frames)))
+    }
+
     /// Per-step features `[N, step_dim]` of observations `[N, ...]`.
     pub fn step_features(&self, obs: &ObsTensors) -> Result<Tensor> {
         let mut parts = Vec::new();
-        if let Some(v) = &self.visual {
-            let rgb = if self.config.visual.use_rgb {
-                Some(obs.get(names::RGB)?)
-            } else {
-                None
-            };
-            let depth = if self.config.visual.use_depth {
-                Some(obs.get(names::DEPTH)?)
-            } else {
-                None
-            };
-            let frames = rgbd_frames(rgb, depth)
-                .ok_or_else(|| ModelError::input("rgb/depth", "frames", "none"))?;
-            check_shape(
-                "rgb/depth",
-                &frames,
-                &[None, None, None, Some(self.config.visual.in_channels())],
-            )?;
-            parts.push(v.forward(&frames));
+        if let Some(v) = self.visual_embedding(obs)? {
+            parts.push(v);
         }
         if let Some(a) = &self.audio {
             parts.push(a.forward(&obs.get(names::SPECTROGRAM)?.to_kind(Kind::Float)));

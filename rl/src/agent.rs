@@ -14,6 +14,7 @@
 
 use std::collections::BTreeMap;
 
+use descrl_model::aux_heads::AuxTask;
 use descrl_model::memory::MemoryKind;
 use descrl_model::obs::ObsTensors;
 use descrl_model::policy::{Policy, PolicyInput, PolicyOutput};
@@ -293,17 +294,81 @@ impl Agent {
         sample_mask: &Tensor,
         soft: Option<(&Tensor, &Tensor)>,
     ) -> Result<Option<Tensor>> {
+        let Some(logits) = self.description_logits(fwd, targets, true)? else {
+            return Ok(None);
+        };
+        Ok(Some(match soft {
+            Some((ids, probs)) => descrl_model::loss::ce_soft(&logits, ids, probs, sample_mask),
+            None => descrl_model::loss::ce_hard(&logits, targets, sample_mask),
+        }))
+    }
+
+    /// The ADPredictor's teacher-forced next-word logits `[n, L, V]` for `targets
+    /// [n, L]` (`train`: with dropout); None without an ADPredictor.
+    pub fn description_logits(
+        &self,
+        fwd: &Forward,
+        targets: &Tensor,
+        train: bool,
+    ) -> Result<Option<Tensor>> {
         match (&self.net, &fwd.policy) {
             (Net::Nav(p), Some(out)) if p.ad_predictor.is_some() => {
-                let logits = p.describe_logits(out, targets, true)?;
-                Ok(Some(match soft {
-                    Some((ids, probs)) => {
-                        descrl_model::loss::ce_soft(&logits, ids, probs, sample_mask)
-                    }
-                    None => descrl_model::loss::ce_hard(&logits, targets, sample_mask),
-                }))
+                Ok(Some(p.describe_logits(out, targets, train)?))
             }
             _ => Ok(None),
+        }
+    }
+
+    /// Whether the network has SAVi's goal descriptor (with its own losses).
+    pub fn has_goal_descriptor(&self) -> bool {
+        matches!(&self.net, Net::Nav(p) if p.config.goal_descriptor.enabled)
+    }
+
+    /// The auxiliary tasks the network has heads for (paper Table 5).
+    pub fn aux_tasks(&self) -> Vec<AuxTask> {
+        match &self.net {
+            Net::Nav(p) => p.aux.tasks().collect(),
+            Net::Mlp { .. } => Vec::new(),
+        }
+    }
+
+    /// The auxiliary losses of `fwd`'s samples: `targets[task] = (target [n, ..],
+    /// mask [n])`.
+    pub fn aux_losses(
+        &self,
+        fwd: &Forward,
+        targets: &BTreeMap<AuxTask, (Tensor, Tensor)>,
+    ) -> Result<BTreeMap<AuxTask, Tensor>> {
+        match (&self.net, &fwd.policy) {
+            (Net::Nav(p), Some(out)) => Ok(p.aux.losses_masked(&out.features, targets)?),
+            _ => Ok(BTreeMap::new()),
+        }
+    }
+
+    /// The goal descriptor's (location, category) losses on `fwd`'s samples against
+    /// `point_goal [n, 2]`, `goal_category [n]` where `audible [n]`; None without one.
+    pub fn goal_losses(
+        &self,
+        fwd: &Forward,
+        point_goal: &Tensor,
+        goal_category: &Tensor,
+        audible: &Tensor,
+    ) -> Option<(Tensor, Tensor)> {
+        let pred = fwd.policy.as_ref()?.goal.as_ref()?;
+        Some(descrl_model::goal_descriptor::goal_losses(
+            pred,
+            point_goal,
+            goal_category,
+            audible,
+        ))
+    }
+
+    /// The visual encoder's embedding `[n, V]` of observations `[n, ...]`; None
+    /// without one.
+    pub fn visual_embedding(&self, obs: &ObsTensors) -> Result<Option<Tensor>> {
+        match &self.net {
+            Net::Nav(p) => Ok(p.visual_embedding(obs)?),
+            Net::Mlp { .. } => Ok(None),
         }
     }
 

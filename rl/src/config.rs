@@ -66,6 +66,12 @@ pub struct RunSection {
     pub seed: u64,
     /// The learner stops after training on this many env steps.
     pub total_env_steps: u64,
+    /// Start from these model weights: a `descrl-learner pretrain` output (step 1,
+    /// PT — paper §3.3) or a learner checkpoint directory. The optimiser and the
+    /// counters start fresh; `--resume` from this run's own checkpoint wins. Unset:
+    /// random initial weights (no PT).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<String>,
 }
 
 /// The simulator each actor runs.
@@ -122,6 +128,12 @@ pub struct PpoSection {
     pub entropy_coef: f32,
     /// λ of the action-description CE loss (paper: 0.1); 0 turns it off.
     pub ce_coef: f32,
+    /// Weight of each other auxiliary task's loss (`model...aux.tasks`, paper
+    /// Table 5): `L = L_RL + λ·L_CE + aux_coef·Σ L_aux + goal_coef·L_goal`.
+    pub aux_coef: f32,
+    /// Weight of the goal descriptor's losses (location MSE + category CE on audible
+    /// steps, SAVi), when the network has one.
+    pub goal_coef: f32,
     /// Adam learning rate at the start.
     pub lr: f64,
     /// `constant`, or `linear` (annealed to 0 at `run.total_env_steps`).
@@ -267,6 +279,7 @@ impl Default for RunSection {
             name: "run".into(),
             seed: 1,
             total_env_steps: 500_000,
+            init_from: None,
         }
     }
 }
@@ -308,6 +321,8 @@ impl Default for PpoSection {
             value_coef: 0.5,
             entropy_coef: 0.01,
             ce_coef: 0.0,
+            aux_coef: 0.1,
+            goal_coef: 1.0,
             lr: 2.5e-4,
             lr_schedule: "linear".into(),
             adam_eps: 1e-5,
@@ -472,6 +487,8 @@ impl RunConfig {
         non_negative("ppo.value_coef", p.value_coef)?;
         non_negative("ppo.entropy_coef", p.entropy_coef)?;
         non_negative("ppo.ce_coef", p.ce_coef)?;
+        non_negative("ppo.aux_coef", p.aux_coef)?;
+        non_negative("ppo.goal_coef", p.goal_coef)?;
         if !(p.lr.is_finite() && p.lr > 0.0) {
             return Err(bad("ppo.lr", p.lr, "must be > 0"));
         }
@@ -589,6 +606,7 @@ impl RunConfig {
             return Err(bad("env.num_scenes", 0, "must be >= 1"));
         }
         self.validate_descrl()?;
+        self.validate_aux()?;
         if self.eval.every > 0 {
             if self.eval.episodes == 0 {
                 return Err(bad("eval.episodes", 0, "must be >= 1 when eval.every > 0"));
@@ -609,6 +627,45 @@ impl RunConfig {
 }
 
 impl RunConfig {
+    /// Auxiliary tasks and the goal descriptor learn from privileged fields (the
+    /// point goal, the goal category, the geodesic distance) or the spectrogram.
+    fn validate_aux(&self) -> Result<(), ConfigError> {
+        if self.model.kind != "policy" {
+            return Ok(());
+        }
+        let pc = self.policy_config()?;
+        let privileged = self.env.obs.privileged;
+        for task in &pc.aux.tasks {
+            use descrl_model::aux_heads::AuxTask;
+            let needs_privileged = matches!(
+                task,
+                AuxTask::Progress | AuxTask::GoalLocation | AuxTask::GoalCategory
+            );
+            if needs_privileged && !privileged {
+                return Err(bad(
+                    "model.preset_overrides.aux.tasks",
+                    task.name(),
+                    "learns from privileged fields: set env.obs.privileged = true",
+                ));
+            }
+            if *task == AuxTask::NextSpectrogram && !self.env.obs.sensors.spectrogram {
+                return Err(bad(
+                    "model.preset_overrides.aux.tasks",
+                    task.name(),
+                    "needs env.obs.sensors.spectrogram = true",
+                ));
+            }
+        }
+        if pc.goal_descriptor.enabled && self.ppo.goal_coef > 0.0 && !privileged {
+            return Err(bad(
+                "model.preset_overrides.goal_descriptor.enabled",
+                true,
+                "its losses need the point goal and category: set env.obs.privileged = true (or ppo.goal_coef = 0)",
+            ));
+        }
+        Ok(())
+    }
+
     /// With a description variant: a navigation policy with an ADPredictor, λ > 0,
     /// and the RGB, depth and semantic sensors the teacher reads.
     fn validate_descrl(&self) -> Result<(), ConfigError> {
@@ -726,6 +783,24 @@ mod tests {
         c.validate().unwrap();
         let back = RunConfig::from_toml(&c.to_toml()).unwrap();
         assert_eq!(back, c);
+    }
+
+    #[test]
+    fn an_aux_task_without_its_fields_is_refused_by_name() {
+        let over = [
+            "env.task=\"savnav\"".to_string(),
+            "model.kind=\"policy\"".to_string(),
+            "env.obs.privileged=false".to_string(),
+            "model.preset_overrides.aux.tasks=[\"goal_location\"]".to_string(),
+            "eval.every=0".to_string(),
+        ];
+        let e = RunConfig::from_toml_with("", &over)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("model.preset_overrides.aux.tasks") && e.contains("privileged"),
+            "{e}"
+        );
     }
 
     #[test]

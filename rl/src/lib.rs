@@ -6,6 +6,7 @@
 //! - [`rollout`]: stepping a vector env and cutting segments of T steps.
 //! - [`ppo`]: GAE and the PPO + λ·CE update; [`adam`]: the optimiser.
 //! - [`checkpoint`]: atomic, checksummed learner checkpoints.
+//! - [`pretrain_set`]: the step-1 (PT) dataset on disk; [`pretrain`]: step 1 itself.
 //!
 //! Not here: transports (`descrl-transport`), the services' loops and CLIs.
 
@@ -14,6 +15,8 @@ pub mod agent;
 pub mod checkpoint;
 pub mod config;
 pub mod ppo;
+pub mod pretrain;
+pub mod pretrain_set;
 pub mod rollout;
 
 use descrl_sim::env::nav_spec;

@@ -7,7 +7,10 @@
 //! ADPredictor. With a GRU the minibatches are split over env sequences (each replays
 //! its whole segment from the shipped start state); otherwise over single steps.
 
-use descrl_model::obs::ObsTensors;
+use std::collections::BTreeMap;
+
+use descrl_model::aux_heads::AuxTask;
+use descrl_model::obs::{names, ObsTensors};
 use descrl_proto::v1::Segment;
 use descrl_sim::rng::{mix_seed, SimRng};
 use descrl_transport::tensor::{to_f32, to_u8, TensorError};
@@ -351,6 +354,14 @@ pub struct UpdateStats {
     pub entropy: f64,
     /// L_CE, when some step had a label.
     pub ce_loss: Option<f64>,
+    /// Each auxiliary task's loss (paper Table 5), by name.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub aux_losses: BTreeMap<String, f64>,
+    /// The goal descriptor's location MSE and category CE, when it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_location_loss: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_category_loss: Option<f64>,
     pub approx_kl: f64,
     pub clip_fraction: f64,
     pub grad_norm: f64,
@@ -370,6 +381,116 @@ pub struct Counters {
     /// Version of the newest weights: 1 for the initial ones (0 means "none" on the
     /// wire), then one more per update.
     pub policy_version: u64,
+}
+
+/// Targets of the auxiliary losses over a `[T, B]` batch, built once per update.
+struct AuxTargets {
+    /// Per head: target `[T, B, ...]` and the steps where it exists `[T, B]`.
+    heads: BTreeMap<AuxTask, (Tensor, Tensor)>,
+    /// The goal descriptor's: point goal `[T, B, 2]`, category `[T, B]`, audible
+    /// `[T, B]`.
+    goal: Option<(Tensor, Tensor, Tensor)>,
+}
+
+impl AuxTargets {
+    /// Next-step targets come from step t+1 of the same env and episode (none at a
+    /// segment's last step or an episode's end); goal targets from the privileged
+    /// fields at t.
+    fn from_batch(batch: &Batch, agent: &Agent, config: &RunConfig) -> Result<Option<AuxTargets>> {
+        let tasks = agent.aux_tasks();
+        let want_goal = config.ppo.goal_coef > 0.0 && agent.has_goal_descriptor();
+        if (tasks.is_empty() || config.ppo.aux_coef <= 0.0) && !want_goal {
+            return Ok(None);
+        }
+        let (t, b) = (batch.steps, batch.envs);
+        let device = batch.actions.device();
+        let field = |name: &str, task: &str| -> Result<&Tensor> {
+            batch.obs.fields.get(name).ok_or_else(|| {
+                PpoError::Batch(format!(
+                    "{task} learns from the `{name}` field, which the segments lack (env.obs.privileged = true, or the sensor on)"
+                ))
+            })
+        };
+        // x[t+1] at t (the last step repeats; it is masked out).
+        let shift = |x: &Tensor| {
+            if t > 1 {
+                Tensor::cat(&[x.narrow(0, 1, t - 1), x.narrow(0, t - 1, 1)], 0)
+            } else {
+                x.shallow_clone()
+            }
+        };
+        let next_valid = if t > 1 {
+            Tensor::cat(
+                &[
+                    batch.not_done.narrow(0, 1, t - 1).gt(0.0),
+                    Tensor::zeros([1, b], (Kind::Bool, device)),
+                ],
+                0,
+            )
+        } else {
+            Tensor::zeros([t, b], (Kind::Bool, device))
+        };
+        let every = Tensor::ones([t, b], (Kind::Bool, device));
+        let mut heads = BTreeMap::new();
+        let active = if config.ppo.aux_coef > 0.0 {
+            tasks
+        } else {
+            Vec::new()
+        };
+        for task in active {
+            let entry = match task {
+                AuxTask::NextAction => (
+                    shift(&batch.actions).masked_fill(&next_valid.logical_not(), -1),
+                    next_valid.shallow_clone(),
+                ),
+                AuxTask::NextSpectrogram => (
+                    shift(field(names::SPECTROGRAM, task.name())?).to_kind(Kind::Float),
+                    next_valid.shallow_clone(),
+                ),
+                AuxTask::NextFrame => {
+                    let next = ObsTensors {
+                        fields: batch
+                            .obs
+                            .fields
+                            .iter()
+                            .map(|(k, v)| (k.clone(), shift(v)))
+                            .collect(),
+                    };
+                    let emb = tch::no_grad(|| agent.visual_embedding(&next.flatten_leading(2)))?
+                        .ok_or_else(|| {
+                            PpoError::Batch("next_frame needs the visual encoder".into())
+                        })?;
+                    (emb.view([t, b, -1]), next_valid.shallow_clone())
+                }
+                AuxTask::Progress => {
+                    // 1 at the goal, 0 at the task's longest start distance or beyond.
+                    let d = field("geodesic_distance", task.name())?.view([t, b]);
+                    let far = f64::from(config.env.task_config.max_geodesic_m.max(1e-3));
+                    ((d / far).clamp(0.0, 1.0).neg() + 1.0, every.shallow_clone())
+                }
+                AuxTask::GoalLocation => (
+                    field("point_goal", task.name())?.shallow_clone(),
+                    every.shallow_clone(),
+                ),
+                AuxTask::GoalCategory => (
+                    field("goal_category", task.name())?.view([t, b]),
+                    every.shallow_clone(),
+                ),
+            };
+            heads.insert(task, entry);
+        }
+        let goal = if want_goal {
+            let silent = field("is_silent", "the goal descriptor")?.view([t, b]);
+            Some((
+                field("point_goal", "the goal descriptor")?.shallow_clone(),
+                field("goal_category", "the goal descriptor")?.view([t, b]),
+                silent.eq(0),
+            ))
+        } else {
+            None
+        };
+        Ok(Some(AuxTargets { heads, goal }))
+    }
 }
 
 /// Takes one minibatch's steps out of a `[T, B, ...]` batch tensor.
@@ -434,6 +555,9 @@ impl Trainer {
                 .map_or(0, |(_, m)| m.sum(Kind::Int64).int64_value(&[]) as u64),
             ..Default::default()
         };
+        let aux = AuxTargets::from_batch(&batch, &self.agent, &self.config)?;
+        let mut aux_sums: BTreeMap<AuxTask, f64> = BTreeMap::new();
+        let mut goal_sums = (0f64, 0f64);
         let (t, b) = (batch.steps, batch.envs);
         let units = if self.recurrent { b } else { t * b };
         let mb_count = (p.minibatches as i64).min(units).max(1);
@@ -531,6 +655,25 @@ impl Trainer {
                         }
                     }
                 }
+                if let Some(aux) = &aux {
+                    let picked: BTreeMap<AuxTask, (Tensor, Tensor)> = aux
+                        .heads
+                        .iter()
+                        .map(|(&k, (y, m))| (k, (pick(y), pick(m))))
+                        .collect();
+                    for (task, l) in self.agent.aux_losses(&fwd, &picked)? {
+                        *aux_sums.entry(task).or_default() += l.double_value(&[]);
+                        loss += l * f64::from(p.aux_coef);
+                    }
+                    if let Some((goal, cat, audible)) = &aux.goal {
+                        let (g, c, a) = (pick(goal), pick(cat), pick(audible));
+                        if let Some((l_loc, l_cat)) = self.agent.goal_losses(&fwd, &g, &c, &a) {
+                            goal_sums.0 += l_loc.double_value(&[]);
+                            goal_sums.1 += l_cat.double_value(&[]);
+                            loss += (l_loc + l_cat) * f64::from(p.goal_coef);
+                        }
+                    }
+                }
                 zero_grad(&vars);
                 loss.backward();
                 let gn = clip_grad_norm(&vars, p.max_grad_norm);
@@ -564,6 +707,14 @@ impl Trainer {
             *x /= n_mb.max(1.0);
         }
         stats.ce_loss = (ce_n > 0.0).then(|| ce_sum / ce_n);
+        stats.aux_losses = aux_sums
+            .into_iter()
+            .map(|(k, v)| (k.name().to_string(), v / n_mb.max(1.0)))
+            .collect();
+        if aux.as_ref().is_some_and(|a| a.goal.is_some()) && n_mb > 0.0 {
+            stats.goal_location_loss = Some(goal_sums.0 / n_mb);
+            stats.goal_category_loss = Some(goal_sums.1 / n_mb);
+        }
         let y = batch.returns.reshape([-1]);
         let var_y = y.var(true).double_value(&[]);
         stats.explained_variance = if var_y > 0.0 {
@@ -702,5 +853,100 @@ mod update_tests {
         );
         assert_eq!(trainer.counters.updates, 5);
         assert_eq!(trainer.counters.env_steps, 5 * (t * n) as u64);
+    }
+
+    /// SAVi's goal descriptor and every Table 5 auxiliary task on a real SAVNav
+    /// segment: each loss is reported, and trained on the same segment they fall.
+    #[test]
+    fn auxiliary_and_goal_losses_are_trained() {
+        let toml = r#"
+[env]
+task = "savnav"
+house = "tiny"
+num_scenes = 2
+[env.obs]
+privileged = true
+[env.obs.sensors]
+rgb = false
+depth = true
+spectrogram = true
+[env.obs.sensors.camera]
+resolution = 32
+[model]
+kind = "policy"
+preset = "tiny"
+[model.preset_overrides.memory]
+kind = "smt"
+memory_size = 1
+[model.preset_overrides.visual]
+use_rgb = false
+[model.preset_overrides.goal_descriptor]
+enabled = true
+[model.preset_overrides.aux]
+tasks = ["next_action", "progress", "next_frame", "next_spectrogram", "goal_location", "goal_category"]
+[ppo]
+aux_coef = 1.0
+lr = 3e-3
+max_grad_norm = 5.0
+epochs = 2
+minibatches = 2
+[actor]
+num_envs = 2
+segment_steps = 32
+[eval]
+every = 0
+"#;
+        let config = RunConfig::from_toml(toml).unwrap();
+        tch::manual_seed(0);
+        let agent = Agent::new(&config, &obs_spec(&config), 4, Device::Cpu).unwrap();
+        let mut trainer = Trainer::new(agent, config.clone());
+        let env = descrl_sim::vec_env::VecEnv::new(
+            config.vec_env_config(0),
+            config.house().unwrap(),
+            config.env.task_config.clone(),
+            config.env.cartpole,
+        )
+        .unwrap();
+        let mut c = crate::rollout::Collector::new(env, 32, 5, &trainer.agent);
+        let seg = c.collect(&trainer.agent, 1, 0).unwrap();
+        let first = trainer.update(std::slice::from_ref(&seg)).unwrap();
+        let mut last = first.clone();
+        for _ in 0..5 {
+            last = trainer.update(std::slice::from_ref(&seg)).unwrap();
+        }
+        let names: Vec<&str> = first.aux_losses.keys().map(String::as_str).collect();
+        assert_eq!(
+            names,
+            [
+                "goal_category",
+                "goal_location",
+                "next_action",
+                "next_frame",
+                "next_spectrogram",
+                "progress"
+            ]
+        );
+        for (k, v) in &first.aux_losses {
+            assert!(v.is_finite(), "{k} {v}");
+        }
+        for k in [
+            "goal_location",
+            "next_action",
+            "next_spectrogram",
+            "progress",
+        ] {
+            assert!(
+                last.aux_losses[k] < first.aux_losses[k],
+                "{k}: {} -> {}",
+                first.aux_losses[k],
+                last.aux_losses[k]
+            );
+        }
+        let (g0, g1) = (
+            first.goal_location_loss.unwrap(),
+            last.goal_location_loss.unwrap(),
+        );
+        assert!(g1 < g0, "goal descriptor location {g0} -> {g1}");
+        assert!(first.goal_category_loss.unwrap().is_finite());
     }
 }

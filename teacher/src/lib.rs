@@ -8,10 +8,14 @@
 //!   token log-probabilities.
 //!
 //! - [`service`]: `descrl-teacher serve`, the `Teacher` gRPC service — checked
-//!   windows, batched across clients onto the backend, cached by content.
+//!   windows, batched across clients onto the backend (the ADGenerator or the VLM),
+//!   cached by content.
+//! - [`pretrain_data`]: `descrl-teacher build-dataset`, the step-1 (PT) dataset of
+//!   oracle episodes labelled by the ADGenerator.
 //!
-//! Not here (yet): the VLM behind the service, and the service over iceoryx2.
+//! Not here (yet): the service over iceoryx2.
 
 pub mod generator;
+pub mod pretrain_data;
 pub mod service;
 pub mod vlm;
