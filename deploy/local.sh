@@ -21,12 +21,15 @@
 #                      [--vlm-input scene-text|images])
 #   --teacher-port P   the teacher's gRPC port (default: learner port + 10); its
 #                      metrics are on metrics port + 90
+#   --teacher-transport grpc|shm  how the actors reach the teacher (default grpc;
+#                      shm: iceoryx2 shared memory, the teacher also serving
+#                      --shm-prefix descrl-teacher/<pid>)
 # Everything after `--` goes to `descrl-learner train` (e.g. --set ppo.lr=3e-4).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 config="" actors=2 grpc_actors=0 run_dir="" port=50051 mport=9100 resume="" profile=release bin_dir=""
-teacher="" tport="" tckpt="models/adgen-tiny" vlm_url="" vlm_model="" vlm_key_env="" vlm_input="scene-text"
+teacher="" ttransport=grpc tport="" tckpt="models/adgen-tiny" vlm_url="" vlm_model="" vlm_key_env="" vlm_input="scene-text"
 extra=()
 while [[ $# -gt 0 ]]; do
   case "$1" in
@@ -41,13 +44,14 @@ while [[ $# -gt 0 ]]; do
     --bin-dir) bin_dir="$2"; shift 2 ;;
     --teacher) teacher="$2"; shift 2 ;;
     --teacher-port) tport="$2"; shift 2 ;;
+    --teacher-transport) ttransport="$2"; shift 2 ;;
     --teacher-checkpoint) tckpt="$2"; shift 2 ;;
     --vlm-url) vlm_url="$2"; shift 2 ;;
     --vlm-model) vlm_model="$2"; shift 2 ;;
     --vlm-api-key-env) vlm_key_env="$2"; shift 2 ;;
     --vlm-input) vlm_input="$2"; shift 2 ;;
     --) shift; extra=("$@"); break ;;
-    -h|--help) sed -n '2,25p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
     *) echo "deploy/local.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -55,6 +59,10 @@ done
 [[ -f "$config" ]] || { echo "deploy/local.sh: no config file $config" >&2; exit 2; }
 [[ "$actors" =~ ^[0-9]+$ && "$actors" -ge 1 ]] || { echo "deploy/local.sh: --actors must be >= 1, got $actors" >&2; exit 2; }
 [[ "$grpc_actors" =~ ^[0-9]+$ && "$grpc_actors" -le "$actors" ]] || { echo "deploy/local.sh: --grpc-actors must lie in 0..=$actors, got $grpc_actors" >&2; exit 2; }
+case "$ttransport" in
+  grpc|shm) ;;
+  *) echo "deploy/local.sh: --teacher-transport must be grpc or shm, got $ttransport" >&2; exit 2 ;;
+esac
 case "$teacher" in
   ""|adgen) ;;
   vlm) [[ -n "$vlm_url" && -n "$vlm_model" ]] || { echo "deploy/local.sh: --teacher vlm needs --vlm-url URL and --vlm-model NAME" >&2; exit 2; } ;;
@@ -114,11 +122,17 @@ if [[ -n "$teacher" ]]; then
     targs+=(--backend vlm --vlm-url "$vlm_url" --vlm-model "$vlm_model" --vlm-input "$vlm_input")
     [[ -n "$vlm_key_env" ]] && targs+=(--vlm-api-key-env "$vlm_key_env")
   fi
+  tshm="descrl-teacher/$$"
+  [[ "$ttransport" == shm ]] && targs+=(--shm-prefix "$tshm")
   "$bin/descrl-teacher" "${targs[@]}" > "$run_dir/teacher.log" 2>&1 &
   teacher_pid=$!
   wait_listening "$tport" "$teacher_pid" teacher "$run_dir/teacher.log"
-  actor_flags=(--teacher "http://127.0.0.1:$tport")
-  echo "deploy/local.sh: teacher ($teacher) on :$tport (metrics :$((mport + 90)))" >&2
+  if [[ "$ttransport" == shm ]]; then
+    actor_flags=(--teacher "shm://$tshm")
+  else
+    actor_flags=(--teacher "http://127.0.0.1:$tport")
+  fi
+  echo "deploy/local.sh: teacher ($teacher) on :$tport, actors over $ttransport (metrics :$((mport + 90)))" >&2
 fi
 
 "$bin/descrl-learner" train --config "$config" --run-dir "$run_dir" \

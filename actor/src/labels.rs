@@ -324,7 +324,7 @@ impl Labeler {
 
     /// Takes in the answers that have come.
     fn absorb(&mut self) {
-        let answers: Vec<LabelResponse> = self.link.drain().collect();
+        let answers: Vec<LabelResponse> = self.link.drain();
         for a in answers {
             self.answer(a);
         }

@@ -60,8 +60,9 @@ struct Cli {
     /// Give up after the learner has been unreachable this long (seconds).
     #[arg(long, default_value_t = 120.0)]
     give_up_after_s: f64,
-    /// The teacher's gRPC address (runs with a description variant; overrides the
-    /// config's `descrl.teacher`).
+    /// The teacher: a gRPC address (http://host:port) or, for a teacher on this host
+    /// serving `--shm-prefix P`, shm://P (runs with a description variant; overrides
+    /// the config's `descrl.teacher`).
     #[arg(long)]
     teacher: Option<String>,
     /// Protocol version to announce (for testing the learner's refusal only).
@@ -232,7 +233,13 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                 .clone()
                 .unwrap_or_else(|| config.descrl.teacher.clone());
             tracing::info!(teacher = %endpoint, variant = config.descrl.variant.name(), "labelling windows");
-            let link = TeacherLink::start(runtime.handle(), endpoint, config.descrl.max_in_flight);
+            let link = TeacherLink::start(
+                runtime.handle(),
+                endpoint,
+                config.descrl.max_in_flight,
+                link.reg.actor_id,
+            )
+            .map_err(|e| anyhow::Error::new(Fatal(format!("{e:#}"))))?;
             Some(Labeler::new(
                 &config.descrl,
                 env.spec(),

@@ -1,8 +1,13 @@
-//! The actor's side of the teacher's `Label` stream: one background task that keeps a
-//! bidirectional gRPC stream open, reconnecting with backoff when the teacher goes
-//! away, and hands answers back through a channel the stepping thread polls. The
-//! stepping thread never waits on it: `try_send` either queues a request or says why
-//! not.
+//! The actor's side of the teacher's `Label` exchange, over either transport:
+//! - gRPC (`http://host:port`): one background task keeps a bidirectional stream open,
+//!   reconnecting with backoff when the teacher goes away, and hands answers back
+//!   through a channel the stepping thread polls;
+//! - iceoryx2 (`shm://PREFIX`, a teacher on this host serving `--shm-prefix PREFIX`):
+//!   requests are published straight from the stepping thread, answers read from the
+//!   actor's own answer service.
+//!
+//! The stepping thread never waits on either: `try_send` either hands a request over
+//! or says why not.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
@@ -24,16 +29,107 @@ pub enum NotSent {
     Busy,
 }
 
-/// A handle on the stream; dropping it ends the background task.
-pub struct TeacherLink {
+/// The link to the teacher, by transport.
+pub enum TeacherLink {
+    Grpc(GrpcLink),
+    Shm(Box<ShmLink>),
+}
+
+impl TeacherLink {
+    /// A link to `endpoint`: `shm://PREFIX` opens the teacher's iceoryx2 services
+    /// (`actor_id` names this actor's answer service), anything else is a gRPC URL.
+    pub fn start(
+        runtime: &tokio::runtime::Handle,
+        endpoint: String,
+        queue: usize,
+        actor_id: u64,
+    ) -> anyhow::Result<TeacherLink> {
+        Ok(match endpoint.strip_prefix("shm://") {
+            Some(prefix) => {
+                let cfg = descrl_transport::shm::ShmConfig::new(prefix);
+                let client = descrl_transport::shm::ShmLabelClient::new(&cfg, actor_id)
+                    .map_err(|e| anyhow::anyhow!("the teacher's shared memory `{prefix}`: {e}"))?;
+                TeacherLink::Shm(Box::new(ShmLink { client, was: None }))
+            }
+            None => TeacherLink::Grpc(GrpcLink::start(runtime, endpoint, queue)),
+        })
+    }
+
+    /// Whether a teacher takes requests now.
+    pub fn connected(&mut self) -> bool {
+        match self {
+            TeacherLink::Grpc(g) => g.connected(),
+            TeacherLink::Shm(s) => s.connected(),
+        }
+    }
+
+    /// Hands a request over without waiting.
+    pub fn try_send(&mut self, req: LabelRequest) -> Result<(), NotSent> {
+        match self {
+            TeacherLink::Grpc(g) => g.try_send(req),
+            TeacherLink::Shm(s) => s.try_send(req),
+        }
+    }
+
+    /// Answers that have come in so far.
+    pub fn drain(&mut self) -> Vec<LabelResponse> {
+        match self {
+            TeacherLink::Grpc(g) => g.answers.try_iter().collect(),
+            TeacherLink::Shm(s) => s.drain(),
+        }
+    }
+}
+
+/// The iceoryx2 link: no background task, the ports are used from the stepping
+/// thread.
+pub struct ShmLink {
+    client: descrl_transport::shm::ShmLabelClient,
+    /// Whether a teacher was there at the last look (to count reconnects).
+    was: Option<bool>,
+}
+
+impl ShmLink {
+    fn connected(&mut self) -> bool {
+        let now = self.client.teacher_present();
+        if self.was != Some(now) {
+            metrics::gauge!("descrl_actor_teacher_connected").set(f64::from(u8::from(now)));
+            if now && self.was == Some(false) {
+                metrics::counter!("descrl_actor_teacher_reconnects_total").increment(1);
+            }
+            self.was = Some(now);
+        }
+        now
+    }
+
+    fn try_send(&mut self, req: LabelRequest) -> Result<(), NotSent> {
+        match self.client.send(&req) {
+            Ok(true) => Ok(()),
+            Ok(false) => Err(NotSent::Unavailable),
+            Err(e) => {
+                tracing::warn!(error = %e, "label request over shared memory not sent");
+                Err(NotSent::Unavailable)
+            }
+        }
+    }
+
+    fn drain(&mut self) -> Vec<LabelResponse> {
+        self.client.drain().unwrap_or_else(|e| {
+            tracing::warn!(error = %e, "label answers over shared memory");
+            Vec::new()
+        })
+    }
+}
+
+/// A handle on the gRPC stream; dropping it ends the background task.
+pub struct GrpcLink {
     tx: tmpsc::Sender<LabelRequest>,
     answers: mpsc::Receiver<LabelResponse>,
     connected: Arc<AtomicBool>,
 }
 
-impl TeacherLink {
+impl GrpcLink {
     /// Starts the background task on `runtime` for the teacher at `endpoint`.
-    pub fn start(runtime: &tokio::runtime::Handle, endpoint: String, queue: usize) -> TeacherLink {
+    pub fn start(runtime: &tokio::runtime::Handle, endpoint: String, queue: usize) -> GrpcLink {
         let (tx, rx) = tmpsc::channel(queue.max(1));
         let (answer_tx, answers) = mpsc::channel();
         let connected = Arc::new(AtomicBool::new(false));
@@ -44,7 +140,7 @@ impl TeacherLink {
             connected.clone(),
             queue.max(1),
         ));
-        TeacherLink {
+        GrpcLink {
             tx,
             answers,
             connected,
@@ -65,11 +161,6 @@ impl TeacherLink {
             tmpsc::error::TrySendError::Full(_) => NotSent::Busy,
             tmpsc::error::TrySendError::Closed(_) => NotSent::Unavailable,
         })
-    }
-
-    /// Answers that have come in so far.
-    pub fn drain(&self) -> impl Iterator<Item = LabelResponse> + '_ {
-        self.answers.try_iter()
     }
 }
 

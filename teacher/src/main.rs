@@ -2,7 +2,9 @@
 //!
 //! - `train-generator`: phase 1 — trains the ADGenerator on the simulator's speaker
 //!   dataset and writes a checkpoint (weights, config, vocabulary);
-//! - `serve`: the `Teacher` gRPC service with the ADGenerator backend.
+//! - `serve`: the `Teacher` gRPC service (ADGenerator or VLM backend);
+//! - `build-dataset`: the step-1 (PT) dataset — oracle episodes of a run config,
+//!   windows labelled by the ADGenerator, sharded with checksums, resumable.
 
 use std::path::PathBuf;
 
@@ -25,6 +27,10 @@ enum Command {
     TrainGenerator(TrainArgs),
     /// Serve the `Teacher` gRPC service (Label stream, Describe).
     Serve(ServeArgs),
+    /// Step 1 (PT) data: oracle episodes of a run config with each window described
+    /// by the ADGenerator, in checksummed shards; re-running finishes an interrupted
+    /// build.
+    BuildDataset(DatasetArgs),
     /// Labels/s of the adgen backend at several batch sizes, and the latency a
     /// label adds through the gRPC service on loopback (p50/p99).
     Bench(BenchArgs),
@@ -95,6 +101,10 @@ struct ServeArgs {
     /// gRPC address.
     #[arg(long, default_value = "127.0.0.1:50061")]
     addr: std::net::SocketAddr,
+    /// Also serve label requests over iceoryx2 under this prefix, for actors on this
+    /// host (`--teacher shm://PREFIX`).
+    #[arg(long)]
+    shm_prefix: Option<String>,
     /// Serve Prometheus metrics here; off when absent.
     #[arg(long)]
     metrics_addr: Option<std::net::SocketAddr>,
@@ -186,6 +196,23 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
         .worker_threads(2)
         .enable_all()
         .build()?;
+    let shm_stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let shm = match &a.shm_prefix {
+        Some(prefix) => {
+            let t = descrl_teacher::service::shm::spawn(
+                descrl_transport::shm::ShmConfig::new(prefix.clone()),
+                batcher.clone(),
+                runtime.handle().clone(),
+                shm_stop.clone(),
+            )
+            .with_context(|| {
+                format!("cannot serve label requests over shared memory `{prefix}`")
+            })?;
+            eprintln!("descrl-teacher: serving label requests over iceoryx2 at shm://{prefix}");
+            Some(t)
+        }
+        None => None,
+    };
     let served = runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(a.addr)
             .await
@@ -220,8 +247,116 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
             .await?;
         anyhow::Ok(())
     });
+    shm_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if let Some(t) = shm {
+        let _ = t.join();
+    }
     worker.shutdown();
     served
+}
+
+#[derive(clap::Args)]
+struct DatasetArgs {
+    /// Run config (TOML) whose task, sensors, descrl.variant / k and ADPredictor the
+    /// dataset is for, e.g. configs/pdescrl-tiny.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// Override a config field, TOML syntax: --set descrl.variant="future" (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+    /// ADGenerator checkpoint directory.
+    #[arg(long, default_value = "models/adgen-tiny")]
+    checkpoint: PathBuf,
+    /// Dataset directory (created; an unfinished one is resumed).
+    #[arg(long)]
+    out: PathBuf,
+    /// Scene split of the episodes: train, or val / test for a held-out set.
+    #[arg(long, default_value = "train", value_parser = ["train", "val", "test"])]
+    split: String,
+    /// Samples in all.
+    #[arg(long, default_value_t = 20_000)]
+    samples: usize,
+    /// Samples per shard.
+    #[arg(long, default_value_t = 2_000)]
+    shard_samples: usize,
+    /// A sample every this many steps of an episode.
+    #[arg(long, default_value_t = 2)]
+    stride: usize,
+    /// Envs stepped side by side.
+    #[arg(long, default_value_t = 8)]
+    num_envs: usize,
+    /// Soft targets per token stored (0: hard labels only).
+    #[arg(long, default_value_t = 5)]
+    soft_top_k: usize,
+    /// Seed of the episodes and the sampled steps.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Windows labelled per ADGenerator batch.
+    #[arg(long, default_value_t = 64)]
+    label_batch: usize,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Torch intra-op threads.
+    #[arg(long, default_value_t = 2)]
+    threads: i32,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+fn build_dataset(a: &DatasetArgs) -> anyhow::Result<()> {
+    use descrl_teacher::pretrain_data::{build, BuildOptions};
+    let config = descrl_rl::RunConfig::load(&a.config, &a.overrides)
+        .with_context(|| format!("config {}", a.config.display()))?;
+    let split = match a.split.as_str() {
+        "val" => descrl_sim::split::Split::Val,
+        "test" => descrl_sim::split::Split::Test,
+        _ => descrl_sim::split::Split::Train,
+    };
+    let device = a
+        .device
+        .parse::<DeviceSpec>()?
+        .resolve()
+        .context("--device")?;
+    tch::set_num_threads(a.threads.max(1));
+    let options = BuildOptions {
+        split,
+        samples: a.samples,
+        shard_samples: a.shard_samples,
+        stride: a.stride,
+        num_envs: a.num_envs,
+        soft_top_k: a.soft_top_k,
+        seed: a.seed,
+        label_batch: a.label_batch,
+    };
+    let start = std::time::Instant::now();
+    let report = build(&config, &a.checkpoint, &a.out, &options, device, |s, of| {
+        eprintln!(
+            "[{:7.1}s] shard {}/{of}: {} samples from {} episodes, {:.1} MB, crc32 {:08x}",
+            start.elapsed().as_secs_f64(),
+            s.index + 1,
+            s.samples,
+            s.episodes,
+            s.bytes as f64 / 1e6,
+            s.crc32
+        );
+    })?;
+    eprintln!(
+        "descrl-teacher: {} holds {} samples in {} shards ({} kept, {} built, {} of them corrupt before; {} labels refused), {:.1} MB",
+        a.out.display(),
+        report.samples,
+        report.shards,
+        report.kept,
+        report.built,
+        report.rebuilt_corrupt,
+        report.refused_labels,
+        report.bytes as f64 / 1e6
+    );
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -323,6 +458,7 @@ fn main() {
     let result = match &cli.command {
         Command::TrainGenerator(a) => train_generator(a),
         Command::Serve(a) => serve(a),
+        Command::BuildDataset(a) => build_dataset(a),
         Command::Bench(a) => {
             descrl_teacher::service::bench::run(&descrl_teacher::service::bench::BenchConfig {
                 checkpoint: a.checkpoint.clone(),

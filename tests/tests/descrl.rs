@@ -11,7 +11,11 @@ use descrl_e2e::{
 };
 
 fn teacher(port: u16, dir: &Path) -> Service {
-    let args: Vec<String> = vec![
+    teacher_with(port, dir, &[])
+}
+
+fn teacher_with(port: u16, dir: &Path, extra: &[&str]) -> Service {
+    let mut args: Vec<String> = vec![
         "serve".into(),
         "--addr".into(),
         format!("127.0.0.1:{port}"),
@@ -20,6 +24,7 @@ fn teacher(port: u16, dir: &Path) -> Service {
         "--max-delay-ms".into(),
         "2".into(),
     ];
+    args.extend(extra.iter().map(|s| s.to_string()));
     let log = dir.join(format!("teacher-{}.log", free_port()));
     let t = Service::start("teacher", &bin("descrl-teacher"), &args, log);
     assert!(
@@ -47,14 +52,12 @@ fn updates(learner: &Learner) -> f64 {
     metric_value(&learner.metrics(), "descrl_updates_total", "").unwrap_or(0.0)
 }
 
-#[test]
-fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
-    let dir = tempfile::tempdir().unwrap();
-    let tport = free_port();
-    let mut teacher_proc = teacher(tport, dir.path());
-    let learner = Learner::start(
+/// A learner on the P-DescRL config, small and fast: 2 envs, segments of 16 steps,
+/// a label every 2nd step, top-5 soft targets (knowledge distillation).
+fn pdescrl_learner(dir: &Path) -> Learner {
+    Learner::start(
         &repo_root().join("configs/pdescrl-tiny.toml"),
-        dir.path(),
+        dir,
         &[
             "--no-shm",
             "--total-env-steps",
@@ -86,7 +89,15 @@ fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
             "descrl.soft_top_k=5",
         ],
         None,
-    );
+    )
+}
+
+#[test]
+fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let tport = free_port();
+    let mut teacher_proc = teacher(tport, dir.path());
+    let learner = pdescrl_learner(dir.path());
     let ametrics = free_port();
     let teacher_url = format!("http://127.0.0.1:{tport}");
     let a = actor(
@@ -146,4 +157,40 @@ fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
         "{}",
         scrape(ametrics)
     );
+}
+
+/// The same labels over iceoryx2: a teacher serving `--shm-prefix P`, an actor with
+/// `--teacher shm://P`; no gRPC between them (the segments still go to the learner
+/// over gRPC).
+#[test]
+fn labels_over_shared_memory_reach_the_learner() {
+    let dir = tempfile::tempdir().unwrap();
+    let tport = free_port();
+    let prefix = format!("descrl-test-teacher/{}-{tport}", std::process::id());
+    let teacher_proc = teacher_with(tport, dir.path(), &["--shm-prefix", &prefix]);
+    let learner = pdescrl_learner(dir.path());
+    let ametrics = free_port();
+    let a = actor(
+        learner.port,
+        "grpc",
+        0,
+        dir.path(),
+        &[
+            "--teacher",
+            &format!("shm://{prefix}"),
+            "--metrics-addr",
+            &format!("127.0.0.1:{ametrics}"),
+        ],
+    );
+    assert!(
+        wait_until(Duration::from_secs(240), || labelled_steps(&learner)
+            >= 40.0),
+        "no labelled steps over shared memory:\nlearner:\n{}\nactor:\n{}\nteacher:\n{}",
+        learner.service.log_text(),
+        a.log_text(),
+        teacher_proc.log_text()
+    );
+    assert!(labels(ametrics, "ok") >= 40.0, "{}", scrape(ametrics));
+    assert_eq!(labels(ametrics, "failed"), 0.0);
+    assert!(teacher_proc.log_text().contains("iceoryx2"));
 }

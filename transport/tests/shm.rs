@@ -222,3 +222,62 @@ fn resources_of_a_killed_actor_are_cleaned_up() {
     assert!(rx.recv_timeout(Duration::from_secs(5)).is_some());
     server.stop().expect("stops");
 }
+
+/// Label requests and answers over iceoryx2: nothing goes out without a teacher;
+/// with one, each actor's requests arrive under its id and it gets its own answers
+/// back; a large window grows the slice.
+#[test]
+fn label_requests_and_answers_travel_per_actor() {
+    use descrl_proto::v1::{LabelRequest, LabelResponse, ObservationWindow};
+    use descrl_transport::shm::{ShmLabelClient, ShmLabelServer};
+    let cfg = config(&unique("labels"));
+    let mut a = ShmLabelClient::new(&cfg, 7).unwrap();
+    let req = |id: u64, bytes: usize| LabelRequest {
+        request_id: id,
+        actor_id: 0,
+        window: Some(ObservationWindow {
+            actions: Some(from_i64(&[bytes], &vec![1; bytes]).unwrap()),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    assert!(!a.teacher_present());
+    assert!(!a.send(&req(1, 4)).unwrap(), "no teacher: nothing sent");
+
+    let mut server = ShmLabelServer::new(cfg.clone()).unwrap();
+    let mut b = ShmLabelClient::new(&cfg, 8).unwrap();
+    assert!(a.teacher_present() && b.teacher_present());
+    assert!(a.send(&req(2, 4)).unwrap());
+    // 1 MiB of actions: past the initial slice.
+    assert!(b.send(&req(3, 1 << 17)).unwrap());
+    let mut got = Vec::new();
+    let start = std::time::Instant::now();
+    while got.len() < 2 && start.elapsed() < Duration::from_secs(5) {
+        got.extend(server.recv(Duration::from_millis(50)).unwrap());
+    }
+    let got: Vec<(u64, LabelRequest)> = got.into_iter().map(|r| r.unwrap()).collect();
+    assert_eq!(got.len(), 2);
+    assert_eq!((got[0].0, got[0].1.request_id), (7, 2));
+    assert_eq!((got[1].0, got[1].1.request_id), (8, 3));
+    for (actor, r) in &got {
+        let answer = LabelResponse {
+            request_id: r.request_id,
+            ok: true,
+            ..Default::default()
+        };
+        server.answer(*actor, &answer).unwrap();
+    }
+    let wait = |c: &mut ShmLabelClient| {
+        let start = std::time::Instant::now();
+        loop {
+            let v = c.drain().unwrap();
+            if !v.is_empty() || start.elapsed() > Duration::from_secs(5) {
+                return v;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    };
+    let ids = |v: Vec<LabelResponse>| v.iter().map(|r| r.request_id).collect::<Vec<_>>();
+    assert_eq!(ids(wait(&mut a)), vec![2]);
+    assert_eq!(ids(wait(&mut b)), vec![3]);
+}

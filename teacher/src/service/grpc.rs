@@ -46,9 +46,53 @@ fn instant_of(unix_ms: u64) -> Option<std::time::Instant> {
     )
 }
 
-fn refuse(reason: &str) {
+pub(crate) fn refuse(reason: &str) {
     metrics::counter!("descrl_teacher_label_errors_total", "reason" => reason.to_string())
         .increment(1);
+}
+
+/// The answer to one label request: its window checked, then labelled by the batcher
+/// (greedy, with `soft_top_k` soft targets) unless its deadline passes first. A bad
+/// request is answered `ok = false` with the reason. Shared by the gRPC stream and
+/// the iceoryx2 service.
+pub async fn answer(batcher: &Batcher, req: LabelRequest) -> LabelResponse {
+    let id = req.request_id;
+    let result = match (req.window.as_ref(), req.soft_top_k) {
+        (None, _) => {
+            refuse("invalid_request");
+            Err("window: missing".to_string())
+        }
+        (_, k) if k > MAX_SOFT_TOP_K => {
+            refuse("invalid_request");
+            Err(format!("soft_top_k: {k}; allowed 0..={MAX_SOFT_TOP_K}"))
+        }
+        (Some(w), k) => match window::decode(w, batcher.spec()) {
+            Ok(w) => {
+                let deadline = instant_of(req.deadline_unix_ms);
+                batcher
+                    .label_by(w, DecodeStrategy::Greedy, k as usize, None, deadline)
+                    .await
+            }
+            Err(e) => {
+                refuse("invalid_window");
+                Err(e)
+            }
+        },
+    };
+    match result {
+        Ok(d) => LabelResponse {
+            request_id: id,
+            ok: true,
+            error: String::new(),
+            description: Some(d),
+        },
+        Err(e) => LabelResponse {
+            request_id: id,
+            ok: false,
+            error: e,
+            description: None,
+        },
+    }
 }
 
 #[tonic::async_trait]
@@ -78,43 +122,7 @@ impl Teacher for TeacherService {
                 };
                 let (tx, batcher) = (tx.clone(), batcher.clone());
                 tokio::spawn(async move {
-                    let id = req.request_id;
-                    let answer = match (req.window.as_ref(), req.soft_top_k) {
-                        (None, _) => {
-                            refuse("invalid_request");
-                            Err("window: missing".to_string())
-                        }
-                        (_, k) if k > MAX_SOFT_TOP_K => {
-                            refuse("invalid_request");
-                            Err(format!("soft_top_k: {k}; allowed 0..={MAX_SOFT_TOP_K}"))
-                        }
-                        (Some(w), k) => match window::decode(w, batcher.spec()) {
-                            Ok(w) => {
-                                let deadline = instant_of(req.deadline_unix_ms);
-                                batcher
-                                    .label_by(w, DecodeStrategy::Greedy, k as usize, None, deadline)
-                                    .await
-                            }
-                            Err(e) => {
-                                refuse("invalid_window");
-                                Err(e)
-                            }
-                        },
-                    };
-                    let resp = match answer {
-                        Ok(d) => LabelResponse {
-                            request_id: id,
-                            ok: true,
-                            error: String::new(),
-                            description: Some(d),
-                        },
-                        Err(e) => LabelResponse {
-                            request_id: id,
-                            ok: false,
-                            error: e,
-                            description: None,
-                        },
-                    };
+                    let resp = answer(&batcher, req).await;
                     let _ = tx.send(Ok(resp)).await;
                     drop(permit);
                 });

@@ -14,6 +14,9 @@
 //! | `P/acks/<actor id>` (+ `.wake`) | the learner → that actor | `Ack` |
 //! | `P/weights` (+ `P/weights.wake`) | the learner → every actor, history 1 | `WeightChunk` holding the whole blob |
 //!
+//! and, under the teacher's own prefix, `label-requests` / `label-answers/<actor>`
+//! ([`ShmLabelClient`], [`ShmLabelServer`]).
+//!
 //! The known traps, handled here:
 //! - **Stale resources after a crash.** A killed process leaves its node's shared
 //!   memory behind. [`open_node`] removes the resources of dead nodes on start-up and
@@ -29,6 +32,7 @@
 //!   sender keeps at most `window` segments un-acked (the subscriber's buffer holds
 //!   exactly that many) and waits for the learner to exist before the first send.
 
+mod labels;
 mod segments;
 mod weights;
 
@@ -43,6 +47,7 @@ use prost::Message;
 
 use crate::interface::TransportError;
 
+pub use labels::{ShmLabelClient, ShmLabelServer, Unreadable};
 pub use segments::{ShmIngest, ShmSegmentSender};
 pub use weights::{ShmWeightPublisher, ShmWeightSubscriber};
 
