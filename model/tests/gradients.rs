@@ -23,7 +23,13 @@ fn structurally_zero(name: &str) -> bool {
 
 /// Backpropagates every loss of the network; returns variable name → |grad| sum, or
 /// None where the gradient is undefined.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn grads(config: &PolicyConfig) -> BTreeMap<String, (bool, Option<f64>)> {
+    // One backward at a time: run side by side in the test harness's threads, the
+    // two tests saw an exactly-zero gradient on a head now and then (about 1 run in
+    // 15; never in 30 runs one at a time).
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let b = batch(3, 4, 32);
     let (vs, policy) = build(config, &b.spec);
     let out = run(&policy, &b, true);
