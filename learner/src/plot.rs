@@ -140,13 +140,31 @@ const MARGIN_L: i64 = 70;
 const MARGIN_R: i64 = 30;
 const TOP: i64 = 80;
 const BOTTOM: i64 = 110;
+/// Height of each further legend row.
+const LEGEND_ROW: i64 = 28;
 const INK: Rgb = [30, 30, 30];
 const GRID: Rgb = [225, 225, 225];
 
 fn draw(args: &PlotArgs, curves: &[Curve], baselines: &[(String, Vec<f64>)]) -> RgbImage {
     let n = args.metrics.len() as i64;
     let width = n * (MARGIN_L + PANEL_W + MARGIN_R);
-    let height = TOP + PANEL_H + BOTTOM;
+    // The legend wraps onto as many rows as it needs.
+    let labels: Vec<&str> = curves
+        .iter()
+        .map(|c| c.label.as_str())
+        .chain(baselines.iter().map(|b| b.0.as_str()))
+        .collect();
+    let entry_w = |l: &str| 36 + RgbImage::text_width(l, 2) + 30;
+    let mut rows = 1;
+    let mut x = MARGIN_L;
+    for l in &labels {
+        if x > MARGIN_L && x + entry_w(l) > width {
+            rows += 1;
+            x = MARGIN_L;
+        }
+        x += entry_w(l);
+    }
+    let height = TOP + PANEL_H + BOTTOM + (rows - 1) * LEGEND_ROW;
     let mut img = RgbImage::new(width as u32, height as u32, [255, 255, 255]);
     if !args.title.is_empty() {
         let scale = if RgbImage::text_width(&args.title, 2) + MARGIN_L < width {
@@ -250,8 +268,15 @@ fn draw(args: &PlotArgs, curves: &[Curve], baselines: &[(String, Vec<f64>)]) -> 
     }
     // Legend, under the panels.
     let mut lx = MARGIN_L;
-    let ly = TOP + PANEL_H + 56;
+    let mut ly = TOP + PANEL_H + 56;
+    let wrap = |lx: &mut i64, ly: &mut i64, label: &str| {
+        if *lx > MARGIN_L && *lx + entry_w(label) > width {
+            *lx = MARGIN_L;
+            *ly += LEGEND_ROW;
+        }
+    };
     for (r, curve) in curves.iter().enumerate() {
+        wrap(&mut lx, &mut ly, &curve.label);
         let c = PALETTE[r % PALETTE.len()];
         img.line_aa(
             lx as f32,
@@ -265,6 +290,7 @@ fn draw(args: &PlotArgs, curves: &[Curve], baselines: &[(String, Vec<f64>)]) -> 
         lx += img.text(lx, ly, &curve.label, 2, INK) + 30;
     }
     for (b, (label, _)) in baselines.iter().enumerate() {
+        wrap(&mut lx, &mut ly, label);
         let c = BASELINE_GREYS[b % BASELINE_GREYS.len()];
         for d in [0.0f32, 14.0] {
             let a = lx as f32 + d;
