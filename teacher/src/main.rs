@@ -164,11 +164,7 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
             .install()
             .with_context(|| format!("cannot serve metrics on {addr}"))?;
     }
-    let device = a
-        .device
-        .parse::<DeviceSpec>()?
-        .resolve()
-        .context("--device")?;
+    let device = device(&a.device)?;
     let threads = a.threads.max(1);
     let dir = a.checkpoint.clone();
     let config = batcher::BatcherConfig {
@@ -314,11 +310,7 @@ fn build_dataset(a: &DatasetArgs) -> anyhow::Result<()> {
         "test" => descrl_sim::split::Split::Test,
         _ => descrl_sim::split::Split::Train,
     };
-    let device = a
-        .device
-        .parse::<DeviceSpec>()?
-        .resolve()
-        .context("--device")?;
+    let device = device(&a.device)?;
     tch::set_num_threads(a.threads.max(1));
     let options = BuildOptions {
         split,
@@ -420,11 +412,7 @@ fn train_generator(a: &TrainArgs) -> anyhow::Result<()> {
         spec.seed = s;
     }
     spec.eval_every = spec.eval_every.max(1);
-    let device = a
-        .device
-        .parse::<DeviceSpec>()?
-        .resolve()
-        .context("--device")?;
+    let device = device(&a.device)?;
     tch::set_num_threads(a.threads.max(1));
     let report = train::train(&spec, device, &a.out, |r| {
         eprintln!(
@@ -450,6 +438,11 @@ fn train_generator(a: &TrainArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     }
     Ok(())
+}
+
+/// The `--device` flag as a torch device.
+fn device(flag: &str) -> anyhow::Result<tch::Device> {
+    flag.parse::<DeviceSpec>()?.resolve().context("--device")
 }
 
 fn main() {

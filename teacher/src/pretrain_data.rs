@@ -176,6 +176,7 @@ fn layout(config: &RunConfig) -> anyhow::Result<Layout> {
 /// The build spec of `config` with `options`.
 fn build_spec(
     config: &RunConfig,
+    lay: &Layout,
     options: &BuildOptions,
     generator_crc32: u32,
 ) -> anyhow::Result<BuildSpec> {
@@ -220,7 +221,7 @@ fn build_spec(
         num_scenes,
         generator_crc32,
         env: toml::to_string(&config.env).context("the [env] section as TOML")?,
-        fields: layout(config)?.stored.into_iter().map(|(_, f)| f).collect(),
+        fields: lay.stored.iter().map(|(_, f)| f.clone()).collect(),
     })
 }
 
@@ -288,6 +289,7 @@ fn label_into(
 /// Builds shard `index`: runs oracle episodes until it holds its samples.
 fn build_shard(
     config: &RunConfig,
+    lay: &Layout,
     spec: &BuildSpec,
     manifest: &Manifest,
     index: usize,
@@ -295,7 +297,6 @@ fn build_shard(
     options: &BuildOptions,
 ) -> anyhow::Result<(Shard, usize, usize)> {
     let want = manifest.samples_of(index);
-    let lay = layout(config)?;
     let variant = config.descrl.variant;
     let shard_seed = mix_seed(spec.seed, index as u64);
     let mut env_config = config.vec_env_config(0);
@@ -410,11 +411,11 @@ pub fn build(
     let model_file = generator.join("model.safetensors");
     let weights = std::fs::read(&model_file)
         .with_context(|| format!("cannot read the ADGenerator {}", model_file.display()))?;
-    let spec = build_spec(config, options, crc32fast::hash(&weights))?;
+    let lay = layout(config)?;
+    let spec = build_spec(config, &lay, options, crc32fast::hash(&weights))?;
     let mut backend = AdgenBackend::load(generator, device)
         .with_context(|| format!("the ADGenerator checkpoint {}", generator.display()))?;
     let ws = backend.spec();
-    let lay = layout(config)?;
     if ws.resolution != lay.resolution {
         anyhow::bail!(
             "the ADGenerator reads {r}×{r} frames, the config's camera gives {c}×{c}: set env.obs.sensors.camera.resolution = {r}",
@@ -469,7 +470,7 @@ pub fn build(
             continue;
         }
         let (shard, episodes, refused) =
-            build_shard(config, &spec, &manifest, index, &mut backend, options)?;
+            build_shard(config, &lay, &spec, &manifest, index, &mut backend, options)?;
         let info = pretrain_set::write_shard(out, index, &shard, episodes)?;
         report.built += 1;
         report.episodes += episodes;

@@ -76,6 +76,22 @@ fn answer_service(
         .map_err(|e| shm_err(format!("service `{}/label-answers/{actor}`", cfg.prefix), e))
 }
 
+/// A publisher of either side: slices from `INITIAL_SLICE`, growing by powers of two;
+/// a sample the subscriber's buffer cannot take is dropped, never waited for.
+fn dropping_publisher<H: Default + std::fmt::Debug + ZeroCopySend>(
+    service: &PortFactory<ipc::Service, [u8], H>,
+    what: String,
+) -> Result<Publisher<ipc::Service, [u8], H>, TransportError> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(INITIAL_SLICE)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .max_loaned_samples(1)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(|e| shm_err(what, e))
+}
+
 /// An actor's end: requests out, answers in.
 pub struct ShmLabelClient {
     actor_id: u64,
@@ -93,14 +109,7 @@ impl ShmLabelClient {
     pub fn new(cfg: &ShmConfig, actor_id: u64) -> Result<Self, TransportError> {
         let node = open_node(&format!("descrl-label-client-{actor_id}"))?;
         let service = request_service(&node, cfg)?;
-        let publisher = service
-            .publisher_builder()
-            .initial_max_slice_len(INITIAL_SLICE)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .max_loaned_samples(1)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .map_err(|e| shm_err("label request publisher", e))?;
+        let publisher = dropping_publisher(&service, "label request publisher".into())?;
         let notifier = event_service(&node, cfg, "label-requests.wake")?
             .notifier_builder()
             .create()
@@ -234,14 +243,10 @@ impl ShmLabelServer {
     pub fn answer(&mut self, actor_id: u64, answer: &LabelResponse) -> Result<(), TransportError> {
         if !self.answers.contains_key(&actor_id) {
             let service = answer_service(&self.node, &self.cfg, actor_id)?;
-            let publisher = service
-                .publisher_builder()
-                .initial_max_slice_len(INITIAL_SLICE)
-                .allocation_strategy(AllocationStrategy::PowerOfTwo)
-                .max_loaned_samples(1)
-                .backpressure_strategy(BackpressureStrategy::DiscardData)
-                .create()
-                .map_err(|e| shm_err(format!("label answer publisher for actor {actor_id}"), e))?;
+            let publisher = dropping_publisher(
+                &service,
+                format!("label answer publisher for actor {actor_id}"),
+            )?;
             self.answers.insert(actor_id, (publisher, service));
         }
         let (publisher, _) = &self.answers[&actor_id];
