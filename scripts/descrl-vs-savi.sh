@@ -9,6 +9,9 @@
 #            ADGenerator's descriptions of the past k+1 frames (configs/pdescrl-tiny.toml).
 # - pdescrl_pt: pdescrl from the step-1 (PT) weights in $PT_DIR (default
 #            models/pdescrl-tiny-pt, made by scripts/pretrain-tiny.sh).
+# - savi_stage2: SAVi's stage 2 from the same seed's savi run (run it first): SMT
+#            memory $MEMORY (default 32) with the encoders frozen, actors shipping the
+#            cached memory entries; $STAGE2_STEPS more env steps (default: the same).
 #
 # Usage: scripts/descrl-vs-savi.sh [out dir (default runs/descrl-vs-savi)] [env steps (default 250000)]
 # ARMS="savi pdescrl" and SEEDS="1 2 3" pick what runs; PORT=P the first learner port; BIN_DIR=DIR uses prebuilt
@@ -39,6 +42,7 @@ one() {
   rm -rf "$dir"
   mkdir -p "$dir"
   local extra=()
+  local run_steps="$steps"
   local args=(--actors 2 --run-dir "$dir" --port "$port" --metrics-port $((port - 50300 + 9500)) "${bin_flag[@]}")
   case "$arm" in
     savi) args+=(--config configs/savnav-tiny.toml) ;;
@@ -47,9 +51,18 @@ one() {
       args+=(--config configs/pdescrl-tiny.toml --teacher adgen --teacher-port $((port + 1)))
       extra+=(--set "run.init_from=\"$(cd "${PT_DIR:-models/pdescrl-tiny-pt}" && pwd)\"")
       ;;
-    *) echo "descrl-vs-savi.sh: unknown arm $arm (allowed: savi, pdescrl, pdescrl_pt)" >&2; exit 2 ;;
+    savi_stage2)
+      local stage1="$out/savi-s$seed"
+      [[ -f "$stage1/summary.json" ]] || { echo "descrl-vs-savi.sh: savi_stage2 needs $stage1 (ARMS=\"savi savi_stage2\")" >&2; exit 2; }
+      args+=(--config configs/savnav-tiny.toml)
+      run_steps="${STAGE2_STEPS:-$steps}"
+      extra+=(--set "model.preset_overrides.memory.memory_size=${MEMORY:-32}"
+        --set model.preset_overrides.freeze_encoders=true
+        --set "run.init_from=\"$(cd "$stage1" && pwd)\"")
+      ;;
+    *) echo "descrl-vs-savi.sh: unknown arm $arm (allowed: savi, pdescrl, pdescrl_pt, savi_stage2)" >&2; exit 2 ;;
   esac
-  deploy/local.sh "${args[@]}" -- --total-env-steps "$steps" --progress-every-s 30 \
+  deploy/local.sh "${args[@]}" -- --total-env-steps "$run_steps" --progress-every-s 30 \
     --set "run.seed=$seed" "${smt[@]}" "${extra[@]}" > /dev/null
 }
 

@@ -332,47 +332,113 @@ impl Policy {
         Ok(Tensor::cat(&parts, 1))
     }
 
+    /// Width of one memory entry (see [`Policy::memory_entries`]).
+    pub fn entry_dim(&self) -> i64 {
+        let goal = if self.goal.is_some() {
+            2 + self.config.num_categories + 1
+        } else {
+            0
+        };
+        self.step_dim + 4 + 1 + goal
+    }
+
+    /// Memory entries `[N, E]` of observations `[N, ...]`, and the goal descriptor's
+    /// predictions on them (for its losses).
+    ///
+    /// An entry is what the SMT keeps of a step: `[step features | pose (4) | valid
+    /// (1) | goal location (2), category probabilities (C), silent (1)]`, the goal part
+    /// only with the goal descriptor. The goal part is an input of the belief and is
+    /// detached; the features keep their gradient (stage 1 trains the encoders
+    /// through them). Nothing in an entry depends on later steps, so with frozen
+    /// encoders (SAVi stage 2) the entries of earlier steps can be cached: the actor
+    /// keeps the last M - 1 and ships them as the segment's start state.
+    pub fn memory_entries(&self, obs: &ObsTensors) -> Result<(Tensor, Option<GoalPrediction>)> {
+        let feats = self.step_features(obs)?;
+        let n = feats.size()[0];
+        let device = feats.device();
+        let pose = match obs.fields.get(names::POSE) {
+            Some(p) => p.to_kind(Kind::Float).view([n, 4]),
+            None => Tensor::zeros([n, 4], (Kind::Float, device)),
+        };
+        let mut parts = vec![feats, pose, Tensor::ones([n, 1], (Kind::Float, device))];
+        let goal = match &self.goal {
+            Some(gd) => {
+                let spec = obs.get(names::SPECTROGRAM)?.to_kind(Kind::Float);
+                let pred = gd.forward(&spec);
+                let silent = spec
+                    .abs()
+                    .sum_dim_intlist(&[1i64, 2, 3][..], false, Kind::Float)
+                    .eq(0.0)
+                    .to_kind(Kind::Float)
+                    .view([n, 1]);
+                parts.push(pred.location.detach());
+                parts.push(pred.category_logits.softmax(-1, Kind::Float).detach());
+                parts.push(silent);
+                Some(pred)
+            }
+            None => None,
+        };
+        Ok((Tensor::cat(&parts, 1), goal))
+    }
+
+    /// The validity flags `[..]` of entries `[.., E]` as bool.
+    pub fn entry_valid(&self, entries: &Tensor) -> Tensor {
+        entries.select(-1, self.step_dim + 4).gt(0.5)
+    }
+
+    /// Runs the SMT, the decoder stack and the heads over windows of entries `[B, M,
+    /// E]` whose last entry is the current step; `mask [B, M]` (bool) says which
+    /// entries count. `goal`: the goal descriptor's predictions to hand on for its
+    /// losses.
+    pub fn forward_entries(
+        &self,
+        window: &Tensor,
+        mask: &Tensor,
+        goal: Option<GoalPrediction>,
+        train: bool,
+    ) -> Result<PolicyOutput> {
+        let Memory::Smt(smt) = &self.memory else {
+            return Err(ModelError::input(
+                "policy input",
+                "Sequence (memory.kind = gru)",
+                "memory entries",
+            ));
+        };
+        check_shape(
+            "memory entries",
+            window,
+            &[None, None, Some(self.entry_dim())],
+        )?;
+        let f = self.step_dim;
+        let feats = window.narrow(2, 0, f);
+        let poses = window.narrow(2, f, 4);
+        let mut ctx = smt.forward(&feats, &poses, mask, train);
+        let v_lc = if self.goal.is_some() {
+            let c = self.config.num_categories;
+            let (l, cat) = window_belief(
+                &window.narrow(2, f + 5, 2),
+                &window.narrow(2, f + 7, c),
+                &poses,
+                &window.select(2, f + 7 + c).gt(0.5),
+                mask,
+            );
+            Some(Tensor::cat(&[l, cat], 1))
+        } else {
+            None
+        };
+        if let (Some(v), Some(gp)) = (&v_lc, &self.goal_proj) {
+            ctx.query = &ctx.query + gp.forward(v);
+        }
+        self.heads(ctx, goal, v_lc, None, train)
+    }
+
     pub fn forward(&self, input: &PolicyInput, train: bool) -> Result<PolicyOutput> {
-        let (context, goal, v_lc, hidden) = match (input, &self.memory) {
-            (PolicyInput::Window { obs, mask }, Memory::Smt(smt)) => {
+        match (input, &self.memory) {
+            (PolicyInput::Window { obs, mask }, Memory::Smt(_)) => {
                 let (b, m) = mask.size2()?;
-                let flat = obs.flatten_leading(2);
-                let feats = self.step_features(&flat)?.view([b, m, -1]);
-                let poses = match obs.fields.get(names::POSE) {
-                    Some(p) => p.to_kind(Kind::Float),
-                    None => Tensor::zeros([b, m, 4], (Kind::Float, feats.device())),
-                };
-                let mut ctx = smt.forward(&feats, &poses, mask, train);
-                let (goal, v_lc) = match &self.goal {
-                    Some(gd) => {
-                        let spec = flat.get(names::SPECTROGRAM)?.to_kind(Kind::Float);
-                        let pred = gd.forward(&spec);
-                        let silent = spec
-                            .abs()
-                            .sum_dim_intlist(&[1i64, 2, 3][..], false, Kind::Float)
-                            .eq(0.0)
-                            .view([b, m]);
-                        let probs = pred
-                            .category_logits
-                            .softmax(-1, Kind::Float)
-                            .view([b, m, -1]);
-                        let (l, cat) = window_belief(
-                            &pred.location.view([b, m, 2]),
-                            &probs,
-                            &poses,
-                            &silent,
-                            mask,
-                        );
-                        // The belief is an input here; the goal descriptor learns from its own losses.
-                        let v = Tensor::cat(&[l, cat], 1).detach();
-                        (Some(pred), Some(v))
-                    }
-                    None => (None, None),
-                };
-                if let (Some(v), Some(gp)) = (&v_lc, &self.goal_proj) {
-                    ctx.query = &ctx.query + gp.forward(v);
-                }
-                (ctx, goal, v_lc, None)
+                let (entries, goal) = self.memory_entries(&obs.flatten_leading(2))?;
+                let window = entries.view([b, m, -1]);
+                self.forward_entries(&window, mask, goal, train)
             }
             (PolicyInput::Sequence { obs, h0, not_done }, Memory::Gru(gru)) => {
                 let (t, b) = not_done.size2()?;
@@ -380,23 +446,30 @@ impl Policy {
                     .step_features(&obs.flatten_leading(2))?
                     .view([t, b, -1]);
                 let (out, h) = gru.forward(&feats, h0, not_done);
-                (GruMemory::context(&out), None, None, Some(h))
+                self.heads(GruMemory::context(&out), None, None, Some(h), train)
             }
-            (PolicyInput::Window { .. }, Memory::Gru(_)) => {
-                return Err(ModelError::input(
-                    "policy input",
-                    "Sequence (memory.kind = gru)",
-                    "Window",
-                ))
-            }
-            (PolicyInput::Sequence { .. }, Memory::Smt(_)) => {
-                return Err(ModelError::input(
-                    "policy input",
-                    "Window (memory.kind = smt)",
-                    "Sequence",
-                ))
-            }
-        };
+            (PolicyInput::Window { .. }, Memory::Gru(_)) => Err(ModelError::input(
+                "policy input",
+                "Sequence (memory.kind = gru)",
+                "Window",
+            )),
+            (PolicyInput::Sequence { .. }, Memory::Smt(_)) => Err(ModelError::input(
+                "policy input",
+                "Window (memory.kind = smt)",
+                "Sequence",
+            )),
+        }
+    }
+
+    /// The decoder stack and the heads over the memory's context.
+    fn heads(
+        &self,
+        context: Context,
+        goal: Option<GoalPrediction>,
+        v_lc: Option<Tensor>,
+        hidden: Option<Tensor>,
+        train: bool,
+    ) -> Result<PolicyOutput> {
         let h = self.stack.forward(
             Task::Rl,
             &context.query.unsqueeze(1),

@@ -5,9 +5,14 @@
 //!   with tanh and orthogonal init (gain √2, actor head 0.01, critic head 1), as
 //!   CleanRL's `ppo.py`.
 //! - `policy`: the DescRL navigation policy of `descrl-model` — GRU memory (AV-Nav)
-//!   replayed over the segment from its start state, or the SMT with memory size 1
-//!   (SAVi stage 1). SMT memory > 1 needs cached embeddings of earlier steps, which
-//!   segments do not carry yet: refused with a message.
+//!   replayed over the segment from its start state, or the SMT (SAVi). With memory
+//!   size 1 (SAVi stage 1) every step stands alone. With memory M > 1 (stage 2) the
+//!   actor keeps the memory entries of each env's last M - 1 steps
+//!   ([`Policy::memory_entries`](descrl_model::policy::Policy::memory_entries)) and
+//!   ships them as the segment's start state (`smt_memory`); the learner recomputes the
+//!   segment's own entries and runs every step on the M entries up to it, cut at
+//!   episode starts. With the encoders frozen (`freeze_encoders`, as SAVi does) the
+//!   cached entries are exactly what the learner would compute.
 //!
 //! Weights travel as safetensors bytes ([`Agent::weights_bytes`]), every variable by
 //! its dotted name, so a Python reader sees the same names.
@@ -28,6 +33,11 @@ use crate::config::RunConfig;
 
 /// Name of the GRU state in segments' `initial_state`: `[N, layers, hidden]` f32.
 pub const GRU_STATE: &str = "gru_h";
+
+/// Name of the SMT's cached memory in segments' `initial_state`: `[N, M - 1, E]` f32,
+/// the memory entries of the env's last M - 1 steps, oldest first (invalid ones
+/// zero).
+pub const SMT_STATE: &str = "smt_memory";
 
 /// Why an agent cannot be built or run.
 #[derive(Debug, thiserror::Error)]
@@ -115,18 +125,6 @@ impl Agent {
                     field: "model".into(),
                     reason: e.to_string(),
                 })?;
-                if pc.memory.kind == MemoryKind::Smt && pc.memory.memory_size != 1 {
-                    return Err(AgentError::Config {
-                        field: "model.policy.memory.memory_size".into(),
-                        reason: format!(
-                            "{} with the SMT: segments carry raw observations only, so the \
-                             learner can replay memory size 1 (SAVi stage 1); larger memories \
-                             need the stage-2 embedding cache, not built yet. Use 1, or \
-                             memory.kind = gru",
-                            pc.memory.memory_size
-                        ),
-                    });
-                }
                 if pc.num_actions != num_actions {
                     return Err(AgentError::Config {
                         field: "model.policy.num_actions".into(),
@@ -166,13 +164,30 @@ impl Agent {
                     "GRU hidden state before the segment's first step [layers, hidden]",
                 )]
             }
+            Net::Nav(p) if p.config.memory.memory_size > 1 => vec![FieldSpec::new(
+                SMT_STATE,
+                &[
+                    p.config.memory.memory_size as usize - 1,
+                    p.entry_dim() as usize,
+                ],
+                DType::F32,
+                false,
+                "SMT memory entries of the last M - 1 steps before the segment [M - 1, entry]",
+            )],
             _ => Vec::new(),
         }
     }
 
-    /// A zero recurrent state `[L, B, H]` for `batch` envs, if the network has one.
+    /// A fresh recurrent state `[L, B, H]` for `batch` envs, if the network has one:
+    /// the GRU's zeros, or an SMT memory of M - 1 invalid entries.
     pub fn initial_state(&self, batch: i64) -> Option<Tensor> {
         match &self.net {
+            Net::Nav(p) if p.config.memory.kind == MemoryKind::Smt => {
+                let m = p.config.memory.memory_size;
+                (m > 1).then(|| {
+                    Tensor::zeros([m - 1, batch, p.entry_dim()], (Kind::Float, self.device()))
+                })
+            }
             Net::Nav(p) => p.initial_state(batch, self.device()),
             Net::Mlp { .. } => None,
         }
@@ -247,6 +262,16 @@ impl Agent {
                             },
                             train,
                         )?
+                    }
+                    MemoryKind::Smt if p.config.memory.memory_size > 1 => {
+                        let state = h0.ok_or_else(|| AgentError::Config {
+                            field: "initial_state".into(),
+                            reason: format!(
+                                "the SMT with memory {} needs the cached memory ({SMT_STATE})",
+                                p.config.memory.memory_size
+                            ),
+                        })?;
+                        smt_over_segment(p, obs, state, not_done, train)?
                     }
                     MemoryKind::Smt => {
                         let flat = obs.flatten_leading(2);
@@ -428,6 +453,73 @@ impl Agent {
     }
 }
 
+/// The SMT with memory M > 1 over observations `[T, B, ...]` that follow the cached
+/// entries `state [M - 1, B, E]`: step t sees the M entries up to and including its
+/// own, less those that are invalid or from an earlier episode (`not_done [T, B]` = 0
+/// where step t starts a new one). The output's `hidden` is the memory after the
+/// last step, in the state's form.
+fn smt_over_segment(
+    p: &Policy,
+    obs: &ObsTensors,
+    state: &Tensor,
+    not_done: Option<&Tensor>,
+    train: bool,
+) -> Result<PolicyOutput> {
+    let m = p.config.memory.memory_size;
+    let e = p.entry_dim();
+    let s = state.size();
+    let any = obs
+        .fields
+        .values()
+        .next()
+        .ok_or_else(|| AgentError::Config {
+            field: "observations".into(),
+            reason: "no fields".into(),
+        })?;
+    let (t, b) = (any.size()[0], any.size()[1]);
+    if s != [m - 1, b, e] {
+        return Err(AgentError::Config {
+            field: format!("initial_state.{SMT_STATE}"),
+            reason: format!("shape {s:?}, expected [{}, {b}, {e}]", m - 1),
+        });
+    }
+    let device = state.device();
+    let (entries, goal) = p.memory_entries(&obs.flatten_leading(2))?;
+    let seq = Tensor::cat(&[state.to_kind(Kind::Float), entries.view([t, b, e])], 0);
+    let valid = p.entry_valid(&seq);
+    // Episode number of each position: the cached entries are of the episode the
+    // segment starts in (the actor clears them when one ends).
+    let starts = match not_done {
+        Some(nd) => nd.lt(0.5).to_kind(Kind::Int64),
+        None => Tensor::zeros([t, b], (Kind::Int64, device)),
+    };
+    let episode = Tensor::cat(
+        &[
+            Tensor::zeros([m - 1, b], (Kind::Int64, device)),
+            starts.cumsum(0, Kind::Int64),
+        ],
+        0,
+    );
+    let window = seq
+        .unfold(0, m, 1)
+        .permute([0, 1, 3, 2])
+        .reshape([t * b, m, e]);
+    let own = episode.narrow(0, m - 1, t).unsqueeze(-1);
+    let mask = valid
+        .unfold(0, m, 1)
+        .logical_and(&episode.unfold(0, m, 1).eq_tensor(&own))
+        .reshape([t * b, m]);
+    let mut out = p.forward_entries(&window, &mask, goal, train)?;
+    // What the next step remembers: the last M - 1 entries of the last step's episode.
+    let keep = valid.narrow(0, t, m - 1).logical_and(
+        &episode
+            .narrow(0, t, m - 1)
+            .eq_tensor(&episode.select(0, t + m - 2).unsqueeze(0)),
+    );
+    out.hidden = Some(seq.narrow(0, t, m - 1).detach() * keep.to_kind(Kind::Float).unsqueeze(-1));
+    Ok(out)
+}
+
 /// Linear layers with tanh between, orthogonal init (gain √2), last layer gain `head`.
 fn mlp(p: &nn::Path, input: i64, hidden: &[i64], out: i64, head: f64) -> nn::Sequential {
     let mut seq = nn::seq();
@@ -519,16 +611,167 @@ mod tests {
         assert_eq!(b.weights_bytes().unwrap(), a.weights_bytes().unwrap());
     }
 
+    fn stage2_config(memory: i64) -> RunConfig {
+        let toml = format!(
+            r#"
+[env]
+task = "savnav"
+house = "tiny"
+num_scenes = 2
+[env.obs]
+privileged = true
+[env.obs.sensors]
+rgb = false
+depth = true
+spectrogram = true
+[env.obs.sensors.camera]
+resolution = 32
+[env.task_config]
+max_steps = 7
+[model]
+kind = "policy"
+preset = "tiny"
+[model.preset_overrides]
+freeze_encoders = true
+[model.preset_overrides.memory]
+kind = "smt"
+memory_size = {memory}
+[model.preset_overrides.visual]
+use_rgb = false
+[model.preset_overrides.goal_descriptor]
+enabled = true
+[model.preset_overrides.ad_predictor]
+enabled = false
+[actor]
+num_envs = 3
+segment_steps = 12
+[eval]
+every = 0
+"#
+        );
+        RunConfig::from_toml(&toml).unwrap()
+    }
+
+    /// SAVi stage 2: what the actor computes one step at a time, carrying the cached
+    /// memory and clearing it at episode ends, is what the learner computes from the
+    /// segment and its start state; the memory changes the output, and entries of an
+    /// earlier episode do not.
     #[test]
-    fn smt_memory_above_one_is_refused_with_a_reason() {
-        let mut config = RunConfig::default();
-        config.env.task = descrl_sim::task::TaskKind::SavNav;
-        config.model.kind = "policy".into();
-        let mut pc = PolicyConfig::tiny();
-        pc.memory.memory_size = 8;
-        config.model.policy = Some(pc);
-        let spec = ObsSpec { fields: vec![] };
-        let e = Agent::new(&config, &spec, 4, Device::Cpu).err().unwrap();
-        assert!(e.to_string().contains("memory_size"), "{e}");
+    fn smt_memory_replayed_by_the_learner_matches_the_actor() {
+        let config = stage2_config(5);
+        tch::manual_seed(0);
+        let agent = Agent::new(&config, &crate::obs_spec(&config), 4, Device::Cpu).unwrap();
+        let spec = agent.state_spec();
+        assert_eq!(spec.len(), 1);
+        assert_eq!(spec[0].name, SMT_STATE);
+        let env = descrl_sim::vec_env::VecEnv::new(
+            config.vec_env_config(0),
+            config.house().unwrap(),
+            config.env.task_config.clone(),
+            config.env.cartpole,
+        )
+        .unwrap();
+        let mut c = crate::rollout::Collector::new(env, 12, 3, &agent);
+        let _ = c.collect(&agent, 1, 0).unwrap();
+        let seg = c.collect(&agent, 1, 0).unwrap();
+        assert!(
+            seg.episodes.len() >= 3,
+            "episodes of at most 7 steps end inside a 12-step segment"
+        );
+        let batch = crate::ppo::Batch::from_segments(
+            std::slice::from_ref(&seg),
+            0.99,
+            0.95,
+            Device::Cpu,
+            false,
+        )
+        .unwrap();
+        let h0 = batch.h0.as_ref().expect("smt memory");
+        assert_eq!(h0.size(), [4, 3, agent_entry_dim(&agent)]);
+        let cached = agent_valid(&agent, h0).sum(Kind::Int64).int64_value(&[]);
+        assert!(cached > 0, "the second segment starts with cached entries");
+        let replay = tch::no_grad(|| {
+            agent
+                .forward(&batch.obs, Some(h0), Some(&batch.not_done), false)
+                .unwrap()
+        });
+        let diff = (&replay.values - batch.old_values.flatten(0, 1))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(
+            diff < 1e-4,
+            "learner's values differ from the actor's by {diff}"
+        );
+        // Without the cached entries step 0 sees only itself: another output.
+        let fresh = agent.initial_state(3).unwrap();
+        let alone = tch::no_grad(|| {
+            agent
+                .forward(&batch.obs, Some(&fresh), Some(&batch.not_done), false)
+                .unwrap()
+        });
+        let first = |f: &Forward| f.values.narrow(0, 0, 3);
+        assert!(
+            (first(&alone) - first(&replay))
+                .abs()
+                .max()
+                .double_value(&[])
+                > 1e-6,
+            "the memory must matter"
+        );
+        // An episode start cuts the memory: garbage in the cache is not seen by any
+        // env whose episode starts at step 0.
+        let nd = batch.not_done.copy();
+        let _ = nd.get(0).fill_(0.0);
+        let noisy = &fresh + Tensor::randn(fresh.size(), (Kind::Float, Device::Cpu));
+        let (a, b) = tch::no_grad(|| {
+            (
+                agent
+                    .forward(&batch.obs, Some(&fresh), Some(&nd), false)
+                    .unwrap(),
+                agent
+                    .forward(&batch.obs, Some(&noisy), Some(&nd), false)
+                    .unwrap(),
+            )
+        });
+        assert!(a.values.allclose(&b.values, 1e-5, 1e-5, false));
+        // A start state of the wrong shape is refused, naming it.
+        let bad = Tensor::zeros([2, 3, 5], (Kind::Float, Device::Cpu));
+        let e = agent
+            .forward(&batch.obs, Some(&bad), Some(&batch.not_done), false)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains(SMT_STATE), "{e}");
+        // And PPO trains on it (the encoders stay as they are: frozen).
+        let encoders = |a: &Agent| -> BTreeMap<String, Tensor> {
+            a.vs.variables()
+                .into_iter()
+                .filter(|(n, _)| n.starts_with("encoder."))
+                .map(|(n, t)| (n, t.copy()))
+                .collect()
+        };
+        let enc_before = encoders(&agent);
+        let mut trainer = crate::ppo::Trainer::new(agent, config);
+        let stats = trainer.update(std::slice::from_ref(&seg)).unwrap();
+        assert!(stats.policy_loss.is_finite() && stats.value_loss.is_finite());
+        let enc_after = encoders(&trainer.agent);
+        assert!(!enc_before.is_empty());
+        for (name, x) in &enc_before {
+            assert!(x.equal(&enc_after[name]), "frozen {name} moved");
+        }
+    }
+
+    fn agent_entry_dim(a: &Agent) -> i64 {
+        match &a.net {
+            Net::Nav(p) => p.entry_dim(),
+            Net::Mlp { .. } => 0,
+        }
+    }
+
+    fn agent_valid(a: &Agent, entries: &Tensor) -> Tensor {
+        match &a.net {
+            Net::Nav(p) => p.entry_valid(entries),
+            Net::Mlp { .. } => unreachable!(),
+        }
     }
 }

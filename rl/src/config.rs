@@ -67,7 +67,8 @@ pub struct RunSection {
     /// The learner stops after training on this many env steps.
     pub total_env_steps: u64,
     /// Start from these model weights: a `descrl-learner pretrain` output (step 1,
-    /// PT — paper §3.3) or a learner checkpoint directory. The optimiser and the
+    /// PT — paper §3.3), a learner checkpoint directory, or a run directory (its
+    /// newest checkpoint that reads: SAVi's stage 2 from stage 1). The optimiser and the
     /// counters start fresh; `--resume` from this run's own checkpoint wins. Unset:
     /// random initial weights (no PT).
     #[serde(skip_serializing_if = "Option::is_none")]

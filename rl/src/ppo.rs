@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::{clip_grad_norm, zero_grad, Adam};
-use crate::agent::{Agent, AgentError, GRU_STATE};
+use crate::agent::{Agent, AgentError};
 use crate::config::RunConfig;
 
 /// Why an update could not run.
@@ -97,7 +97,7 @@ pub struct Batch {
     pub returns: Tensor,
     /// 0 where the state is reset before the step (the previous step ended an episode).
     pub not_done: Tensor,
-    /// GRU start states `[L, B, H]`.
+    /// Start states `[L, B, H]`: the GRU's, or the SMT's cached memory (L = M - 1).
     pub h0: Option<Tensor>,
     /// Description targets `[T, B, L]` and which steps have one `[T, B]`.
     pub labels: Option<(Tensor, Tensor)>,
@@ -221,13 +221,15 @@ impl Batch {
             adv.push(Tensor::from_slice(&a_seg).view(shape).to_device(device));
             ret.push(Tensor::from_slice(&r_seg).view(shape).to_device(device));
             nd.push(Tensor::from_slice(&nd_seg).view(shape).to_device(device));
-            if let Some(s) = seg.initial_state.iter().find(|s| s.name == GRU_STATE) {
+            // The one start state the spec allows (GRU state or SMT memory).
+            if let Some(s) = seg.initial_state.first() {
+                let field = format!("initial_state.{}", s.name);
                 let st = s
                     .tensor
                     .as_ref()
-                    .ok_or_else(|| PpoError::Batch("initial_state.gru_h: empty".into()))?;
+                    .ok_or_else(|| PpoError::Batch(format!("{field}: empty")))?;
                 // [N, L, H] -> [L, N, H].
-                h0.push(wire_to_tch(st, "initial_state.gru_h", device)?.permute([1, 0, 2]));
+                h0.push(wire_to_tch(st, &field, device)?.permute([1, 0, 2]));
             }
             if with_labels {
                 let (ids, mask) = match &seg.labels {

@@ -335,9 +335,37 @@ fn write_synced(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 
 /// `run.init_from`: loads the model weights of a `pretrain` output or a learner
 /// checkpoint directory into `agent`, checking the CRC-32 its `pretrain.json` or
-/// `state.json` records. Nothing changes on an error.
+/// `state.json` records; given a run directory, its newest checkpoint that reads.
+/// Nothing changes on an error.
 pub fn init_from(agent: &mut Agent, dir: &Path) -> anyhow::Result<()> {
     let path = dir.join(MODEL);
+    let checkpoints = dir.join("checkpoints");
+    if !path.exists() && checkpoints.is_dir() {
+        // A run directory (SAVi stage 2 from stage 1): its newest sound checkpoint.
+        let (loaded, refused) = crate::checkpoint::latest(&checkpoints);
+        for r in &refused {
+            tracing::warn!("run.init_from: {r}");
+        }
+        let loaded = loaded.with_context(|| {
+            format!(
+                "run.init_from: no readable checkpoint under {}{}",
+                checkpoints.display(),
+                if refused.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({})", refused.join("; "))
+                }
+            )
+        })?;
+        return agent
+            .load_weights_bytes(loaded.model_bytes())
+            .with_context(|| {
+                format!(
+                    "run.init_from: the newest checkpoint under {} does not fit this network",
+                    checkpoints.display()
+                )
+            });
+    }
     let bytes = std::fs::read(&path).with_context(|| {
         format!(
             "run.init_from: cannot read {} (a `descrl-learner pretrain` output or a checkpoint directory)",

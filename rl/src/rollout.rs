@@ -3,9 +3,10 @@
 //! code.
 //!
 //! Per step the collector keeps the observation the policy saw, the sampled action,
-//! its log-probability and value, and what the env returned. The GRU state is carried
-//! across segments and shipped as it stood before the segment's first step, already
-//! zeroed for envs whose episode ended on the step before.
+//! its log-probability and value, and what the env returned. The recurrent state (the
+//! GRU's, or the SMT's cached memory of the last M - 1 steps) is carried across
+//! segments and shipped as it stood before the segment's first step, already cleared
+//! for envs whose episode ended on the step before.
 
 use descrl_model::obs::ObsTensors;
 use descrl_proto::v1::{EpisodeSummary, NamedTensor, Segment};
@@ -16,7 +17,7 @@ use descrl_transport::tensor::{from_bool, from_f32, from_i64, from_u8, TensorErr
 use rand::{Rng, SeedableRng};
 use tch::{Device, Kind, Tensor};
 
-use crate::agent::{Agent, AgentError, GRU_STATE};
+use crate::agent::{Agent, AgentError};
 
 /// Why a rollout stopped.
 #[derive(Debug, thiserror::Error)]
@@ -171,7 +172,8 @@ pub fn act_with_forward(
     })
 }
 
-/// Zeroes the GRU state `[L, N, H]` of envs whose episode just ended.
+/// Clears the recurrent state `[L, N, H]` (GRU state or SMT memory) of envs whose
+/// episode just ended.
 pub fn reset_done(state: &Tensor, done: &[bool]) -> Tensor {
     let keep: Vec<f32> = done.iter().map(|&d| if d { 0.0 } else { 1.0 }).collect();
     let keep = Tensor::from_slice(&keep)
@@ -261,18 +263,18 @@ impl Collector {
     ) -> Result<Segment> {
         let t_len = self.steps as usize;
         let n = self.env.num_envs();
-        let initial_state = match &self.state {
-            Some(h) => {
+        let initial_state = match (&self.state, agent.state_spec().first()) {
+            (Some(h), Some(field)) => {
                 // [L, N, H] -> env-major [N, L, H].
                 let s = h.permute([1, 0, 2]).contiguous().to_device(Device::Cpu);
                 let shape: Vec<usize> = s.size().iter().map(|&d| d as usize).collect();
                 let data: Vec<f32> = Vec::try_from(s.view([-1]))?;
                 vec![NamedTensor {
-                    name: GRU_STATE.to_string(),
+                    name: field.name.clone(),
                     tensor: Some(from_f32(&shape, &data)?),
                 }]
             }
-            None => Vec::new(),
+            _ => Vec::new(),
         };
         let mut columns: Vec<Column> = self
             .env
