@@ -375,6 +375,10 @@ struct TrainArgs {
     /// Seed of the weights and the batch order (overrides the spec).
     #[arg(long)]
     seed: Option<u64>,
+    /// Which evaluated weights to write (overrides the spec; the tiny preset keeps
+    /// the best held-out BLEU-4).
+    #[arg(long, value_enum)]
+    keep: Option<train::Keep>,
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -411,6 +415,9 @@ fn train_generator(a: &TrainArgs) -> anyhow::Result<()> {
     if let Some(s) = a.seed {
         spec.seed = s;
     }
+    if let Some(k) = a.keep {
+        spec.keep = k;
+    }
     spec.eval_every = spec.eval_every.max(1);
     let device = device(&a.device)?;
     tch::set_num_threads(a.threads.max(1));
@@ -433,7 +440,12 @@ fn train_generator(a: &TrainArgs) -> anyhow::Result<()> {
     for c in report.captions.iter().take(4) {
         eprintln!("  generated: {}\n  reference: {}", c.generated, c.reference);
     }
-    eprintln!("descrl-teacher: wrote {}", a.out.display());
+    eprintln!(
+        "descrl-teacher: wrote {} (the weights of step {}, --keep {:?})",
+        a.out.display(),
+        report.step,
+        spec.keep
+    );
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     }

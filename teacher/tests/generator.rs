@@ -16,6 +16,7 @@ fn small_spec() -> GeneratorSpec {
     spec.batch_size = 16;
     spec.eval_every = 30;
     spec.lr = 3e-3;
+    spec.keep = train::Keep::Last;
     spec
 }
 
@@ -71,6 +72,51 @@ fn training_lowers_ce_and_the_checkpoint_reads_back() {
     assert!(
         err.contains("is not this build's speaker vocabulary"),
         "{err}"
+    );
+}
+
+/// `keep = best_ce`: the checkpoint holds the weights of the evaluation with the
+/// lowest held-out CE, not the last step's (the set-up over-fits 16 paths so that the
+/// best is an early one), and says so.
+#[test]
+fn the_checkpoint_keeps_the_best_evaluation() {
+    tch::set_num_threads(1);
+    let mut spec = small_spec();
+    spec.train.samples = 16;
+    spec.steps = 120;
+    spec.eval_every = 20;
+    spec.lr = 1e-2;
+    spec.keep = train::Keep::BestCe;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut reports = Vec::new();
+    let kept =
+        train::train(&spec, Device::Cpu, dir.path(), |r| reports.push(r.clone())).expect("trains");
+    let ces: Vec<f64> = reports.iter().map(|r| r.val_ce).collect();
+    let min = ces.iter().copied().fold(f64::INFINITY, f64::min);
+    assert_eq!(kept.val_ce, min, "kept {} of {ces:?}", kept.step);
+    assert!(
+        kept.step < spec.steps,
+        "the set-up must over-fit for this test to mean something: {ces:?}"
+    );
+    let loaded = train::load(dir.path(), Device::Cpu).expect("loads");
+    assert_eq!(loaded.checkpoint.report.step, kept.step);
+    assert_eq!(
+        loaded.checkpoint.last.as_ref().map(|r| r.step),
+        Some(spec.steps)
+    );
+    let val = Dataset::build(
+        &spec.val,
+        Split::Val,
+        spec.model.max_frames as usize,
+        spec.model.max_len as usize,
+    )
+    .expect("val data");
+    let again = train::evaluate(&loaded.model, &val, Device::Cpu).expect("evaluates");
+    assert!(
+        (again.val_ce - kept.val_ce).abs() < 1e-4,
+        "reloaded val CE {} vs the kept {}",
+        again.val_ce,
+        kept.val_ce
     );
 }
 

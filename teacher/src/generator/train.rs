@@ -40,6 +40,34 @@ pub struct GeneratorSpec {
     /// Evaluate on the held-out set every this many steps (and at the end).
     pub eval_every: usize,
     pub seed: u64,
+    /// Which evaluated weights the checkpoint keeps (absent in checkpoints made before
+    /// the choice existed: they kept the last).
+    #[serde(default)]
+    pub keep: Keep,
+}
+
+/// Which of the evaluated weights a phase-1 run writes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Keep {
+    /// The weights after the last step.
+    #[default]
+    Last,
+    /// The evaluation with the highest held-out BLEU-4 (the earliest of equals).
+    BestBleu,
+    /// The evaluation with the lowest held-out CE (the earliest of equals).
+    BestCe,
+}
+
+impl Keep {
+    /// Whether `new` beats `best` by this rule.
+    fn better(self, new: &EvalReport, best: &EvalReport) -> bool {
+        match self {
+            Keep::Last => true,
+            Keep::BestBleu => new.val_bleu4 > best.val_bleu4,
+            Keep::BestCe => new.val_ce < best.val_ce,
+        }
+    }
 }
 
 impl GeneratorSpec {
@@ -80,6 +108,7 @@ impl GeneratorSpec {
             max_grad_norm: 1.0,
             eval_every: 1000,
             seed: 1,
+            keep: Keep::BestBleu,
         }
     }
 
@@ -151,11 +180,16 @@ pub struct Caption {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct GeneratorCheckpoint {
     pub spec: GeneratorSpec,
+    /// The held-out scores of the weights kept (`spec.keep`).
     pub report: EvalReport,
+    /// The last evaluation, when the weights kept are from an earlier one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub last: Option<EvalReport>,
 }
 
 /// Trains, evaluating every `eval_every` steps (each report goes to `on_eval`), and
-/// writes the checkpoint to `out`. Returns the last report.
+/// writes the checkpoint of the weights `spec.keep` picks to `out`. Returns their
+/// report.
 pub fn train(
     spec: &GeneratorSpec,
     device: Device,
@@ -191,6 +225,8 @@ pub fn train(
     let started = Instant::now();
     let mut ce_sum = 0.0;
     let mut ce_n = 0usize;
+    // The kept evaluation and, unless it is the final step's, a copy of its weights.
+    let mut best: Option<(EvalReport, Option<Weights>)> = None;
     let mut last = None;
     for step in 1..=spec.steps {
         if cursor + spec.batch_size > order.len() {
@@ -221,20 +257,57 @@ pub fn train(
             report.elapsed_s = started.elapsed().as_secs_f64();
             (ce_sum, ce_n) = (0.0, 0);
             on_eval(&report);
+            if best
+                .as_ref()
+                .is_none_or(|(b, _)| spec.keep.better(&report, b))
+            {
+                // Weights of the final step need no copy: they stay in `vs`.
+                let weights = (step < spec.steps).then(|| snapshot(&vs));
+                best = Some((report.clone(), weights));
+            }
             last = Some(report);
         }
     }
-    let report = last.expect("the last step evaluates");
+    let last = last.expect("the last step evaluates");
+    let (report, weights) = best.expect("the last step evaluates");
+    if let Some(w) = &weights {
+        restore(&vs, w);
+    }
+    let kept_last = report.step == last.step;
     descrl_model::checkpoint::save(
         out,
         &vs,
         &GeneratorCheckpoint {
             spec: spec.clone(),
             report: report.clone(),
+            last: (!kept_last).then_some(last),
         },
         Some(&project_vocab()),
     )?;
     Ok(report)
+}
+
+/// Copies of every variable, by name.
+type Weights = Vec<(String, Tensor)>;
+
+fn snapshot(vs: &nn::VarStore) -> Weights {
+    vs.variables()
+        .into_iter()
+        .map(|(n, t)| (n, t.detach().copy()))
+        .collect()
+}
+
+/// Puts a [`snapshot`] back.
+fn restore(vs: &nn::VarStore, weights: &[(String, Tensor)]) {
+    let vars = vs.variables();
+    tch::no_grad(|| {
+        for (name, w) in weights {
+            if let Some(v) = vars.get(name) {
+                let mut v = v.shallow_clone();
+                v.copy_(w);
+            }
+        }
+    });
 }
 
 /// A trained generator read back from its checkpoint directory.
