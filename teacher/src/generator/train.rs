@@ -287,9 +287,10 @@ pub fn train(
     Ok(report)
 }
 
-/// Copies of every variable, by name.
+/// Named copies of a model's variables.
 type Weights = Vec<(String, Tensor)>;
 
+/// Copies of every variable, by name.
 fn snapshot(vs: &nn::VarStore) -> Weights {
     vs.variables()
         .into_iter()
