@@ -44,6 +44,10 @@ struct Args {
     iters: usize,
     #[arg(long, default_value_t = 2)]
     warmup: usize,
+    /// Rounds per preset, Rust and the twin alternating within each (the figures are
+    /// medians over rounds; the ratio is the median of the rounds' ratios).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
     /// Skip the PyTorch twin.
     #[arg(long)]
     no_twin: bool,
@@ -198,32 +202,43 @@ fn main() -> Result<()> {
     tch::set_num_threads(a.threads);
     tch::set_num_interop_threads(1);
     for preset in &a.presets {
-        let (rust, params) = rust_samples_per_s(&a, preset)?;
-        let twin = if a.no_twin {
-            None
-        } else {
-            Some(twin(&a, preset))
-        };
-        let torch = twin
-            .as_ref()
-            .and_then(|t| t.as_ref().ok())
-            .and_then(|t| t["samples_per_s"].as_f64());
-        let twin_params = twin
-            .as_ref()
-            .and_then(|t| t.as_ref().ok())
-            .and_then(|t| t["params"].as_i64());
-        let note = match &twin {
-            Some(Err(e)) => Some(format!("twin skipped: {e:#}")),
-            Some(Ok(_)) if twin_params != Some(params) => Some(format!(
-                "parameter counts differ: rust {params}, pytorch {twin_params:?}"
-            )),
-            _ => None,
-        };
+        let mut rusts = Vec::new();
+        let mut torches = Vec::new();
+        let mut ratios = Vec::new();
+        let mut params = 0;
+        let mut note = None;
+        for _ in 0..a.repeats.max(1) {
+            let (rust, p) = rust_samples_per_s(&a, preset)?;
+            params = p;
+            rusts.push(rust);
+            if a.no_twin || note.is_some() {
+                continue;
+            }
+            match twin(&a, preset) {
+                Err(e) => note = Some(format!("twin skipped: {e:#}")),
+                Ok(t) if t["params"].as_i64() != Some(params) => {
+                    note = Some(format!(
+                        "parameter counts differ: rust {params}, pytorch {:?}",
+                        t["params"].as_i64()
+                    ))
+                }
+                Ok(t) => {
+                    if let Some(torch) = t["samples_per_s"].as_f64() {
+                        torches.push(torch);
+                        ratios.push(rust / torch);
+                    }
+                }
+            }
+        }
+        let rust = median(&rusts).unwrap_or(0.0);
+        let torch = median(&torches);
+        let ratio = median(&ratios);
         let row = serde_json::json!({
             "preset": preset, "batch": a.batch, "window": a.window, "words": a.words,
-            "threads": a.threads, "iters": a.iters, "params": params,
+            "threads": a.threads, "iters": a.iters, "repeats": a.repeats, "params": params,
             "rust_samples_per_s": rust, "pytorch_samples_per_s": torch,
-            "ratio_rust_over_pytorch": torch.map(|t| rust / t), "note": note,
+            "ratio_rust_over_pytorch": ratio, "note": note,
+            "rounds": {"rust": rusts, "pytorch": torches, "ratio": ratios},
         });
         if a.json {
             println!("{row}");
@@ -231,10 +246,21 @@ fn main() -> Result<()> {
             println!(
                 "{preset:>6}: rust {rust:8.2} samples/s | pytorch {} | ratio {}{}",
                 torch.map_or("-".into(), |t| format!("{t:8.2} samples/s")),
-                torch.map_or("-".into(), |t| format!("{:.3}", rust / t)),
+                ratio.map_or("-".into(), |r| format!("{r:.3}")),
                 note.map_or(String::new(), |n| format!("  ({n})"))
             );
         }
     }
     Ok(())
+}
+
+/// The median of `v` (None when empty).
+fn median(v: &[f64]) -> Option<f64> {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    match s.len() {
+        0 => None,
+        n if n % 2 == 1 => Some(s[n / 2]),
+        n => Some((s[n / 2 - 1] + s[n / 2]) / 2.0),
+    }
 }
