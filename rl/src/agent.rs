@@ -641,7 +641,7 @@ use_rgb = false
 [model.preset_overrides.goal_descriptor]
 enabled = true
 [model.preset_overrides.ad_predictor]
-enabled = false
+enabled = true
 [actor]
 num_envs = 3
 segment_steps = 12
@@ -703,6 +703,14 @@ every = 0
             diff < 1e-4,
             "learner's values differ from the actor's by {diff}"
         );
+        // The ADPredictor reads the same memory (DescRL on stage 2, as in the paper).
+        let (_, max_len) = agent.ad_dims().unwrap();
+        let words = Tensor::ones([36, max_len], (Kind::Int64, Device::Cpu));
+        let logits = tch::no_grad(|| agent.description_logits(&replay, &words, false))
+            .unwrap()
+            .unwrap();
+        assert_eq!(logits.size()[..2], [36, max_len]);
+        assert!(bool::try_from(logits.isfinite().all()).unwrap());
         // Without the cached entries step 0 sees only itself: another output.
         let fresh = agent.initial_state(3).unwrap();
         let alone = tch::no_grad(|| {
