@@ -104,6 +104,109 @@ fn segments_flow_grow_past_the_first_slice_and_a_bad_one_is_refused() {
     server.stop().expect("stops cleanly");
 }
 
+/// The learner may keep segments as long as it likes. It holds the first `window`
+/// of an actor's in place (in shared memory) and copies the rest out, so the actor
+/// keeps sending while none is consumed, past every sample its publisher has; held
+/// ones stay intact while the actor's slice grows and after the ingest has stopped.
+#[test]
+fn held_segments_stay_intact_while_the_actor_sends_on_grows_and_the_ingest_stops() {
+    use descrl_proto::v1::EpisodeSummary;
+    let cfg = ShmConfig {
+        // Room for the 64 KiB segments, not for the one with many episodes.
+        initial_slice_bytes: 96 << 10,
+        ..config(&unique("held"))
+    };
+    let (_reg, actor, ingest, rx) = learner_side(64);
+    let spec = ingest.spec().clone();
+    let server = ShmIngest::spawn(cfg.clone(), ingest).expect("ingest starts");
+    let mut tx = ShmSegmentSender::new(cfg.clone(), actor).expect("sender opens");
+    // More than the publisher's samples: window buffered + window held + 2.
+    let before_growth = 2 * cfg.window as u64 + 4;
+    let mut sent = Vec::new();
+    for id in 0..before_growth + 3 {
+        let mut seg = segment_for(&spec, actor, id).expect("fixture");
+        if id == before_growth {
+            // About 200 KiB of episode summaries: the publisher grows its slice.
+            seg.episodes = (0..6000)
+                .map(|i| EpisodeSummary {
+                    env_index: i % 2,
+                    step: i % 4,
+                    episode_return: i as f32,
+                    length: i,
+                    success: 1.0,
+                    spl: 0.5,
+                    sna: 0.25,
+                    dtg: 2.0,
+                    sws: 0.125,
+                    truncated: i % 3 == 0,
+                })
+                .collect();
+        }
+        tx.send(seg.clone())
+            .expect("sent while the learner holds every segment");
+        sent.push(seg);
+    }
+    let mut acked = Vec::new();
+    while acked.len() < sent.len() {
+        let ack = tx
+            .recv_ack(Duration::from_secs(10))
+            .expect("ok")
+            .expect("ack in time");
+        assert!(ack.accepted, "{ack:?}");
+        acked.push(ack.segment_id);
+    }
+    assert_eq!(acked, (0..sent.len() as u64).collect::<Vec<_>>());
+    drop(tx);
+    server.stop().expect("stops cleanly");
+    for want in &sent {
+        let got = rx.recv_timeout(Duration::from_secs(5)).expect("queued");
+        assert_eq!(&got.segment, want, "segment {}", want.segment_id);
+    }
+}
+
+/// Back-pressure: with the learner's queue full and its ingest blocked on it, the
+/// sender stops after `window` un-acked segments (the subscriber's buffer), and goes
+/// on, losing none, once the learner reads again.
+#[test]
+fn a_full_learner_queue_blocks_the_sender_after_a_window_and_loses_nothing() {
+    let cfg = ShmConfig {
+        timeout: Duration::from_millis(400),
+        ..config(&unique("backpressure"))
+    };
+    let (_reg, actor, ingest, rx) = learner_side(1);
+    let spec = ingest.spec().clone();
+    let server = ShmIngest::spawn(cfg.clone(), ingest).expect("ingest starts");
+    let mut tx = ShmSegmentSender::new(cfg.clone(), actor).expect("sender opens");
+    let seg = |id| segment_for(&spec, actor, id).expect("fixture");
+    // 0 fills the queue, 1 blocks the ingest, `window` - 1 more wait in the buffer.
+    let fits = cfg.window as u64 + 1;
+    for id in 0..fits {
+        tx.send(seg(id)).expect("room in the window");
+    }
+    let err = tx.send(seg(fits)).expect_err("the window is full");
+    assert!(
+        err.to_string().contains("acked none of"),
+        "expected the ack timeout, got: {err}"
+    );
+    let first = rx.recv_timeout(Duration::from_secs(5)).expect("queued");
+    assert_eq!(first.segment.segment_id, 0);
+    tx.send(seg(fits))
+        .expect("the learner read one: room again");
+    for id in 1..=fits {
+        let got = rx.recv_timeout(Duration::from_secs(5)).expect("queued");
+        assert_eq!(got.segment, seg(id));
+    }
+    let mut acks = Vec::new();
+    while acks.len() < fits as usize + 1 {
+        match tx.recv_ack(Duration::from_secs(5)).expect("ok") {
+            Some(a) => acks.push((a.segment_id, a.accepted)),
+            None => break,
+        }
+    }
+    assert_eq!(acks, (0..=fits).map(|id| (id, true)).collect::<Vec<_>>());
+    server.stop().expect("stops");
+}
+
 #[test]
 fn sender_started_before_the_learner_waits_for_it() {
     let cfg = config(&unique("late-learner"));
@@ -160,6 +263,27 @@ fn a_full_shm_dir_is_reported_before_mapping() {
 }
 
 const CHILD_ENV: &str = "DESCRL_SHM_CHILD_PREFIX";
+const CHILD_ACTOR_ENV: &str = "DESCRL_SHM_CHILD_ACTOR";
+const LEARNER_CHILD_ENV: &str = "DESCRL_SHM_CHILD_LEARNER_PREFIX";
+
+/// Starts this test binary as a child running only `test`, with `env`; returns it
+/// once it has printed `ready`.
+fn start_child(test: &str, env: &[(&str, String)]) -> std::process::Child {
+    let exe = std::env::current_exe().expect("test binary");
+    let mut child = Command::new(exe)
+        .args(["--exact", test, "--nocapture", "--test-threads=1"])
+        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("child starts");
+    let stdout = child.stdout.take().expect("piped");
+    let ready = BufReader::new(stdout)
+        .lines()
+        .map_while(Result::ok)
+        .any(|l| l.contains("ready"));
+    assert!(ready, "child `{test}` never got ready");
+    child
+}
 
 /// Runs only as the child of `resources_of_a_killed_actor_are_cleaned_up`: opens a
 /// sender (mapping shared memory), says so, then waits to be killed.
@@ -173,27 +297,103 @@ fn child_holds_a_publisher_until_killed() {
     std::thread::sleep(Duration::from_secs(60));
 }
 
+/// Runs only as the child of `a_held_segment_outlives_its_killed_actor`: sends one
+/// segment as the given actor, says so once it is acked, then waits to be killed.
+#[test]
+fn child_sends_a_segment_until_killed() {
+    let (Ok(prefix), Ok(actor)) = (std::env::var(CHILD_ENV), std::env::var(CHILD_ACTOR_ENV)) else {
+        return;
+    };
+    let actor: u64 = actor.parse().expect("actor id");
+    let spec = spec_of_size(64 << 10, 4, 2);
+    let mut tx = ShmSegmentSender::new(config(&prefix), actor).expect("child sender");
+    tx.send(segment_for(&spec, actor, 0).expect("fixture"))
+        .expect("sent");
+    let ack = tx.recv_ack(Duration::from_secs(10)).expect("ok");
+    assert!(
+        ack.is_some_and(|a| a.accepted),
+        "child's segment not accepted"
+    );
+    println!("ready");
+    std::thread::sleep(Duration::from_secs(60));
+}
+
+/// A segment the learner holds in the actor's shared memory stays readable after the
+/// actor is killed and its resources are cleaned up.
+#[test]
+fn a_held_segment_outlives_its_killed_actor() {
+    let prefix = unique("held-crash");
+    let cfg = config(&prefix);
+    let (_reg, actor, ingest, rx) = learner_side(4);
+    let spec = ingest.spec().clone();
+    let server = ShmIngest::spawn(cfg, ingest).expect("ingest starts");
+    let mut child = start_child(
+        "child_sends_a_segment_until_killed",
+        &[(CHILD_ENV, prefix), (CHILD_ACTOR_ENV, actor.to_string())],
+    );
+    child.kill().expect("SIGKILL");
+    child.wait().expect("reaped");
+    shm::cleanup_dead_nodes().expect("lists nodes");
+    let got = rx.recv_timeout(Duration::from_secs(5)).expect("queued");
+    assert_eq!(got.segment, segment_for(&spec, actor, 0).expect("fixture"));
+    drop(got);
+    server.stop().expect("stops");
+}
+
+/// Runs only as the child of `resources_of_a_killed_learner_are_cleaned_up`: runs
+/// the learner's ingest (its subscriber mapped), says so, then waits to be killed.
+#[test]
+fn child_runs_an_ingest_until_killed() {
+    let Ok(prefix) = std::env::var(LEARNER_CHILD_ENV) else {
+        return;
+    };
+    let (_reg, _actor, ingest, _rx) = learner_side(4);
+    let _server = ShmIngest::spawn(config(&prefix), ingest).expect("child ingest");
+    println!("ready");
+    std::thread::sleep(Duration::from_secs(60));
+}
+
+/// A killed learner's ingest node is cleaned up like an actor's, and a new learner
+/// takes the segment service's one subscriber slot.
+#[test]
+fn resources_of_a_killed_learner_are_cleaned_up() {
+    let prefix = unique("learner-crash");
+    let mut child = start_child(
+        "child_runs_an_ingest_until_killed",
+        &[(LEARNER_CHILD_ENV, prefix.clone())],
+    );
+    let child_node = "descrl-learner-ingest";
+    child.kill().expect("SIGKILL");
+    child.wait().expect("reaped");
+    shm::cleanup_dead_nodes().expect("lists nodes");
+    let dead = shm::dead_nodes().expect("lists nodes");
+    assert!(
+        !dead.iter().any(|n| n == child_node),
+        "the killed learner's node is still there: {dead:?}"
+    );
+    let cfg = config(&prefix);
+    let (_reg, actor, ingest, rx) = learner_side(4);
+    let spec = ingest.spec().clone();
+    let server = ShmIngest::spawn(cfg.clone(), ingest).expect("ingest after crash");
+    let mut tx = ShmSegmentSender::new(cfg, actor).expect("sender after crash");
+    tx.send(segment_for(&spec, actor, 0).expect("fixture"))
+        .expect("sent");
+    let ack = tx
+        .recv_ack(Duration::from_secs(10))
+        .expect("ok")
+        .expect("ack");
+    assert!(ack.accepted, "{ack:?}");
+    assert!(rx.recv_timeout(Duration::from_secs(5)).is_some());
+    server.stop().expect("stops");
+}
+
 #[test]
 fn resources_of_a_killed_actor_are_cleaned_up() {
     let prefix = unique("crash");
-    let exe = std::env::current_exe().expect("test binary");
-    let mut child = Command::new(exe)
-        .args([
-            "--exact",
-            "child_holds_a_publisher_until_killed",
-            "--nocapture",
-            "--test-threads=1",
-        ])
-        .env(CHILD_ENV, &prefix)
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("child starts");
-    let stdout = child.stdout.take().expect("piped");
-    let ready = BufReader::new(stdout)
-        .lines()
-        .map_while(Result::ok)
-        .any(|l| l.contains("ready"));
-    assert!(ready, "child never opened its sender");
+    let mut child = start_child(
+        "child_holds_a_publisher_until_killed",
+        &[(CHILD_ENV, prefix.clone())],
+    );
     child.kill().expect("SIGKILL");
     child.wait().expect("reaped");
 

@@ -45,12 +45,31 @@ struct Args {
     /// Bytes moved per repeat (at least 8 segments).
     #[arg(long, default_value_t = 256 << 20)]
     bytes_per_repeat: usize,
+    /// Transports to measure next to memcpy (e.g. `--transports iceoryx2` to profile
+    /// one).
+    #[arg(long, value_delimiter = ',', default_values_t = [Transport::Iceoryx2, Transport::Grpc])]
+    transports: Vec<Transport>,
     /// Internal: run as the learner side of the iceoryx2 benchmark.
     #[arg(long, hide = true)]
     shm_learner: Option<String>,
     /// Internal: segment size for `--shm-learner`.
     #[arg(long, hide = true, default_value_t = 0)]
     size: usize,
+}
+
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum Transport {
+    Iceoryx2,
+    Grpc,
+}
+
+impl std::fmt::Display for Transport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Transport::Iceoryx2 => "iceoryx2",
+            Transport::Grpc => "grpc",
+        })
+    }
 }
 
 const STEPS: u32 = 8;
@@ -321,11 +340,16 @@ fn main() -> Result<()> {
             .collect();
         let memcpy_mbps = median(&mut m);
         report(&args, "memcpy", size, &memcpy, None);
-        let shm =
-            bench_shm(&args, size, &seg, count).with_context(|| format!("iceoryx2, {size} B"))?;
-        report(&args, "iceoryx2", size, &shm, Some(memcpy_mbps));
-        let g = bench_grpc(&args, &spec, &seg, count).with_context(|| format!("gRPC, {size} B"))?;
-        report(&args, "grpc", size, &g, Some(memcpy_mbps));
+        if args.transports.contains(&Transport::Iceoryx2) {
+            let shm = bench_shm(&args, size, &seg, count)
+                .with_context(|| format!("iceoryx2, {size} B"))?;
+            report(&args, "iceoryx2", size, &shm, Some(memcpy_mbps));
+        }
+        if args.transports.contains(&Transport::Grpc) {
+            let g =
+                bench_grpc(&args, &spec, &seg, count).with_context(|| format!("gRPC, {size} B"))?;
+            report(&args, "grpc", size, &g, Some(memcpy_mbps));
+        }
     }
     Ok(())
 }

@@ -1,9 +1,11 @@
 //! iceoryx2 shared-memory transport, for actors on the learner's host.
 //!
 //! Messages are the same prost messages as over gRPC, encoded straight into a loaned
-//! `[u8]` slice of shared memory (one copy, like a memcpy) and decoded by the reader
-//! after one copy out (so the publisher's sample is returned at once and the learner
-//! may keep the segment as long as it likes). An event service wakes each reader, so
+//! `[u8]` slice of shared memory (one copy, like a memcpy). The learner decodes a
+//! segment in place, its tensors pointing into the sample, and holds up to `window`
+//! of an actor's samples that way; past that it copies a segment out and returns the
+//! sample at once, so it may keep segments as long as it likes. Smaller messages
+//! (acks, weights, labels) are copied out. An event service wakes each reader, so
 //! nobody polls.
 //!
 //! Services of a run, under the prefix `P` the learner hands out at `Register`:
@@ -21,7 +23,8 @@
 //! - **Stale resources after a crash.** A killed process leaves its node's shared
 //!   memory behind. [`open_node`] removes the resources of dead nodes on start-up and
 //!   logs how many it cleaned, so a restarted learner or actor can reopen the same
-//!   services.
+//!   services. Segments the learner holds of a killed actor stay readable: removing
+//!   the files does not unmap them.
 //! - **`/dev/shm` size** (docker defaults to 64 MiB). [`check_shm_space`] compares the
 //!   free space with what the publisher will map, before mapping, and fails with a
 //!   message that says how to enlarge it.
@@ -43,6 +46,7 @@ use std::time::Duration;
 use bytes::BufMut;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
+use iceoryx2::service::Service;
 use prost::Message;
 
 use crate::interface::TransportError;
@@ -59,7 +63,9 @@ pub struct ShmConfig {
     pub prefix: String,
     /// Most actors that publish segments at once.
     pub max_actors: usize,
-    /// Un-acked segments per actor (the learner's subscriber buffer per actor).
+    /// Un-acked segments per actor (the learner's subscriber buffer per actor), and
+    /// how many of an actor's segments the learner holds in shared memory before it
+    /// copies them out. An actor's publisher maps `2 * window + 2` slices.
     pub window: usize,
     /// Starting slice size of a publisher; grows by powers of two.
     pub initial_slice_bytes: usize,
@@ -142,6 +148,12 @@ pub fn check_shm_space(dir: &str, need: u64) -> Result<(), TransportError> {
 
 /// Creates this process's iceoryx2 node and removes what dead nodes left behind.
 pub fn open_node(name: &str) -> Result<Node<ipc::Service>, TransportError> {
+    open_node_of(name)
+}
+
+/// [`open_node`] for a chosen service variant: `ipc_threadsafe` where samples are
+/// dropped on another thread than the one that received them.
+pub(crate) fn open_node_of<S: Service>(name: &str) -> Result<Node<S>, TransportError> {
     // iceoryx2 warns on stderr that it runs without a config file; that is the
     // intended set-up. `IOX2_LOG_LEVEL` still overrides.
     static QUIET: std::sync::Once = std::sync::Once::new();
@@ -151,7 +163,7 @@ pub fn open_node(name: &str) -> Result<Node<ipc::Service>, TransportError> {
         .name(&node_name)
         // The services handle SIGINT/SIGTERM themselves.
         .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
+        .create::<S>()
         .map_err(|e| shm_err(format!("create node `{name}`"), e))?;
     let state = node.try_cleanup_dead_nodes();
     if state.cleanups > 0 || state.failed_cleanups > 0 {
@@ -207,28 +219,42 @@ pub(crate) fn grown(n: usize) -> usize {
 
 /// Opens (or creates) the event service `name`, with room for `max_actors` + 1 ports
 /// on either side.
-pub(crate) fn event_service(
-    node: &Node<ipc::Service>,
+pub(crate) fn event_service<S: Service>(
+    node: &Node<S>,
     cfg: &ShmConfig,
     name: &str,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, TransportError> {
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<S>, TransportError> {
     node.service_builder(&cfg.name(name)?)
         .event()
         .max_notifiers(cfg.max_actors + 1)
         .max_listeners(cfg.max_actors + 1)
         .max_nodes(cfg.max_actors + 2)
+        // Only the default id 0 is used. Each wait resets every id's counter, so the
+        // default range (0..=255) would cost 256 atomic swaps per wake-up.
+        .event_id_max_value(0)
         .open_or_create()
         .map_err(|e| shm_err(format!("event service `{}/{name}`", cfg.prefix), e))
 }
 
 /// Encodes `msg` into a fresh loaned slice and sends it. Returns the bytes sent.
-pub(crate) fn publish<H: Default + std::fmt::Debug + ZeroCopySend>(
-    publisher: &Publisher<ipc::Service, [u8], H>,
+pub(crate) fn publish<S: Service, H: Default + std::fmt::Debug + ZeroCopySend>(
+    publisher: &Publisher<S, [u8], H>,
     msg: &impl Message,
     header: H,
     what: &'static str,
 ) -> Result<usize, TransportError> {
-    let len = msg.encoded_len();
+    publish_sized(publisher, msg, msg.encoded_len(), header, what)
+}
+
+/// [`publish`] for a caller that already knows `len`, `msg.encoded_len()` (a walk
+/// over the whole message).
+pub(crate) fn publish_sized<S: Service, H: Default + std::fmt::Debug + ZeroCopySend>(
+    publisher: &Publisher<S, [u8], H>,
+    msg: &impl Message,
+    len: usize,
+    header: H,
+    what: &'static str,
+) -> Result<usize, TransportError> {
     let mut sample = publisher
         .loan_slice_uninit(len)
         .map_err(|e| shm_err(format!("loan {len} bytes for {what}"), e))?;
