@@ -165,8 +165,9 @@ fn held_segments_stay_intact_while_the_actor_sends_on_grows_and_the_ingest_stops
 }
 
 /// Back-pressure: with the learner's queue full and its ingest blocked on it, the
-/// sender stops after `window` un-acked segments (the subscriber's buffer), and goes
-/// on, losing none, once the learner reads again.
+/// sender stops after `window` un-acked segments (the subscriber's buffer) and waits,
+/// past its ack timeout, as long as the learner is alive; it goes on, losing none, once
+/// the learner reads again.
 #[test]
 fn a_full_learner_queue_blocks_the_sender_after_a_window_and_loses_nothing() {
     let cfg = ShmConfig {
@@ -176,33 +177,48 @@ fn a_full_learner_queue_blocks_the_sender_after_a_window_and_loses_nothing() {
     let (_reg, actor, ingest, rx) = learner_side(1);
     let spec = ingest.spec().clone();
     let server = ShmIngest::spawn(cfg.clone(), ingest).expect("ingest starts");
-    let mut tx = ShmSegmentSender::new(cfg.clone(), actor).expect("sender opens");
-    let seg = |id| segment_for(&spec, actor, id).expect("fixture");
+    let seg = move |id| segment_for(&spec, actor, id).expect("fixture");
     // 0 fills the queue, 1 blocks the ingest, `window` - 1 more wait in the buffer.
     let fits = cfg.window as u64 + 1;
-    for id in 0..fits {
-        tx.send(seg(id)).expect("room in the window");
-    }
-    let err = tx.send(seg(fits)).expect_err("the window is full");
+    // The sender is not `Send`: the actor side lives in its own thread.
+    let (said, heard) = std::sync::mpsc::channel::<&str>();
+    let actor_cfg = cfg.clone();
+    let actor_seg = seg.clone();
+    let actor_side = std::thread::spawn(move || {
+        let mut tx = ShmSegmentSender::new(actor_cfg, actor).expect("sender opens");
+        for id in 0..fits {
+            tx.send(actor_seg(id)).expect("room in the window");
+        }
+        said.send("window full").unwrap();
+        tx.send(actor_seg(fits))
+            .expect("the learner read one: room again");
+        said.send("sent").unwrap();
+        let mut acks = Vec::new();
+        while acks.len() < fits as usize + 1 {
+            match tx.recv_ack(Duration::from_secs(5)).expect("ok") {
+                Some(a) => acks.push((a.segment_id, a.accepted)),
+                None => break,
+            }
+        }
+        acks
+    });
+    assert_eq!(
+        heard.recv_timeout(Duration::from_secs(10)),
+        Ok("window full")
+    );
+    std::thread::sleep(Duration::from_millis(1500));
     assert!(
-        err.to_string().contains("acked none of"),
-        "expected the ack timeout, got: {err}"
+        heard.try_recv().is_err(),
+        "the sender must wait for a live learner, past its 400 ms ack timeout"
     );
     let first = rx.recv_timeout(Duration::from_secs(5)).expect("queued");
     assert_eq!(first.segment.segment_id, 0);
-    tx.send(seg(fits))
-        .expect("the learner read one: room again");
+    assert_eq!(heard.recv_timeout(Duration::from_secs(10)), Ok("sent"));
     for id in 1..=fits {
         let got = rx.recv_timeout(Duration::from_secs(5)).expect("queued");
         assert_eq!(got.segment, seg(id));
     }
-    let mut acks = Vec::new();
-    while acks.len() < fits as usize + 1 {
-        match tx.recv_ack(Duration::from_secs(5)).expect("ok") {
-            Some(a) => acks.push((a.segment_id, a.accepted)),
-            None => break,
-        }
-    }
+    let acks = actor_side.join().expect("no panic");
     assert_eq!(acks, (0..=fits).map(|id| (id, true)).collect::<Vec<_>>());
     server.stop().expect("stops");
 }

@@ -69,7 +69,9 @@ pub struct ShmConfig {
     pub window: usize,
     /// Starting slice size of a publisher; grows by powers of two.
     pub initial_slice_bytes: usize,
-    /// How long a sender waits for the learner (first subscriber, or an ack).
+    /// How long a sender waits for the learner's first subscriber; and how often,
+    /// while no ack comes, it checks that the learner is alive (a dead one's node is
+    /// cleaned up and the send fails; a live one is waited for: back-pressure).
     pub timeout: Duration,
     /// Directory whose free space is checked (iceoryx2 maps shared memory there).
     pub shm_dir: String,

@@ -103,7 +103,7 @@ pub struct ShmSegmentSender {
     in_flight: usize,
     checked_slice: usize,
     _ack_service: PortFactory<ipc::Service, [u8], ()>,
-    _node: Node<ipc::Service>,
+    node: Node<ipc::Service>,
 }
 
 impl ShmSegmentSender {
@@ -146,7 +146,7 @@ impl ShmSegmentSender {
             pending: VecDeque::new(),
             in_flight: 0,
             _ack_service: ack_service,
-            _node: node,
+            node,
         })
     }
 
@@ -205,13 +205,22 @@ impl SegmentSender for ShmSegmentSender {
                 return Err(TransportError::Closed("sender (stop requested)"));
             }
             if start.elapsed() > self.cfg.timeout {
-                return Err(TransportError::Shm {
-                    what: "segment acks".into(),
-                    reason: format!(
-                        "the learner acked none of {} segments within {:?}",
-                        self.in_flight, self.cfg.timeout
-                    ),
-                });
+                // No ack for a while. A learner that died leaves its subscriber behind
+                // until its node is cleaned up: clean, and see whether it is still
+                // there. One that is alive is only busy (its queue is full): wait on,
+                // that is the back-pressure.
+                let _ = self.node.try_cleanup_dead_nodes();
+                if self.service.dynamic_config().number_of_subscribers() == 0 {
+                    return Err(TransportError::Closed(
+                        "learner's segment subscriber (its node died)",
+                    ));
+                }
+                tracing::warn!(
+                    in_flight = self.in_flight,
+                    waited_s = start.elapsed().as_secs_f64(),
+                    "the learner is alive but has acked none of the segments in flight; waiting"
+                );
+                waiting_since = Some(Instant::now());
             }
             self.ack_listener
                 .timed_wait(|_| {}, Duration::from_millis(50))
