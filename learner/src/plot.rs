@@ -40,13 +40,18 @@ const METRICS: [(&str, &str, bool); 5] = [
     ("sws", "SWS", true),
 ];
 
-const PALETTE: [Rgb; 6] = [
+/// Matplotlib's tab10 less its grey (kept for baselines): nine runs before a colour
+/// repeats.
+const PALETTE: [Rgb; 9] = [
     [31, 119, 180],
     [214, 39, 40],
     [44, 160, 44],
     [148, 103, 189],
     [255, 127, 14],
     [23, 190, 207],
+    [140, 86, 75],
+    [227, 119, 194],
+    [188, 189, 34],
 ];
 const BASELINE_GREYS: [Rgb; 3] = [[110, 110, 110], [160, 120, 60], [90, 140, 140]];
 
