@@ -243,15 +243,7 @@ impl Agent {
                             field: "initial_state".into(),
                             reason: "the GRU policy needs a start state".into(),
                         })?;
-                        let any = obs
-                            .fields
-                            .values()
-                            .next()
-                            .ok_or_else(|| AgentError::Config {
-                                field: "observations".into(),
-                                reason: "no fields".into(),
-                            })?;
-                        let (t, b) = (any.size()[0], any.size()[1]);
+                        let (t, b) = leading_dims(obs)?;
                         let ones = Tensor::ones([t, b], (Kind::Float, self.device()));
                         let nd = not_done.unwrap_or(&ones);
                         p.forward(
@@ -453,6 +445,19 @@ impl Agent {
     }
 }
 
+/// The `[T, B]` of observations `[T, B, ...]`.
+fn leading_dims(obs: &ObsTensors) -> Result<(i64, i64)> {
+    let any = obs
+        .fields
+        .values()
+        .next()
+        .ok_or_else(|| AgentError::Config {
+            field: "observations".into(),
+            reason: "no fields".into(),
+        })?;
+    Ok((any.size()[0], any.size()[1]))
+}
+
 /// The SMT with memory M > 1 over observations `[T, B, ...]` that follow the cached
 /// entries `state [M - 1, B, E]`: step t sees the M entries up to and including its
 /// own, less those that are invalid or from an earlier episode (`not_done [T, B]` = 0
@@ -468,15 +473,7 @@ fn smt_over_segment(
     let m = p.config.memory.memory_size;
     let e = p.entry_dim();
     let s = state.size();
-    let any = obs
-        .fields
-        .values()
-        .next()
-        .ok_or_else(|| AgentError::Config {
-            field: "observations".into(),
-            reason: "no fields".into(),
-        })?;
-    let (t, b) = (any.size()[0], any.size()[1]);
+    let (t, b) = leading_dims(obs)?;
     if s != [m - 1, b, e] {
         return Err(AgentError::Config {
             field: format!("initial_state.{SMT_STATE}"),

@@ -20,6 +20,18 @@ fn small_spec() -> GeneratorSpec {
     spec
 }
 
+/// A loaded checkpoint scored again on the spec's held-out set.
+fn reevaluate(loaded: &train::LoadedGenerator, spec: &GeneratorSpec) -> train::EvalReport {
+    let val = Dataset::build(
+        &spec.val,
+        Split::Val,
+        spec.model.max_frames as usize,
+        spec.model.max_len as usize,
+    )
+    .expect("val data");
+    train::evaluate(&loaded.model, &val, Device::Cpu).expect("evaluates")
+}
+
 #[test]
 fn training_lowers_ce_and_the_checkpoint_reads_back() {
     tch::set_num_threads(1);
@@ -43,14 +55,7 @@ fn training_lowers_ce_and_the_checkpoint_reads_back() {
 
     let loaded = train::load(dir.path(), Device::Cpu).expect("loads");
     assert_eq!(loaded.checkpoint.spec, spec);
-    let val = Dataset::build(
-        &spec.val,
-        Split::Val,
-        spec.model.max_frames as usize,
-        spec.model.max_len as usize,
-    )
-    .expect("val data");
-    let again = train::evaluate(&loaded.model, &val, Device::Cpu).expect("evaluates");
+    let again = reevaluate(&loaded, &spec);
     assert!(
         (again.val_ce - last.val_ce).abs() < 1e-4,
         "reloaded val CE {} vs {}",
@@ -104,14 +109,7 @@ fn the_checkpoint_keeps_the_best_evaluation() {
         loaded.checkpoint.last.as_ref().map(|r| r.step),
         Some(spec.steps)
     );
-    let val = Dataset::build(
-        &spec.val,
-        Split::Val,
-        spec.model.max_frames as usize,
-        spec.model.max_len as usize,
-    )
-    .expect("val data");
-    let again = train::evaluate(&loaded.model, &val, Device::Cpu).expect("evaluates");
+    let again = reevaluate(&loaded, &spec);
     assert!(
         (again.val_ce - kept.val_ce).abs() < 1e-4,
         "reloaded val CE {} vs the kept {}",

@@ -387,7 +387,13 @@ fn resources_of_a_killed_learner_are_cleaned_up() {
         !dead.iter().any(|n| n == child_node),
         "the killed learner's node is still there: {dead:?}"
     );
-    let cfg = config(&prefix);
+    services_work_again(&prefix);
+}
+
+/// After a crash the services under `prefix` open again: a new ingest and sender
+/// carry a segment and its ack.
+fn services_work_again(prefix: &str) {
+    let cfg = config(prefix);
     let (_reg, actor, ingest, rx) = learner_side(4);
     let spec = ingest.spec().clone();
     let server = ShmIngest::spawn(cfg.clone(), ingest).expect("ingest after crash");
@@ -423,20 +429,7 @@ fn resources_of_a_killed_actor_are_cleaned_up() {
     );
     // The same services (same prefix) open and work again. (Actor ids now start from
     // the clock, so the new actor's id differs from the killed child's.)
-    let cfg = config(&prefix);
-    let (_reg, actor, ingest, rx) = learner_side(4);
-    let spec = ingest.spec().clone();
-    let server = ShmIngest::spawn(cfg.clone(), ingest).expect("ingest after crash");
-    let mut tx = ShmSegmentSender::new(cfg, actor).expect("sender after crash");
-    tx.send(segment_for(&spec, actor, 0).expect("fixture"))
-        .expect("sent");
-    let ack = tx
-        .recv_ack(Duration::from_secs(10))
-        .expect("ok")
-        .expect("ack");
-    assert!(ack.accepted, "{ack:?}");
-    assert!(rx.recv_timeout(Duration::from_secs(5)).is_some());
-    server.stop().expect("stops");
+    services_work_again(&prefix);
 }
 
 /// Label requests and answers over iceoryx2: nothing goes out without a teacher;
