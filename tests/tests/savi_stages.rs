@@ -101,9 +101,14 @@ fn stage_two_trains_on_cached_memory_from_stage_one() {
         received("grpc") >= 1.0 && received("shm") >= 1.0,
         "both transports carry stage-2 segments:\n{m}"
     );
+    // The actors run unthrottled here, so segments older than `max_policy_lag` are
+    // dropped as `stale` by design; any other reason means the cached memory (or a
+    // field beside it) failed validation.
     assert!(
         !m.lines()
-            .any(|l| l.starts_with("descrl_segments_rejected_total") && !l.ends_with(" 0")),
+            .any(|l| l.starts_with("descrl_segments_rejected_total")
+                && !l.contains("reason=\"stale\"")
+                && !l.ends_with(" 0")),
         "segments refused:\n{m}\n{}",
         learner.service.log_text()
     );
