@@ -36,6 +36,7 @@
 //!   exactly that many) and waits for the learner to exist before the first send.
 
 mod labels;
+mod segment_ingest;
 mod segments;
 mod weights;
 
@@ -52,7 +53,8 @@ use prost::Message;
 use crate::interface::TransportError;
 
 pub use labels::{ShmLabelClient, ShmLabelServer, Unreadable};
-pub use segments::{ShmIngest, ShmSegmentSender};
+pub use segment_ingest::ShmIngest;
+pub use segments::ShmSegmentSender;
 pub use weights::{ShmWeightPublisher, ShmWeightSubscriber};
 
 /// Sizes and names of a run's shared-memory services. Every process of a run must use
