@@ -184,9 +184,7 @@ fn draw(args: &PlotArgs, curves: &[Curve], baselines: &[(String, Vec<f64>)]) -> 
         .flat_map(|c| c.points.iter().flatten())
         .map(|p| p[0])
         .fold(1.0f64, f64::max);
-    let x_step = nice_step(data_x / 4.0);
-    let x_ticks = (data_x / x_step).ceil().max(1.0) as i32;
-    let x_max = x_step * f64::from(x_ticks);
+    let (x_step, x_ticks, x_max) = x_axis(data_x);
     for (k, metric) in args.metrics.iter().enumerate() {
         let &(_, name, unit) = METRICS
             .iter()
@@ -307,6 +305,20 @@ fn draw(args: &PlotArgs, curves: &[Curve], baselines: &[(String, Vec<f64>)]) -> 
     img
 }
 
+/// The x axis for data up to `data_x`: (tick spacing, ticks, axis end). A run of N
+/// steps ends a little past N (the last segment), so the axis ends at the data when
+/// that is within 2 % past a tick, instead of a whole empty tick further.
+fn x_axis(data_x: f64) -> (f64, i32, f64) {
+    let step = nice_step(data_x / 5.0);
+    let below = (data_x / step).floor().max(1.0);
+    if data_x <= below * step * 1.02 {
+        (step, below as i32, data_x.max(below * step))
+    } else {
+        let ticks = (data_x / step).ceil();
+        (step, ticks as i32, ticks * step)
+    }
+}
+
 /// The tick spacing of 1, 2, 2.5 or 5 × 10^k nearest above `raw`.
 fn nice_step(raw: f64) -> f64 {
     let p = 10f64.powf(raw.max(1e-9).log10().floor());
@@ -329,5 +341,61 @@ fn steps_label(x: f64) -> String {
         }
     } else {
         format!("{x:.0}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_x_axis_ends_at_the_data_when_it_is_just_past_a_tick() {
+        // 400k steps of 1,024-step updates end at 400,384.
+        assert_eq!(x_axis(400_384.0), (100_000.0, 4, 400_384.0));
+        assert_eq!(x_axis(250_000.0), (50_000.0, 5, 250_000.0));
+        // Well past a tick: one more tick.
+        assert_eq!(x_axis(130_000.0), (50_000.0, 3, 150_000.0));
+        // Tiny runs still get a tick.
+        let (step, ticks, end) = x_axis(300.0);
+        assert!(ticks >= 1 && end >= 300.0 && step > 0.0);
+    }
+
+    fn args(metrics: &[&str]) -> PlotArgs {
+        PlotArgs {
+            runs: Vec::new(),
+            baselines: Vec::new(),
+            split: "val".into(),
+            metrics: metrics.iter().map(|m| m.to_string()).collect(),
+            title: String::new(),
+            out: PathBuf::new(),
+        }
+    }
+
+    fn curve(label: &str, end: f64) -> Curve {
+        Curve {
+            label: label.into(),
+            points: vec![vec![[0.0, 0.1], [end, 0.5]]; 2],
+        }
+    }
+
+    #[test]
+    fn a_long_legend_wraps_into_rows_inside_the_picture() {
+        let a = args(&["sr", "spl"]);
+        let one = draw(&a, &[curve("savi-s1", 400_384.0)], &[]);
+        let nine: Vec<Curve> = (1..=9)
+            .map(|i| curve(&format!("pdescrl_pt-s{i}"), 400_384.0))
+            .collect();
+        let many = draw(&a, &nine, &[]);
+        assert_eq!(one.width, many.width);
+        assert!(
+            many.height >= one.height + 2 * LEGEND_ROW as u32,
+            "nine entries take at least three rows: {} vs {}",
+            many.height,
+            one.height
+        );
+        // Every legend row's right end stays inside the picture: the last column of
+        // pixels is background everywhere.
+        let x = many.width - 1;
+        assert!((0..many.height).all(|y| many.get(x, y) == [255, 255, 255]));
     }
 }
