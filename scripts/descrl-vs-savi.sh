@@ -12,6 +12,9 @@
 # - savi_stage2: SAVi's stage 2 from the same seed's savi run (run it first): SMT
 #            memory $MEMORY (default 32) with the encoders frozen, actors shipping the
 #            cached memory entries; $STAGE2_STEPS more env steps (default: the same).
+# - pdescrl_stage2: the same stage 2 for P-DescRL (where the paper applies DescRL),
+#            from the same seed's pdescrl_pt run (run it first; STAGE1_ARM=pdescrl
+#            starts from the run without PT); the ADPredictor and λ·CE stay on.
 #
 # Usage: scripts/descrl-vs-savi.sh [out dir (default runs/descrl-vs-savi)] [env steps (default 250000)]
 # ARMS="savi pdescrl" and SEEDS="1 2 3" pick what runs; PORT=P the first learner port; BIN_DIR=DIR uses prebuilt
@@ -51,16 +54,22 @@ one() {
       args+=(--config configs/pdescrl-tiny.toml --teacher adgen --teacher-port $((port + 1)))
       extra+=(--set "run.init_from=\"$(cd "${PT_DIR:-models/pdescrl-tiny-pt}" && pwd)\"")
       ;;
-    savi_stage2)
-      local stage1="$out/savi-s$seed"
-      [[ -f "$stage1/summary.json" ]] || { echo "descrl-vs-savi.sh: savi_stage2 needs $stage1 (ARMS=\"savi savi_stage2\")" >&2; exit 2; }
-      args+=(--config configs/savnav-tiny.toml)
+    savi_stage2 | pdescrl_stage2)
+      local from=savi
+      if [[ "$arm" == pdescrl_stage2 ]]; then
+        from="${STAGE1_ARM:-pdescrl_pt}"
+        args+=(--config configs/pdescrl-tiny.toml --teacher adgen --teacher-port $((port + 1)))
+      else
+        args+=(--config configs/savnav-tiny.toml)
+      fi
+      local stage1="$out/$from-s$seed"
+      [[ -f "$stage1/summary.json" ]] || { echo "descrl-vs-savi.sh: $arm needs $stage1 (ARMS=\"$from $arm\")" >&2; exit 2; }
       run_steps="${STAGE2_STEPS:-$steps}"
       extra+=(--set "model.preset_overrides.memory.memory_size=${MEMORY:-32}"
         --set model.preset_overrides.freeze_encoders=true
         --set "run.init_from=\"$(cd "$stage1" && pwd)\"")
       ;;
-    *) echo "descrl-vs-savi.sh: unknown arm $arm (allowed: savi, pdescrl, pdescrl_pt, savi_stage2)" >&2; exit 2 ;;
+    *) echo "descrl-vs-savi.sh: unknown arm $arm (allowed: savi, pdescrl, pdescrl_pt, savi_stage2, pdescrl_stage2)" >&2; exit 2 ;;
   esac
   deploy/local.sh "${args[@]}" -- --total-env-steps "$run_steps" --progress-every-s 30 \
     --set "run.seed=$seed" "${smt[@]}" "${extra[@]}" > /dev/null
