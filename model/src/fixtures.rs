@@ -18,6 +18,16 @@ use descrl_sim::vec_env::{VecEnv, VecEnvConfig};
 use tch::{Device, Kind, Tensor};
 
 use crate::obs::{names, ObsTensors};
+
+/// Held by a test for as long as it seeds or draws from torch's random generator.
+/// The generator is one per process and a binary's tests run in parallel threads:
+/// without the lock, one test's draws shift another's initial weights and batches, so
+/// a test that asks for an exact resume or a loss threshold would pass or fail by
+/// scheduling.
+pub fn torch_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
 use crate::vocab::Vocab;
 use crate::Result;
 

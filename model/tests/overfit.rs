@@ -6,7 +6,7 @@ mod common;
 use common::{batch, build, run};
 use descrl_model::ad_generator::{AdGenerator, AdGeneratorConfig, FrameWindow};
 use descrl_model::decoding::DecodeStrategy;
-use descrl_model::fixtures::speaker_vocab;
+use descrl_model::fixtures::{speaker_vocab, torch_lock};
 use descrl_model::loss::ce_hard;
 use descrl_model::PolicyConfig;
 use tch::nn::OptimizerConfig;
@@ -16,6 +16,7 @@ const TARGET_CE: f64 = 0.05;
 
 #[test]
 fn ad_predictor_overfits_a_tiny_batch() {
+    let _torch = torch_lock();
     tch::manual_seed(0);
     let (vocab, texts) = speaker_vocab(4, 11).expect("speaker texts");
     let mut c = PolicyConfig::tiny();
@@ -56,6 +57,7 @@ fn ad_predictor_overfits_a_tiny_batch() {
 
 #[test]
 fn ad_generator_overfits_a_tiny_batch() {
+    let _torch = torch_lock();
     tch::manual_seed(0);
     let (vocab, texts) = speaker_vocab(4, 5).expect("speaker texts");
     let mut c = AdGeneratorConfig::tiny();

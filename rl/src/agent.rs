@@ -595,6 +595,7 @@ mod tests {
 
     #[test]
     fn weights_round_trip_and_bad_bytes_change_nothing() {
+        let _torch = descrl_model::fixtures::torch_lock();
         let config = RunConfig::default();
         let spec = CartPoleEnv::spec();
         tch::manual_seed(0);
@@ -655,6 +656,7 @@ every = 0
     /// earlier episode do not.
     #[test]
     fn smt_memory_replayed_by_the_learner_matches_the_actor() {
+        let _torch = descrl_model::fixtures::torch_lock();
         let config = stage2_config(5);
         tch::manual_seed(0);
         let agent = Agent::new(&config, &crate::obs_spec(&config), 4, Device::Cpu).unwrap();

@@ -273,6 +273,7 @@ mod tests {
 
     #[test]
     fn resume_continues_exactly_and_a_corrupt_checkpoint_falls_back() {
+        let _torch = descrl_model::fixtures::torch_lock();
         let mut config = RunConfig::default();
         config.actor.segment_steps = 32;
         let dir = tempfile::tempdir().unwrap();
@@ -317,6 +318,7 @@ mod tests {
 
     #[test]
     fn only_the_last_k_are_kept_and_no_temporary_is_left() {
+        let _torch = descrl_model::fixtures::torch_lock();
         let config = RunConfig::default();
         let dir = tempfile::tempdir().unwrap();
         let mut t = trainer(&config);

@@ -798,6 +798,7 @@ mod update_tests {
     /// after updates the policy prefers it, and the value moves towards the returns.
     #[test]
     fn updates_move_the_policy_towards_rewarded_actions() {
+        let _torch = descrl_model::fixtures::torch_lock();
         let mut config = RunConfig::default();
         config.ppo.lr = 3e-3;
         config.ppo.lr_schedule = "constant".into();
@@ -861,6 +862,7 @@ mod update_tests {
     /// segment: each loss is reported, and trained on the same segment they fall.
     #[test]
     fn auxiliary_and_goal_losses_are_trained() {
+        let _torch = descrl_model::fixtures::torch_lock();
         let toml = r#"
 [env]
 task = "savnav"

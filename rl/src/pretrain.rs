@@ -401,6 +401,7 @@ mod tests {
 
     #[test]
     fn init_from_loads_checked_weights_and_refuses_damaged_ones() {
+        let _torch = descrl_model::fixtures::torch_lock();
         let config = RunConfig::default();
         let spec = CartPoleEnv::spec();
         tch::manual_seed(0);

@@ -1,6 +1,7 @@
 //! Phase 1 end to end on a small speaker set: CE falls, the held-out report is
 //! consistent, and the checkpoint reads back into a model that scores the same.
 
+use descrl_model::fixtures::torch_lock;
 use descrl_sim::split::Split;
 use descrl_teacher::generator::data::Dataset;
 use descrl_teacher::generator::train::{self, GeneratorSpec};
@@ -34,6 +35,7 @@ fn reevaluate(loaded: &train::LoadedGenerator, spec: &GeneratorSpec) -> train::E
 
 #[test]
 fn training_lowers_ce_and_the_checkpoint_reads_back() {
+    let _torch = torch_lock();
     tch::set_num_threads(1);
     let spec = small_spec();
     let dir = tempfile::tempdir().expect("tempdir");
@@ -85,6 +87,7 @@ fn training_lowers_ce_and_the_checkpoint_reads_back() {
 /// best is an early one), and says so.
 #[test]
 fn the_checkpoint_keeps_the_best_evaluation() {
+    let _torch = torch_lock();
     tch::set_num_threads(1);
     let mut spec = small_spec();
     spec.train.samples = 16;
