@@ -1,6 +1,6 @@
 //! Faults and bad input against real services on loopback: bad segments, a protocol
 //! mismatch, an actor killed with SIGKILL, the learner killed and resumed (with its
-//! newest checkpoint corrupted).
+//! newest checkpoint corrupted), learner and actor stopped and continued.
 
 use std::time::Duration;
 
@@ -238,6 +238,57 @@ fn an_actor_killed_with_sigkill_is_counted_and_training_goes_on() {
         .is_some_and(|v| v >= 1.0)),
         "{}",
         learner.metrics()
+    );
+}
+
+/// Stopped and continued (job control, a debugger, a paused benchmark): on Linux a
+/// timed semaphore wait then fails with EINTR although no handler ran. That once
+/// ended the learner's shared-memory ingest thread silently; its actors then found
+/// no subscriber and re-registered every 30 s while gRPC actors went on.
+#[test]
+fn learner_and_actor_stopped_and_continued_go_on_over_shared_memory() {
+    let _one_at_a_time = KILLS.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let learner = Learner::start(
+        &cartpole(),
+        dir.path(),
+        &["--set", "learner.checkpoint_every=0"],
+        None,
+    );
+    let shm = actor(learner.port, "shm", 0, dir.path(), &[]);
+    let via_shm = |l: &Learner| {
+        metric_value(
+            &l.metrics(),
+            "descrl_segments_received_total",
+            "via=\"shm\"",
+        )
+        .unwrap_or(0.0)
+    };
+    assert!(
+        wait_until(Duration::from_secs(120), || updates(&learner) >= 3.0),
+        "no updates:\n{}",
+        learner.service.log_text()
+    );
+    for _ in 0..3 {
+        learner.service.signal("STOP");
+        shm.signal("STOP");
+        std::thread::sleep(Duration::from_millis(700));
+        shm.signal("CONT");
+        learner.service.signal("CONT");
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let before = via_shm(&learner);
+    assert!(
+        wait_until(Duration::from_secs(60), || via_shm(&learner)
+            >= before + 5.0),
+        "no shared-memory segments after stop/continue ({before} before):\n{}\n{}",
+        learner.service.log_text(),
+        shm.log_text()
+    );
+    assert!(
+        !shm.log_text().contains("lost the learner"),
+        "the actor lost the learner:\n{}",
+        shm.log_text()
     );
 }
 

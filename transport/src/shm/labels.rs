@@ -25,7 +25,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::port_factory::PortFactory as _;
 use prost::Message;
 
-use super::{event_service, open_node, publish, shm_err, ShmConfig};
+use super::{event_service, open_node, publish, shm_err, wait_events, ShmConfig};
 use crate::interface::TransportError;
 
 type RequestService = PortFactory<ipc::Service, [u8], u64>;
@@ -212,9 +212,7 @@ impl ShmLabelServer {
     pub fn recv(&mut self, timeout: Duration) -> Result<Received, TransportError> {
         let mut out = self.take()?;
         if out.is_empty() && !timeout.is_zero() {
-            self.listener
-                .timed_wait(|_| {}, timeout)
-                .map_err(|e| shm_err("wait for label requests", e))?;
+            wait_events(&self.listener, timeout, "wait for label requests")?;
             out = self.take()?;
         }
         Ok(out)

@@ -221,6 +221,21 @@ pub(crate) fn grown(n: usize) -> usize {
     n.max(1).next_power_of_two()
 }
 
+/// Waits up to `timeout` for a wake-up on `listener`. A signal that interrupts the
+/// wait (the process stopped and continued, a debugger, `SIGCHLD`) counts as a
+/// spurious wake-up: every caller re-checks its condition and waits again, so it
+/// must not end the wait loop, and with it the transport, with an error.
+pub(crate) fn wait_events<S: Service>(
+    listener: &iceoryx2::port::listener::Listener<S>,
+    timeout: Duration,
+    what: &str,
+) -> Result<(), TransportError> {
+    match listener.timed_wait(|_| {}, timeout) {
+        Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
+        Err(e) => Err(shm_err(what, e)),
+    }
+}
+
 /// Opens (or creates) the event service `name`, with room for `max_actors` + 1 ports
 /// on either side.
 pub(crate) fn event_service<S: Service>(

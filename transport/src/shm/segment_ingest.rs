@@ -28,7 +28,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use prost::Message;
 
 use super::segments::{ack_service, held_per_actor, segment_service};
-use super::{event_service, open_node_of, publish, shm_err, ShmConfig};
+use super::{event_service, open_node_of, publish, shm_err, wait_events, ShmConfig};
 use crate::ingest::{Ingest, Via};
 use crate::interface::TransportError;
 
@@ -129,9 +129,7 @@ fn run_ingest(
     let mut holds = Holds::new(held_per_actor(&cfg), cfg.max_actors);
     let buffers = ReceiveBuffers::default();
     while !stop.load(Ordering::Acquire) {
-        listener
-            .timed_wait(|_| {}, Duration::from_millis(50))
-            .map_err(|e| shm_err("wait for segments", e))?;
+        wait_events(&listener, Duration::from_millis(50), "wait for segments")?;
         while let Some(sample) = subscriber
             .receive()
             .map_err(|e| shm_err("receive segment", e))?

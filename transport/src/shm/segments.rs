@@ -17,7 +17,10 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::Service;
 use prost::Message;
 
-use super::{check_shm_space, event_service, grown, open_node, publish_sized, shm_err, ShmConfig};
+use super::{
+    check_shm_space, event_service, grown, open_node, publish_sized, shm_err, wait_events,
+    ShmConfig,
+};
 use crate::interface::{SegmentSender, TransportError};
 
 pub(super) fn segment_service<S: Service>(
@@ -199,9 +202,11 @@ impl SegmentSender for ShmSegmentSender {
                 );
                 waiting_since = Some(Instant::now());
             }
-            self.ack_listener
-                .timed_wait(|_| {}, Duration::from_millis(50))
-                .map_err(|e| shm_err("wait for acks", e))?;
+            wait_events(
+                &self.ack_listener,
+                Duration::from_millis(50),
+                "wait for acks",
+            )?;
         }
         let len = segment.encoded_len();
         if grown(len) > self.checked_slice {
@@ -236,9 +241,7 @@ impl SegmentSender for ShmSegmentSender {
                 return Ok(None);
             }
             // A wake-up may be one already consumed by `drain`: loop to the deadline.
-            self.ack_listener
-                .timed_wait(|_| {}, left)
-                .map_err(|e| shm_err("wait for acks", e))?;
+            wait_events(&self.ack_listener, left, "wait for acks")?;
         }
     }
 }

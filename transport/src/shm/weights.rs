@@ -15,7 +15,9 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::port_factory::PortFactory as _;
 use prost::Message;
 
-use super::{check_shm_space, event_service, grown, open_node, publish, shm_err, ShmConfig};
+use super::{
+    check_shm_space, event_service, grown, open_node, publish, shm_err, wait_events, ShmConfig,
+};
 use crate::interface::{TransportError, WeightPublisher, WeightSubscriber};
 use crate::weights::{checksum, Assembler, Weights};
 
@@ -277,9 +279,7 @@ impl WeightSubscriber for ShmWeightSubscriber {
             if left.is_zero() {
                 return Ok(None);
             }
-            self.listener
-                .timed_wait(|_| {}, left)
-                .map_err(|e| shm_err("wait for weights", e))?;
+            wait_events(&self.listener, left, "wait for weights")?;
             if let Some(w) = self.take_newest()? {
                 return Ok(Some(w));
             }
