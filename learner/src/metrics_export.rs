@@ -42,6 +42,11 @@ fn describe() {
         "segments refused at ingest, by reason (shape, dtype, non_finite, unregistered_actor, future_version, stale, ...)"
     );
     describe_counter!(
+        "descrl_shm_ingest_restarts_total",
+        Unit::Count,
+        "times the shared-memory ingest failed after start-up and was set up again"
+    );
+    describe_counter!(
         "descrl_segments_dropped_total",
         Unit::Count,
         "accepted segments not trained on, by reason (stale_in_queue, shutdown)"

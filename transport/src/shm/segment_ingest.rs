@@ -38,7 +38,10 @@ use crate::interface::TransportError;
 type Learner = ipc_threadsafe::Service;
 
 /// The learner's shared-memory ingest: a thread that reads `P/segments`, puts each
-/// segment through the shared [`Ingest`], and acks it to its actor.
+/// segment through the shared [`Ingest`], and acks it to its actor. If the reading
+/// fails after start-up, the error is logged and the thread sets itself up again a
+/// second later, so that the learner's shared-memory actors are not cut off while
+/// its gRPC actors go on.
 pub struct ShmIngest {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<Result<(), TransportError>>>,
@@ -53,7 +56,7 @@ impl ShmIngest {
         let flag = stop.clone();
         let thread = std::thread::Builder::new()
             .name("shm-ingest".into())
-            .spawn(move || run_ingest(cfg, ingest, flag, ready_tx))
+            .spawn(move || supervise(&cfg, &ingest, &flag, ready_tx))
             .map_err(|e| shm_err("spawn ingest thread", e))?;
         match ready_rx.recv() {
             Ok(Ok(())) => Ok(ShmIngest {
@@ -96,37 +99,61 @@ struct AckPort {
     _service: PortFactory<Learner, [u8], ()>,
 }
 
-fn run_ingest(
-    cfg: ShmConfig,
-    ingest: Ingest,
-    stop: Arc<AtomicBool>,
+/// Runs the ingest until it is stopped, setting it up again after a failure. Only the
+/// first set-up reports to `ready`; a failed set-up after that is retried too.
+fn supervise(
+    cfg: &ShmConfig,
+    ingest: &Ingest,
+    stop: &AtomicBool,
     ready: flume::Sender<Result<(), TransportError>>,
+) -> Result<(), TransportError> {
+    let mut ready = Some(ready);
+    loop {
+        match run_ingest(cfg, ingest, stop, ready.take()) {
+            Err(e) if !stop.load(Ordering::Acquire) => {
+                tracing::error!(error = %e, "shared-memory ingest failed; setting it up again in 1 s");
+                metrics::counter!("descrl_shm_ingest_restarts_total").increment(1);
+                std::thread::sleep(Duration::from_secs(1));
+            }
+            outcome => return outcome,
+        }
+    }
+}
+
+fn run_ingest(
+    cfg: &ShmConfig,
+    ingest: &Ingest,
+    stop: &AtomicBool,
+    ready: Option<flume::Sender<Result<(), TransportError>>>,
 ) -> Result<(), TransportError> {
     let setup = || -> Result<_, TransportError> {
         let node = open_node_of::<Learner>("descrl-learner-ingest")?;
-        let service = segment_service(&node, &cfg)?;
+        let service = segment_service(&node, cfg)?;
         let subscriber = service
             .subscriber_builder()
             .create()
             .map_err(|e| shm_err("segment subscriber", e))?;
-        let listener = event_service(&node, &cfg, "segments.wake")?
+        let listener = event_service(&node, cfg, "segments.wake")?
             .listener_builder()
             .create()
             .map_err(|e| shm_err("segment listener", e))?;
         Ok((node, service, subscriber, listener))
     };
-    let (node, _service, subscriber, listener) = match setup() {
-        Ok(parts) => {
-            let _ = ready.send(Ok(()));
+    let (node, _service, subscriber, listener) = match (setup(), ready) {
+        (Ok(parts), ready) => {
+            if let Some(ready) = ready {
+                let _ = ready.send(Ok(()));
+            }
             parts
         }
-        Err(e) => {
+        (Err(e), Some(ready)) => {
             let _ = ready.send(Err(e));
             return Ok(());
         }
+        (Err(e), None) => return Err(e),
     };
     let mut acks: HashMap<u64, AckPort> = HashMap::new();
-    let mut holds = Holds::new(held_per_actor(&cfg), cfg.max_actors);
+    let mut holds = Holds::new(held_per_actor(cfg), cfg.max_actors);
     let buffers = ReceiveBuffers::default();
     while !stop.load(Ordering::Acquire) {
         wait_events(&listener, Duration::from_millis(50), "wait for segments")?;
@@ -166,7 +193,7 @@ fn run_ingest(
             if ack.code() == AckCode::Unavailable {
                 return Ok(());
             }
-            if let Err(e) = send_ack(&node, &cfg, &mut acks, actor, &ack) {
+            if let Err(e) = send_ack(&node, cfg, &mut acks, actor, &ack) {
                 tracing::warn!(actor, error = %e, "could not ack a shared-memory segment");
             }
         }
