@@ -18,6 +18,8 @@ use descrl_sim::vec_env::{VecEnv, VecEnvConfig};
 use tch::{Device, Kind, Tensor};
 
 use crate::obs::{names, ObsTensors};
+use crate::vocab::Vocab;
+use crate::Result;
 
 /// Held by a test for as long as it seeds or draws from torch's random generator.
 /// The generator is one per process and a binary's tests run in parallel threads:
@@ -28,8 +30,6 @@ pub fn torch_lock() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
-use crate::vocab::Vocab;
-use crate::Result;
 
 /// Spectrogram shape (2 ears × 65 bins × 26 frames).
 pub const SPECTROGRAM_SHAPE: [usize; 3] = [2, 65, 26];

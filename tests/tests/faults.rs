@@ -203,23 +203,33 @@ fn updates(learner: &Learner) -> f64 {
     metric_value(&learner.metrics(), "descrl_updates_total", "").unwrap_or(0.0)
 }
 
+/// A CartPole learner that writes no checkpoints.
+fn cartpole_learner(dir: &std::path::Path) -> Learner {
+    Learner::start(
+        &cartpole(),
+        dir,
+        &["--set", "learner.checkpoint_every=0"],
+        None,
+    )
+}
+
+/// Waits (up to 120 s) for `n` updates; fails with the learner's log.
+fn wait_for_updates(learner: &Learner, n: f64) {
+    assert!(
+        wait_until(Duration::from_secs(120), || updates(learner) >= n),
+        "no updates:\n{}",
+        learner.service.log_text()
+    );
+}
+
 #[test]
 fn an_actor_killed_with_sigkill_is_counted_and_training_goes_on() {
     let _one_at_a_time = KILLS.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
-    let learner = Learner::start(
-        &cartpole(),
-        dir.path(),
-        &["--set", "learner.checkpoint_every=0"],
-        None,
-    );
+    let learner = cartpole_learner(dir.path());
     let victim = actor(learner.port, "shm", 0, dir.path(), &[]);
     let _other = actor(learner.port, "grpc", 1, dir.path(), &[]);
-    assert!(
-        wait_until(Duration::from_secs(120), || updates(&learner) >= 5.0),
-        "no updates:\n{}",
-        learner.service.log_text()
-    );
+    wait_for_updates(&learner, 5.0);
     victim.signal("KILL");
     let before = updates(&learner);
     assert!(
@@ -249,12 +259,7 @@ fn an_actor_killed_with_sigkill_is_counted_and_training_goes_on() {
 fn learner_and_actor_stopped_and_continued_go_on_over_shared_memory() {
     let _one_at_a_time = KILLS.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
-    let learner = Learner::start(
-        &cartpole(),
-        dir.path(),
-        &["--set", "learner.checkpoint_every=0"],
-        None,
-    );
+    let learner = cartpole_learner(dir.path());
     let shm = actor(learner.port, "shm", 0, dir.path(), &[]);
     let via_shm = |l: &Learner| {
         metric_value(
@@ -264,11 +269,7 @@ fn learner_and_actor_stopped_and_continued_go_on_over_shared_memory() {
         )
         .unwrap_or(0.0)
     };
-    assert!(
-        wait_until(Duration::from_secs(120), || updates(&learner) >= 3.0),
-        "no updates:\n{}",
-        learner.service.log_text()
-    );
+    wait_for_updates(&learner, 3.0);
     for _ in 0..3 {
         learner.service.signal("STOP");
         shm.signal("STOP");

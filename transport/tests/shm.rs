@@ -374,20 +374,26 @@ fn child_runs_an_ingest_until_killed() {
 #[test]
 fn resources_of_a_killed_learner_are_cleaned_up() {
     let prefix = unique("learner-crash");
-    let mut child = start_child(
+    let child = start_child(
         "child_runs_an_ingest_until_killed",
         &[(LEARNER_CHILD_ENV, prefix.clone())],
     );
-    let child_node = "descrl-learner-ingest";
+    kill_and_check_cleaned_up(child, "descrl-learner-ingest");
+    services_work_again(&prefix);
+}
+
+/// SIGKILLs `child`, cleans up dead nodes and checks that none named `node` is left.
+/// Other tests of this binary may clean it first (node creation cleans dead nodes
+/// too); either way none may be left afterwards.
+fn kill_and_check_cleaned_up(mut child: std::process::Child, node: &str) {
     child.kill().expect("SIGKILL");
     child.wait().expect("reaped");
     shm::cleanup_dead_nodes().expect("lists nodes");
     let dead = shm::dead_nodes().expect("lists nodes");
     assert!(
-        !dead.iter().any(|n| n == child_node),
-        "the killed learner's node is still there: {dead:?}"
+        !dead.iter().any(|n| n == node),
+        "the killed child's node `{node}` is still there: {dead:?}"
     );
-    services_work_again(&prefix);
 }
 
 /// After a crash the services under `prefix` open again: a new ingest and sender
@@ -412,21 +418,11 @@ fn services_work_again(prefix: &str) {
 #[test]
 fn resources_of_a_killed_actor_are_cleaned_up() {
     let prefix = unique("crash");
-    let mut child = start_child(
+    let child = start_child(
         "child_holds_a_publisher_until_killed",
         &[(CHILD_ENV, prefix.clone())],
     );
-    child.kill().expect("SIGKILL");
-    child.wait().expect("reaped");
-
-    // Other tests of this binary may clean it first (node creation cleans dead
-    // nodes too); either way none may be left afterwards.
-    shm::cleanup_dead_nodes().expect("lists nodes");
-    let dead = shm::dead_nodes().expect("lists nodes");
-    assert!(
-        !dead.iter().any(|n| n == "descrl-actor-1"),
-        "the killed child's node is still there: {dead:?}"
-    );
+    kill_and_check_cleaned_up(child, "descrl-actor-1");
     // The same services (same prefix) open and work again. (Actor ids now start from
     // the clock, so the new actor's id differs from the killed child's.)
     services_work_again(&prefix);
