@@ -262,10 +262,18 @@ impl Policy {
             goal,
             goal_proj,
             stack: DecoderStack::new(p / "decoder", &c.decoder, &c.attention),
-            // As in AV-Nav / SAVi's heads (and CleanRL): a near-uniform policy and an
-            // unscaled value at the start, orthogonal weights with gains 0.01 and 1.
+            // A near-uniform policy and V ≈ 0 at the start: orthogonal weights of gain
+            // 0.01 on both heads. The heads read the pre-norm transformer's raw
+            // residual stream (large, and mostly one direction shared by every
+            // state), not tanh-bounded features as in CleanRL, where gain 1 gives
+            // |V| ~ 1: with gain 1 here the first values were one seed-dependent
+            // constant of -12 to +8 over every state, against returns of about ±2.
+            // STOP is terminal, so its advantage is r - V(s): a negative constant paid
+            // STOP a fake bonus of up to +12 and a positive one taught the agent never
+            // to stop, until the critic (its loss clipped to ε per update) caught up —
+            // README, "What the collapse into STOP was".
             actor: nn::linear(p / "actor", d, c.num_actions, head_init(0.01)),
-            critic: nn::linear(p / "critic", d, 1, head_init(1.0)),
+            critic: nn::linear(p / "critic", d, 1, head_init(CRITIC_INIT_GAIN)),
             ad_predictor,
             aux: AuxHeads::new(p / "aux", &c.aux, aux_dims)?,
             step_dim,
@@ -535,6 +543,9 @@ impl Policy {
         }
     }
 }
+
+/// Gain of the critic's orthogonal init (see [`Policy::new`]).
+pub const CRITIC_INIT_GAIN: f64 = 0.01;
 
 /// A linear head's init: orthogonal weights of `gain`, zero bias.
 fn head_init(gain: f64) -> nn::LinearConfig {

@@ -386,13 +386,20 @@ pub fn init_from(agent: &mut Agent, dir: &Path) -> anyhow::Result<()> {
             );
         }
     }
-    agent.load_weights_bytes(&bytes).with_context(|| {
-        format!(
-            "run.init_from: {} does not fit this network",
-            path.display()
-        )
-    })
+    // PT trains no RL head: the actor and critic keep this run's fresh init (V ≈ 0),
+    // not whatever init the PT run happened to draw.
+    agent
+        .load_weights_bytes_keeping(&bytes, &RL_HEADS)
+        .with_context(|| {
+            format!(
+                "run.init_from: {} does not fit this network",
+                path.display()
+            )
+        })
 }
+
+/// Variables of the RL heads (name prefixes), which step 1 leaves untrained.
+pub const RL_HEADS: [&str; 2] = ["actor.", "critic."];
 
 #[cfg(test)]
 mod tests {

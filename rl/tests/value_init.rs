@@ -1,0 +1,104 @@
+//! The critic starts at V ≈ 0 on real SAVNav observations, for every shipped tiny
+//! config, for several seeds, and after step 2 loads the PT weights.
+//!
+//! Why it matters: STOP is terminal, so its advantage is r − V(s) while a move's is
+//! r + γV(s') − V(s). With the critic's old init (orthogonal, gain 1, on features that
+//! are not tanh-bounded) the first values were one seed-dependent constant of −12 to +8
+//! over every state: a negative one paid STOP a fake bonus of up to +12 at every step
+//! (π(STOP | episode start) 0.26 → 0.6 in 8 updates), a positive one taught the agent
+//! never to stop (training episodes of 100+ steps), and either way the runs ended in
+//! the collapse into STOP or near it (README, "What the collapse into STOP was").
+
+use std::path::{Path, PathBuf};
+
+use descrl_rl::rollout::Collector;
+use descrl_rl::{obs_spec, Agent, RunConfig};
+use descrl_sim::vec_env::VecEnv;
+use tch::Device;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn config(file: &str, extra: &[&str]) -> RunConfig {
+    let mut overrides: Vec<String> = ["env.num_scenes=4", "actor.num_envs=8"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    overrides.extend(extra.iter().map(|s| s.to_string()));
+    RunConfig::load(&repo().join("configs").join(file), &overrides).expect("shipped config")
+}
+
+/// Mean and largest |V| over a 16-step segment of 8 envs acting with the fresh agent.
+fn values_on_rollout(config: &RunConfig, agent: &Agent) -> (f64, f64) {
+    let env = VecEnv::new(
+        config.vec_env_config(1),
+        config.house().unwrap(),
+        config.env.task_config.clone(),
+        config.env.cartpole,
+    )
+    .unwrap();
+    let mut c = Collector::new(env, 16, 3, agent);
+    let seg = c.collect(agent, 1, 1).unwrap();
+    let v = descrl_transport::tensor::to_f32(seg.values.as_ref().unwrap(), "values").unwrap();
+    let mean = v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64;
+    let max = v.iter().map(|x| f64::from(x.abs())).fold(0.0, f64::max);
+    (mean, max)
+}
+
+fn agent(config: &RunConfig, seed: i64) -> Agent {
+    tch::manual_seed(seed);
+    Agent::new(config, &obs_spec(config), 4, Device::Cpu).unwrap()
+}
+
+/// Returns of the tiny SAVNav episodes are about ±2 (a 10 on success); a fresh critic
+/// must not be off by more than a fraction of that anywhere.
+const MAX_ABS_V: f64 = 0.5;
+
+#[test]
+fn fresh_critic_starts_near_zero_for_every_shipped_tiny_config() {
+    let _torch = descrl_model::fixtures::torch_lock();
+    let smt1 = [
+        "model.preset_overrides.memory.kind=\"smt\"",
+        "model.preset_overrides.memory.memory_size=1",
+    ];
+    let cases = [
+        (
+            "savnav-tiny.toml (AV-Nav GRU)",
+            config("savnav-tiny.toml", &[]),
+        ),
+        (
+            "savnav-tiny.toml + SMT memory 1 (SAVi stage 1)",
+            config("savnav-tiny.toml", &smt1),
+        ),
+        ("pdescrl-tiny.toml", config("pdescrl-tiny.toml", &[])),
+    ];
+    for (name, config) in &cases {
+        for seed in 1..=4 {
+            let agent = agent(config, seed);
+            let (mean, max) = values_on_rollout(config, &agent);
+            assert!(
+                max < MAX_ABS_V,
+                "{name}, seed {seed}: fresh critic V mean {mean:+.2}, max |V| {max:.2} (want < {MAX_ABS_V})"
+            );
+        }
+    }
+}
+
+#[test]
+fn step_two_from_pt_weights_keeps_a_fresh_critic() {
+    let _torch = descrl_model::fixtures::torch_lock();
+    let config = config("pdescrl-tiny.toml", &[]);
+    let pt = repo().join("models/pdescrl-tiny-pt");
+    for seed in 1..=3 {
+        let mut agent = agent(&config, seed);
+        let before = agent.weights_bytes().unwrap();
+        descrl_rl::pretrain::init_from(&mut agent, &pt).expect("shipped PT weights load");
+        assert_ne!(before, agent.weights_bytes().unwrap(), "PT weights loaded");
+        let (mean, max) = values_on_rollout(&config, &agent);
+        assert!(
+            max < MAX_ABS_V,
+            "seed {seed} from PT: V mean {mean:+.2}, max |V| {max:.2} (want < {MAX_ABS_V})"
+        );
+    }
+}
