@@ -270,6 +270,7 @@ pub fn command(args: &EvalArgs) -> anyhow::Result<()> {
                 "split": split.name(),
                 "episodes": m.episodes,
                 "sr": m.sr, "spl": m.spl, "sna": m.sna, "dtg": m.dtg, "sws": m.sws,
+                "steps": m.steps, "episode_return": m.episode_return,
             })
         );
     }

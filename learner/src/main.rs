@@ -5,6 +5,7 @@
 //! `descrl-learner sync` runs the same rollout and update code in one process,
 //! alternating (the baseline the distributed run is measured against).
 
+mod collapse;
 mod describe;
 mod eval;
 mod metrics_export;

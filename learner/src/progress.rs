@@ -186,6 +186,9 @@ pub struct Progress {
     last_eval: Option<serde_json::Value>,
     /// Update count of the last in-loop [`after_update`].
     after_update_at: Option<u64>,
+    /// Lengths of the training episodes that ended since the last update.
+    update_lengths: (u64, u64),
+    collapse: crate::collapse::CollapseWatch,
 }
 
 impl Progress {
@@ -194,6 +197,7 @@ impl Progress {
         every_s: f64,
         target: Option<f32>,
         start_steps: u64,
+        collapse: (f64, u64),
     ) -> anyhow::Result<Progress> {
         let path = run_dir.root.join("metrics.jsonl");
         let jsonl = OpenOptions::new()
@@ -216,6 +220,8 @@ impl Progress {
             start_steps,
             last_eval: None,
             after_update_at: None,
+            update_lengths: (0, 0),
+            collapse: crate::collapse::CollapseWatch::new(collapse.0, collapse.1),
         })
     }
 
@@ -229,6 +235,8 @@ impl Progress {
             push_window(&mut self.returns, e.episode_return);
             push_window(&mut self.successes, e.success);
             push_window(&mut self.spls, e.spl);
+            self.update_lengths.0 += u64::from(e.length);
+            self.update_lengths.1 += 1;
             self.episodes += 1;
             metrics::counter!("descrl_episodes_total").increment(1);
         }
@@ -260,6 +268,8 @@ impl Progress {
                 self.reached = Some((t, c.env_steps));
             }
         }
+        let (len_sum, len_n) = std::mem::take(&mut self.update_lengths);
+        let episode_length = (len_n > 0).then(|| len_sum as f64 / len_n as f64);
         let line = json!({
             "time_s": t,
             "updates": c.updates,
@@ -270,6 +280,7 @@ impl Progress {
             "mean_return_20": ret,
             "success_20": mean(&self.successes),
             "spl_20": mean(&self.spls),
+            "episode_length": episode_length,
             "stats": stats,
             "extra": extra,
         });
@@ -294,6 +305,36 @@ impl Progress {
         metrics::counter!("descrl_labelled_steps_total").increment(stats.labelled_steps);
         metrics::gauge!("descrl_grad_norm").set(stats.grad_norm);
         metrics::gauge!("descrl_learning_rate").set(stats.lr);
+        metrics::gauge!("descrl_approx_kl").set(stats.approx_kl);
+        metrics::gauge!("descrl_clip_fraction").set(stats.clip_fraction);
+        metrics::gauge!("descrl_explained_variance").set(stats.explained_variance);
+        metrics::gauge!("descrl_return_std").set(stats.return_std);
+        metrics::gauge!("descrl_advantage_std").set(stats.advantage_std);
+        if let Some(l) = episode_length {
+            metrics::gauge!("descrl_train_episode_length_mean").set(l);
+        }
+        if let Some(p) = stats.stop_prob_start {
+            metrics::gauge!("descrl_stop_prob", "at" => "episode_start").set(p);
+        }
+        if let Some(p) = stats.stop_prob {
+            metrics::gauge!("descrl_stop_prob", "at" => "all_steps").set(p);
+        }
+        if self.collapse.observe(stats.stop_prob_start) {
+            metrics::counter!("descrl_collapse_warnings_total").increment(1);
+            let p = stats.stop_prob_start.unwrap_or(f64::NAN);
+            tracing::warn!(
+                updates = c.updates,
+                stop_prob_start = p,
+                run = self.collapse.run(),
+                "collapse: the policy calls STOP at episode starts"
+            );
+            eprintln!(
+                "descrl-learner: WARNING: collapse into STOP: π(STOP) at episode starts {p:.2} \
+                 for {} updates in a row (update {}); the agent ends episodes at step 1",
+                self.collapse.run(),
+                c.updates
+            );
+        }
         if let Some(r) = ret {
             metrics::gauge!("descrl_episode_return_mean").set(f64::from(r));
         }
@@ -314,10 +355,21 @@ impl Progress {
             {
                 msg += &format!("  SR(20) {s:.2}");
             }
+            if let Some(l) = episode_length {
+                msg += &format!("  len {l:>5.1}");
+            }
             msg += &format!(
-                "  pi {:+.3}  v {:.3}  H {:.3}",
-                stats.policy_loss, stats.value_loss, stats.entropy
+                "  pi {:+.3}  v {:.3}  H {:.3}  kl {:.3}  clip {:.2}  ev {:+.2}",
+                stats.policy_loss,
+                stats.value_loss,
+                stats.entropy,
+                stats.approx_kl,
+                stats.clip_fraction,
+                stats.explained_variance
             );
+            if let Some(p) = stats.stop_prob_start {
+                msg += &format!("  P(stop|start) {p:.2}");
+            }
             if let Some(ce) = stats.ce_loss {
                 msg += &format!("  ce {ce:.3}");
             }
@@ -465,6 +517,10 @@ pub fn reporting(
         args.progress_every_s,
         return_target(config),
         trainer.counters.env_steps,
+        (
+            config.learner.collapse_stop_prob,
+            config.learner.collapse_updates,
+        ),
     )?;
     Ok((evaluator, progress))
 }

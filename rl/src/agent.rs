@@ -421,9 +421,17 @@ impl Agent {
     /// Loads safetensors bytes made by [`Agent::weights_bytes`] of the same config.
     /// Nothing is changed unless every variable is there with its shape.
     pub fn load_weights_bytes(&mut self, bytes: &[u8]) -> Result<()> {
+        self.load_weights_bytes_keeping(bytes, &[])
+    }
+
+    /// [`Agent::load_weights_bytes`], except that variables whose names start with one
+    /// of `keep` stay as they are (step 2 after PT keeps its fresh RL heads: PT never
+    /// trains them).
+    pub fn load_weights_bytes_keeping(&mut self, bytes: &[u8], keep: &[&str]) -> Result<()> {
         let loaded = safetensors_to_tensors(bytes)?;
         let map: BTreeMap<&str, &Tensor> = loaded.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        for (name, var) in &self.vars {
+        let kept = |name: &str| keep.iter().any(|k| name.starts_with(k));
+        for (name, var) in self.vars.iter().filter(|(n, _)| !kept(n)) {
             let t = map
                 .get(name.as_str())
                 .ok_or_else(|| AgentError::Weights(format!("variable `{name}` missing")))?;
@@ -436,7 +444,7 @@ impl Agent {
             }
         }
         tch::no_grad(|| {
-            for (name, var) in &self.vars {
+            for (name, var) in self.vars.iter().filter(|(n, _)| !kept(n)) {
                 let mut v = var.shallow_clone();
                 v.copy_(map[name.as_str()]);
             }
@@ -679,8 +687,11 @@ every = 0
         );
         let batch = crate::ppo::Batch::from_segments(
             std::slice::from_ref(&seg),
-            0.99,
-            0.95,
+            crate::ppo::GaeParams {
+                gamma: 0.99,
+                lambda: 0.95,
+                reward_scale: 1.0,
+            },
             Device::Cpu,
             false,
         )

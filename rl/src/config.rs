@@ -148,6 +148,13 @@ pub struct PpoSection {
     pub minibatches: usize,
     /// Normalise advantages per minibatch.
     pub normalize_advantages: bool,
+    /// Stop the update's passes early once one pass's mean approximate KL exceeds
+    /// this (0: always run `epochs`).
+    pub target_kl: f64,
+    /// Rewards are multiplied by this before GAE, so the critic learns returns of
+    /// this scale (the value clip ε is in these units); episode returns are reported
+    /// unscaled.
+    pub reward_scale: f32,
 }
 
 /// What every actor does (the learner hands this config to actors at Register).
@@ -190,6 +197,11 @@ pub struct LearnerSection {
     pub keep_checkpoints: usize,
     /// Torch intra-op threads for the update.
     pub torch_threads: i32,
+    /// Collapse warning: the learner warns (and counts
+    /// `descrl_collapse_warnings_total`) when π(STOP) at episode starts stays above
+    /// this for `collapse_updates` updates in a row; 0 turns it off.
+    pub collapse_stop_prob: f64,
+    pub collapse_updates: u64,
 }
 
 /// Periodic evaluation (navigation tasks).
@@ -331,6 +343,8 @@ impl Default for PpoSection {
             epochs: 4,
             minibatches: 4,
             normalize_advantages: true,
+            target_kl: 0.0,
+            reward_scale: 1.0,
         }
     }
 }
@@ -357,6 +371,8 @@ impl Default for LearnerSection {
             checkpoint_every: 100,
             keep_checkpoints: 3,
             torch_threads: 1,
+            collapse_stop_prob: 0.5,
+            collapse_updates: 10,
         }
     }
 }
@@ -509,6 +525,23 @@ impl RunConfig {
                 p.max_grad_norm,
                 "must be >= 0 (0: off)",
             ));
+        }
+        let l = &self.learner;
+        if !(0.0..=1.0).contains(&l.collapse_stop_prob) {
+            return Err(bad(
+                "learner.collapse_stop_prob",
+                l.collapse_stop_prob,
+                "must lie in [0, 1] (0: off)",
+            ));
+        }
+        if l.collapse_updates == 0 {
+            return Err(bad("learner.collapse_updates", 0, "must be >= 1"));
+        }
+        if !(p.target_kl.is_finite() && p.target_kl >= 0.0) {
+            return Err(bad("ppo.target_kl", p.target_kl, "must be >= 0 (0: off)"));
+        }
+        if !(p.reward_scale.is_finite() && p.reward_scale > 0.0) {
+            return Err(bad("ppo.reward_scale", p.reward_scale, "must be > 0"));
         }
         if p.epochs == 0 {
             return Err(bad("ppo.epochs", 0, "must be >= 1"));

@@ -85,6 +85,24 @@ pub fn gae(tr: &Trace, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
     (adv, ret)
 }
 
+/// What GAE reads from the config: γ, λ, and the reward scale the critic learns in.
+#[derive(Debug, Clone, Copy)]
+pub struct GaeParams {
+    pub gamma: f32,
+    pub lambda: f32,
+    pub reward_scale: f32,
+}
+
+impl GaeParams {
+    pub fn from_config(p: &crate::config::PpoSection) -> GaeParams {
+        GaeParams {
+            gamma: p.gamma,
+            lambda: p.gae_lambda,
+            reward_scale: p.reward_scale,
+        }
+    }
+}
+
 /// Segments stacked along the env dimension: every tensor `[T, B, ...]`.
 pub struct Batch {
     pub steps: i64,
@@ -129,11 +147,11 @@ fn required<'a>(
 }
 
 impl Batch {
-    /// Builds the batch (GAE per env column) from validated segments of equal T.
+    /// Builds the batch (GAE per env column, on rewards × `reward_scale`) from
+    /// validated segments of equal T.
     pub fn from_segments(
         segments: &[Segment],
-        gamma: f32,
-        lambda: f32,
+        gae_params: GaeParams,
         device: Device,
         with_labels: bool,
     ) -> Result<Batch> {
@@ -168,7 +186,10 @@ impl Batch {
                     .or_default()
                     .push(wire_to_tch(tensor, &nt.name, device)?);
             }
-            let r = to_f32(required(&seg.rewards, "rewards")?, "rewards")?;
+            let mut r = to_f32(required(&seg.rewards, "rewards")?, "rewards")?;
+            if gae_params.reward_scale != 1.0 {
+                r.iter_mut().for_each(|x| *x *= gae_params.reward_scale);
+            }
             let v = to_f32(required(&seg.values, "values")?, "values")?;
             let term = to_u8(required(&seg.terminated, "terminated")?, "terminated")?;
             let trunc = to_u8(required(&seg.truncated, "truncated")?, "truncated")?;
@@ -197,7 +218,7 @@ impl Batch {
                     trunc_values: tvc.as_deref(),
                     bootstrap: boot[e],
                 };
-                let (a, rr) = gae(&trace, gamma, lambda);
+                let (a, rr) = gae(&trace, gae_params.gamma, gae_params.lambda);
                 for i in 0..t {
                     a_seg[i * n + e] = a[i];
                     r_seg[i * n + e] = rr[i];
@@ -368,6 +389,37 @@ pub struct UpdateStats {
     pub clip_fraction: f64,
     pub grad_norm: f64,
     pub explained_variance: f64,
+    /// What a collapse into STOP looks like (navigation only): the policy's mean
+    /// π(STOP) at the first step of episodes, and over every step, before the
+    /// update's steps (the weights the actors acted with, up to lag).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_prob_start: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_prob: Option<f64>,
+    /// Scales the critic and the advantages work at: mean and standard deviation of
+    /// the GAE returns, and the standard deviation of the raw advantages.
+    #[serde(default)]
+    pub return_mean: f64,
+    /// Mean and standard deviation of the values the actors acted with.
+    #[serde(default)]
+    pub value_mean: f64,
+    #[serde(default)]
+    pub value_std: f64,
+    #[serde(default)]
+    pub return_std: f64,
+    #[serde(default)]
+    pub advantage_std: f64,
+    /// Epochs begun, minibatch steps taken, and whether the KL guard
+    /// (`ppo.target_kl`) ended the update early; the KL from the policy at the start
+    /// of the update where the guard last measured it.
+    #[serde(default)]
+    pub epochs_run: u64,
+    #[serde(default)]
+    pub minibatches_run: u64,
+    #[serde(default)]
+    pub kl_stopped: bool,
+    #[serde(default)]
+    pub kl_from_start: f64,
     pub lr: f64,
     pub batch_steps: u64,
     pub labelled_steps: u64,
@@ -537,12 +589,88 @@ impl Trainer {
         }
     }
 
+    /// The forward pass over some of the batch's units (env sequences for a recurrent
+    /// policy, single steps otherwise) and `pick`, which takes the same steps out of
+    /// a `[T, B, ...]` batch tensor as `[N, ...]`, in the order the forward pass
+    /// returns them (T-major: whole env sequences for a recurrent policy).
+    fn forward_units(
+        &self,
+        batch: &Batch,
+        flat: Option<&ObsTensors>,
+        idx: Tensor,
+    ) -> Result<(crate::agent::Forward, Pick<'static>)> {
+        if self.recurrent {
+            let obs = ObsTensors {
+                fields: batch
+                    .obs
+                    .fields
+                    .iter()
+                    .map(|(k, v)| (k.clone(), v.index_select(1, &idx)))
+                    .collect(),
+            };
+            let h0 = batch.h0.as_ref().map(|h| h.index_select(1, &idx));
+            let nd = batch.not_done.index_select(1, &idx);
+            let fwd = self.agent.forward(&obs, h0.as_ref(), Some(&nd), true)?;
+            Ok((
+                fwd,
+                Box::new(move |x: &Tensor| x.index_select(1, &idx).flatten(0, 1)),
+            ))
+        } else {
+            let flat = flat.ok_or_else(|| PpoError::Batch("flat observations missing".into()))?;
+            let obs = ObsTensors {
+                fields: flat
+                    .fields
+                    .iter()
+                    .map(|(k, v)| (k.clone(), v.index_select(0, &idx).unsqueeze(0)))
+                    .collect(),
+            };
+            let fwd = self.agent.forward(&obs, None, None, true)?;
+            Ok((
+                fwd,
+                Box::new(move |x: &Tensor| x.flatten(0, 1).index_select(0, &idx)),
+            ))
+        }
+    }
+
+    /// log π(· | s_t) over the batch under the weights as they are, `[T, B, A]`.
+    fn log_policy_now(
+        &self,
+        batch: &Batch,
+        flat: Option<&ObsTensors>,
+        units: i64,
+    ) -> Result<Tensor> {
+        tch::no_grad(|| {
+            let all = Tensor::arange(units, (Kind::Int64, batch.actions.device()));
+            let (fwd, _) = self.forward_units(batch, flat, all)?;
+            // Every unit in order: the forward pass's order is [T, B] T-major.
+            Ok(fwd
+                .logits
+                .log_softmax(-1, Kind::Float)
+                .view([batch.steps, batch.envs, -1]))
+        })
+    }
+
+    /// `[T, B]` 1.0 where a navigation episode starts (`prev_action` is the
+    /// before-the-first-action value); None for tasks without STOP.
+    fn stop_watch(&self, batch: &Batch) -> Option<Tensor> {
+        if self.config.env.task == descrl_sim::task::TaskKind::CartPole {
+            return None;
+        }
+        let prev = batch.obs.fields.get(names::PREV_ACTION)?;
+        Some(
+            prev.view([batch.steps, batch.envs])
+                .eq(descrl_sim::env::NO_ACTION)
+                .to_kind(Kind::Float),
+        )
+    }
+
     /// One PPO update on `segments` (validated, same T); bumps the counters.
     pub fn update(&mut self, segments: &[Segment]) -> Result<UpdateStats> {
         let p = self.config.ppo.clone();
         let device = self.agent.device();
         let with_labels = p.ce_coef > 0.0 && self.agent.has_ad_predictor();
-        let batch = Batch::from_segments(segments, p.gamma, p.gae_lambda, device, with_labels)?;
+        let batch =
+            Batch::from_segments(segments, GaeParams::from_config(&p), device, with_labels)?;
         let seed = mix_seed(self.config.run.seed, self.counters.updates);
         tch::manual_seed(seed as i64);
         let mut rng = SimRng::seed_from_u64(seed);
@@ -571,45 +699,45 @@ impl Trainer {
         let mut n_mb = 0f64;
         let mut ce_sum = 0f64;
         let mut ce_n = 0f64;
-        for _ in 0..p.epochs {
+        // The policy before this update's steps: what the KL guard measures from, and
+        // where π(STOP) at episode starts (no previous action) and overall is read
+        // (navigation: action 0 is STOP).
+        let starts = self.stop_watch(&batch);
+        let start_policy = if p.target_kl > 0.0 || starts.is_some() {
+            Some(self.log_policy_now(&batch, flat.as_ref(), units)?)
+        } else {
+            None
+        };
+        let start_logp = start_policy.as_ref().map(|lp| {
+            lp.gather(2, &batch.actions.unsqueeze(2), false)
+                .squeeze_dim(2)
+        });
+        if let (Some(lp), Some(at_start)) = (&start_policy, &starts) {
+            tch::no_grad(|| {
+                let stop = lp.select(2, 0).exp();
+                stats.stop_prob = Some(stop.mean(Kind::Float).double_value(&[]));
+                let n = at_start.sum(Kind::Float).double_value(&[]);
+                stats.stop_prob_start =
+                    (n > 0.0).then(|| (stop * at_start).sum(Kind::Float).double_value(&[]) / n);
+            });
+        }
+        tch::no_grad(|| {
+            let adv = batch.advantages.reshape([-1]);
+            let ret = batch.returns.reshape([-1]);
+            stats.return_mean = ret.mean(Kind::Float).double_value(&[]);
+            let v = batch.old_values.reshape([-1]);
+            stats.value_mean = v.mean(Kind::Float).double_value(&[]);
+            stats.value_std = v.std(true).double_value(&[]);
+            stats.return_std = ret.std(true).double_value(&[]);
+            stats.advantage_std = adv.std(true).double_value(&[]);
+        });
+        let mut kl_stop = false;
+        'epochs: for epoch in 0..p.epochs {
             let mut order: Vec<i64> = (0..units).collect();
             order.shuffle(&mut rng);
             for chunk in order.chunks(((units + mb_count - 1) / mb_count) as usize) {
                 let idx = Tensor::from_slice(chunk).to_device(device);
-                // `pick` takes this minibatch's steps out of a `[T, B, ...]` tensor as
-                // `[N, ...]`, in the order the forward pass returns them: whole env
-                // sequences (T-major) for the GRU, single steps otherwise.
-                let (fwd, pick): (_, Pick) = if self.recurrent {
-                    let obs = ObsTensors {
-                        fields: batch
-                            .obs
-                            .fields
-                            .iter()
-                            .map(|(k, v)| (k.clone(), v.index_select(1, &idx)))
-                            .collect(),
-                    };
-                    let h0 = batch.h0.as_ref().map(|h| h.index_select(1, &idx));
-                    let nd = batch.not_done.index_select(1, &idx);
-                    let fwd = self.agent.forward(&obs, h0.as_ref(), Some(&nd), true)?;
-                    (
-                        fwd,
-                        Box::new(|x: &Tensor| x.index_select(1, &idx).flatten(0, 1)),
-                    )
-                } else {
-                    let flat = flat.as_ref().expect("flat obs");
-                    let obs = ObsTensors {
-                        fields: flat
-                            .fields
-                            .iter()
-                            .map(|(k, v)| (k.clone(), v.index_select(0, &idx).unsqueeze(0)))
-                            .collect(),
-                    };
-                    let fwd = self.agent.forward(&obs, None, None, true)?;
-                    (
-                        fwd,
-                        Box::new(|x: &Tensor| x.flatten(0, 1).index_select(0, &idx)),
-                    )
-                };
+                let (fwd, pick) = self.forward_units(&batch, flat.as_ref(), idx)?;
                 let (actions, old_logp, old_v, adv, ret) = (
                     pick(&batch.actions),
                     pick(&batch.old_log_probs),
@@ -624,6 +752,23 @@ impl Trainer {
                     .gather(1, &actions.unsqueeze(1), false)
                     .squeeze_dim(1);
                 let entropy = -(logp_all.exp() * &logp_all).sum_dim_intlist(1, false, Kind::Float);
+                // KL guard (`ppo.target_kl`): KL from the policy at the start of this
+                // update (not from the actors' policy, which lag has already moved
+                // away from); past the target, no more steps.
+                if let (true, Some(start)) = (p.target_kl > 0.0, &start_logp) {
+                    let kl = tch::no_grad(|| {
+                        let log_r = &new_logp - pick(start);
+                        ((log_r.exp() - 1.0) - log_r)
+                            .mean(Kind::Float)
+                            .double_value(&[])
+                    });
+                    stats.kl_from_start = kl;
+                    if kl > p.target_kl {
+                        kl_stop = true;
+                        stats.epochs_run = epoch as u64 + 1;
+                        break 'epochs;
+                    }
+                }
                 let log_ratio = &new_logp - &old_logp;
                 let ratio = log_ratio.exp();
                 let adv = if p.normalize_advantages && adv.size()[0] > 1 {
@@ -684,9 +829,11 @@ impl Trainer {
                     stats.policy_loss += pg_loss.double_value(&[]);
                     stats.value_loss += v_loss.double_value(&[]);
                     stats.entropy += ent.double_value(&[]);
-                    stats.approx_kl += ((&ratio - 1.0) - &log_ratio)
+                    // k3 estimator of KL(old ‖ new) (Schulman), as CleanRL logs it.
+                    let kl = ((&ratio - 1.0) - &log_ratio)
                         .mean(Kind::Float)
                         .double_value(&[]);
+                    stats.approx_kl += kl;
                     stats.clip_fraction += (&ratio - 1.0)
                         .abs()
                         .gt(clip)
@@ -697,7 +844,10 @@ impl Trainer {
                 stats.grad_norm += gn;
                 n_mb += 1.0;
             }
+            stats.epochs_run = epoch as u64 + 1;
         }
+        stats.kl_stopped = kl_stop;
+        stats.minibatches_run = n_mb as u64;
         for x in [
             &mut stats.policy_loss,
             &mut stats.value_loss,
