@@ -424,13 +424,12 @@ impl Agent {
         self.load_weights_bytes_keeping(bytes, &[])
     }
 
-    /// [`Agent::load_weights_bytes`], except that variables whose names start with one
-    /// of `keep` stay as they are (step 2 after PT keeps its fresh RL heads: PT never
-    /// trains them).
+    /// [`Agent::load_weights_bytes`], except that the variables named in `keep` stay
+    /// as they are (step 2 after PT keeps its fresh RL heads: PT never trains them).
     pub fn load_weights_bytes_keeping(&mut self, bytes: &[u8], keep: &[&str]) -> Result<()> {
         let loaded = safetensors_to_tensors(bytes)?;
         let map: BTreeMap<&str, &Tensor> = loaded.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        let kept = |name: &str| keep.iter().any(|k| name.starts_with(k));
+        let kept = |name: &str| keep.contains(&name);
         for (name, var) in self.vars.iter().filter(|(n, _)| !kept(n)) {
             let t = map
                 .get(name.as_str())

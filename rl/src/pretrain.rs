@@ -398,8 +398,8 @@ pub fn init_from(agent: &mut Agent, dir: &Path) -> anyhow::Result<()> {
         })
 }
 
-/// Variables of the RL heads (name prefixes), which step 1 leaves untrained.
-pub const RL_HEADS: [&str; 2] = ["actor.", "critic."];
+/// The navigation policy's RL heads, which step 1 leaves untrained.
+pub const RL_HEADS: [&str; 4] = ["actor.weight", "actor.bias", "critic.weight", "critic.bias"];
 
 #[cfg(test)]
 mod tests {
