@@ -28,14 +28,7 @@ arms="${ARMS:-savi pdescrl}"
 seeds="${SEEDS:-1 2 3}"
 mkdir -p "$out"
 source scripts/setup.sh
-if [[ -n "${BIN_DIR:-}" ]]; then
-  bin="$BIN_DIR"
-  bin_flag=(--bin-dir "$BIN_DIR")
-else
-  cargo build --release -q -p descrl-learner -p descrl-actor -p descrl-teacher
-  bin="${CARGO_TARGET_DIR:-target}/release"
-  bin_flag=()
-fi
+source scripts/release-bins.sh
 
 smt=(--set 'model.preset_overrides.memory.kind="smt"' --set model.preset_overrides.memory.memory_size=1)
 

@@ -29,14 +29,7 @@ episodes="${EPISODES:-500}"
 seeds="${SEEDS:-$(seq -s ' ' 1 "$n")}"
 mkdir -p "$out"
 source scripts/setup.sh
-if [[ -n "${BIN_DIR:-}" ]]; then
-  bin="$BIN_DIR"
-  bin_flag=(--bin-dir "$BIN_DIR")
-else
-  cargo build --release -q -p descrl-learner -p descrl-actor -p descrl-teacher
-  bin="${CARGO_TARGET_DIR:-target}/release"
-  bin_flag=()
-fi
+source scripts/release-bins.sh
 
 # The teacher runs when the config (with the overrides) trains on descriptions.
 sets=()
