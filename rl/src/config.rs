@@ -148,8 +148,8 @@ pub struct PpoSection {
     pub minibatches: usize,
     /// Normalise advantages per minibatch.
     pub normalize_advantages: bool,
-    /// Stop the update's passes early once one pass's mean approximate KL exceeds
-    /// this (0: always run `epochs`).
+    /// KL guard: no more minibatch steps in an update once the policy's approximate
+    /// KL from where the update began exceeds this (0: always run `epochs`).
     pub target_kl: f64,
     /// Rewards are multiplied by this before GAE, so the critic learns returns of
     /// this scale (the value clip ε is in these units); episode returns are reported

@@ -400,15 +400,15 @@ pub struct UpdateStats {
     /// the GAE returns, and the standard deviation of the raw advantages.
     #[serde(default)]
     pub return_mean: f64,
+    #[serde(default)]
+    pub return_std: f64,
+    #[serde(default)]
+    pub advantage_std: f64,
     /// Mean and standard deviation of the values the actors acted with.
     #[serde(default)]
     pub value_mean: f64,
     #[serde(default)]
     pub value_std: f64,
-    #[serde(default)]
-    pub return_std: f64,
-    #[serde(default)]
-    pub advantage_std: f64,
     /// Epochs begun, minibatch steps taken, and whether the KL guard
     /// (`ppo.target_kl`) ended the update early; the KL from the policy at the start
     /// of the update where the guard last measured it.
@@ -731,7 +731,6 @@ impl Trainer {
             stats.return_std = ret.std(true).double_value(&[]);
             stats.advantage_std = adv.std(true).double_value(&[]);
         });
-        let mut kl_stop = false;
         'epochs: for epoch in 0..p.epochs {
             let mut order: Vec<i64> = (0..units).collect();
             order.shuffle(&mut rng);
@@ -764,7 +763,7 @@ impl Trainer {
                     });
                     stats.kl_from_start = kl;
                     if kl > p.target_kl {
-                        kl_stop = true;
+                        stats.kl_stopped = true;
                         stats.epochs_run = epoch as u64 + 1;
                         break 'epochs;
                     }
@@ -830,10 +829,9 @@ impl Trainer {
                     stats.value_loss += v_loss.double_value(&[]);
                     stats.entropy += ent.double_value(&[]);
                     // k3 estimator of KL(old ‖ new) (Schulman), as CleanRL logs it.
-                    let kl = ((&ratio - 1.0) - &log_ratio)
+                    stats.approx_kl += ((&ratio - 1.0) - &log_ratio)
                         .mean(Kind::Float)
                         .double_value(&[]);
-                    stats.approx_kl += kl;
                     stats.clip_fraction += (&ratio - 1.0)
                         .abs()
                         .gt(clip)
@@ -846,7 +844,6 @@ impl Trainer {
             }
             stats.epochs_run = epoch as u64 + 1;
         }
-        stats.kl_stopped = kl_stop;
         stats.minibatches_run = n_mb as u64;
         for x in [
             &mut stats.policy_loss,
