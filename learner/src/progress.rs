@@ -306,6 +306,7 @@ impl Progress {
         metrics::gauge!("descrl_grad_norm").set(stats.grad_norm);
         metrics::gauge!("descrl_learning_rate").set(stats.lr);
         metrics::gauge!("descrl_approx_kl").set(stats.approx_kl);
+        metrics::gauge!("descrl_actor_kl").set(stats.actor_kl);
         metrics::gauge!("descrl_clip_fraction").set(stats.clip_fraction);
         metrics::gauge!("descrl_explained_variance").set(stats.explained_variance);
         metrics::gauge!("descrl_return_std").set(stats.return_std);
@@ -367,6 +368,7 @@ impl Progress {
                 stats.clip_fraction,
                 stats.explained_variance
             );
+            msg += &format!("  kl(actor) {:.3}", stats.actor_kl);
             if let Some(p) = stats.stop_prob_start {
                 msg += &format!("  P(stop|start) {p:.2}");
             }

@@ -504,6 +504,19 @@ impl Policy {
         words: &Tensor,
         train: bool,
     ) -> Result<Tensor> {
+        self.describe_logits_rows(out, None, words, train)
+    }
+
+    /// [`Policy::describe_logits`] for the samples `rows [n]` of `out` only (`words
+    /// [n, L]`; None: every sample): the ADPredictor's decoder runs on those alone,
+    /// so a batch where few steps carry a label pays for those few.
+    pub fn describe_logits_rows(
+        &self,
+        out: &PolicyOutput,
+        rows: Option<&Tensor>,
+        words: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
         let adp = self.ad_predictor.as_ref().ok_or_else(|| {
             ModelError::config(
                 "ad_predictor.enabled",
@@ -511,8 +524,18 @@ impl Policy {
                 "must be true to predict descriptions",
             )
         })?;
-        let first = adp.first_token(out.v_lc.as_ref(), out.features.size()[0])?;
-        adp.forward(&self.stack, &first, words, &out.context, train)
+        let pick = |t: &Tensor| match rows {
+            Some(r) => t.index_select(0, r),
+            None => t.shallow_clone(),
+        };
+        let v_lc = out.v_lc.as_ref().map(pick);
+        let first = adp.first_token(v_lc.as_ref(), words.size()[0])?;
+        let context = Context {
+            context: pick(&out.context.context),
+            mask: pick(&out.context.mask),
+            query: pick(&out.context.query),
+        };
+        adp.forward(&self.stack, &first, words, &context, train)
     }
 
     /// Generates descriptions (token ids, EOS excluded) for the samples of `out`.

@@ -29,6 +29,19 @@ fn check_outputs(config: &PolicyConfig, b: i64, m: i64) {
         .describe_logits(&out, &words(n, l, config.ad_predictor.vocab_size), false)
         .expect("describe");
     assert_eq!(logits.size(), vec![n, l, config.ad_predictor.vocab_size]);
+    // The decoder on some samples only gives those samples' logits (what the PPO
+    // update's CE runs on: the labelled steps alone).
+    let w = words(n, l, config.ad_predictor.vocab_size);
+    let all = policy.describe_logits(&out, &w, false).expect("describe");
+    let rows = tch::Tensor::from_slice(&[n - 1, 0]);
+    let some = policy
+        .describe_logits_rows(&out, Some(&rows), &w.index_select(0, &rows), false)
+        .expect("describe rows");
+    let diff = (some - all.index_select(0, &rows))
+        .abs()
+        .max()
+        .double_value(&[]);
+    assert!(diff < 1e-5, "rows' logits differ by {diff}");
 }
 
 #[test]

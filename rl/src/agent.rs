@@ -311,12 +311,30 @@ impl Agent {
         sample_mask: &Tensor,
         soft: Option<(&Tensor, &Tensor)>,
     ) -> Result<Option<Tensor>> {
-        let Some(logits) = self.description_logits(fwd, targets, true)? else {
+        let (Net::Nav(p), Some(out)) = (&self.net, &fwd.policy) else {
             return Ok(None);
         };
+        if p.ad_predictor.is_none() {
+            return Ok(None);
+        }
+        // The decoder runs on the labelled samples only (in a PPO batch a few per
+        // cent); the mean over them is the masked mean over all.
+        let rows = sample_mask.nonzero().squeeze_dim(1);
+        let n = rows.size()[0];
+        if n == 0 {
+            return Ok(None);
+        }
+        let targets = targets.index_select(0, &rows);
+        let logits = p.describe_logits_rows(out, Some(&rows), &targets, true)?;
+        let every = Tensor::ones([n], (Kind::Bool, targets.device()));
         Ok(Some(match soft {
-            Some((ids, probs)) => descrl_model::loss::ce_soft(&logits, ids, probs, sample_mask),
-            None => descrl_model::loss::ce_hard(&logits, targets, sample_mask),
+            Some((ids, probs)) => descrl_model::loss::ce_soft(
+                &logits,
+                &ids.index_select(0, &rows),
+                &probs.index_select(0, &rows),
+                &every,
+            ),
+            None => descrl_model::loss::ce_hard(&logits, &targets, &every),
         }))
     }
 

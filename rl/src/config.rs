@@ -155,6 +155,15 @@ pub struct PpoSection {
     /// this scale (the value clip ε is in these units); episode returns are reported
     /// unscaled.
     pub reward_scale: f32,
+    /// Decoupled PPO (Hilton et al. 2021, "Batch size-invariance for policy
+    /// optimization"): the ratio is clipped around the policy at the update's start
+    /// (the proximal policy), not around the lagged actors' policy, and each step's
+    /// term is weighted by π_start / π_actor (truncated at `max_is_weight`), which
+    /// corrects for the lag. The value clip is then around the values at the
+    /// update's start as well. Off: classic PPO on the actors' policy and values.
+    pub decoupled: bool,
+    /// Truncation of the decoupled objective's importance weights π_start / π_actor.
+    pub max_is_weight: f64,
 }
 
 /// What every actor does (the learner hands this config to actors at Register).
@@ -345,6 +354,8 @@ impl Default for PpoSection {
             normalize_advantages: true,
             target_kl: 0.0,
             reward_scale: 1.0,
+            decoupled: false,
+            max_is_weight: 2.0,
         }
     }
 }
@@ -542,6 +553,9 @@ impl RunConfig {
         }
         if !(p.reward_scale.is_finite() && p.reward_scale > 0.0) {
             return Err(bad("ppo.reward_scale", p.reward_scale, "must be > 0"));
+        }
+        if !(p.max_is_weight.is_finite() && p.max_is_weight >= 1.0) {
+            return Err(bad("ppo.max_is_weight", p.max_is_weight, "must be >= 1"));
         }
         if p.epochs == 0 {
             return Err(bad("ppo.epochs", 0, "must be >= 1"));

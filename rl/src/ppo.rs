@@ -385,6 +385,9 @@ pub struct UpdateStats {
     pub goal_location_loss: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub goal_category_loss: Option<f64>,
+    /// Approximate KL and the fraction of clipped ratios, measured from the policy
+    /// the ratio is clipped around: the actors' (classic PPO) or the one at the
+    /// update's start (`ppo.decoupled`).
     pub approx_kl: f64,
     pub clip_fraction: f64,
     pub grad_norm: f64,
@@ -420,6 +423,14 @@ pub struct UpdateStats {
     pub kl_stopped: bool,
     #[serde(default)]
     pub kl_from_start: f64,
+    /// Decoupled PPO (`ppo.decoupled`): the mean importance weight π_start / π_actor
+    /// (after truncation); 1 when the actors acted with the learner's policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub is_weight_mean: Option<f64>,
+    /// How far the actors' policy was from the one this update starts from
+    /// (approximate KL on the actions taken; policy lag shows here).
+    #[serde(default)]
+    pub actor_kl: f64,
     pub lr: f64,
     pub batch_steps: u64,
     pub labelled_steps: u64,
@@ -632,21 +643,24 @@ impl Trainer {
         }
     }
 
-    /// log π(· | s_t) over the batch under the weights as they are, `[T, B, A]`.
-    fn log_policy_now(
+    /// log π(· | s_t) `[T, B, A]` and V(s_t) `[T, B]` over the batch under the
+    /// weights as they are.
+    fn policy_now(
         &self,
         batch: &Batch,
         flat: Option<&ObsTensors>,
         units: i64,
-    ) -> Result<Tensor> {
+    ) -> Result<(Tensor, Tensor)> {
         tch::no_grad(|| {
             let all = Tensor::arange(units, (Kind::Int64, batch.actions.device()));
             let (fwd, _) = self.forward_units(batch, flat, all)?;
             // Every unit in order: the forward pass's order is [T, B] T-major.
-            Ok(fwd
-                .logits
-                .log_softmax(-1, Kind::Float)
-                .view([batch.steps, batch.envs, -1]))
+            Ok((
+                fwd.logits
+                    .log_softmax(-1, Kind::Float)
+                    .view([batch.steps, batch.envs, -1]),
+                fwd.values.view([batch.steps, batch.envs]),
+            ))
         })
     }
 
@@ -699,20 +713,39 @@ impl Trainer {
         let mut n_mb = 0f64;
         let mut ce_sum = 0f64;
         let mut ce_n = 0f64;
-        // The policy before this update's steps: what the KL guard measures from, and
-        // where π(STOP) at episode starts (no previous action) and overall is read
-        // (navigation: action 0 is STOP).
+        // The policy before this update's steps: what the KL guard measures from, the
+        // decoupled objective's proximal policy, and where π(STOP) at episode starts
+        // (no previous action) and overall is read (navigation: action 0 is STOP).
         let starts = self.stop_watch(&batch);
-        let start_policy = if p.target_kl > 0.0 || starts.is_some() {
-            Some(self.log_policy_now(&batch, flat.as_ref(), units)?)
-        } else {
-            None
-        };
-        let start_logp = start_policy.as_ref().map(|lp| {
-            lp.gather(2, &batch.actions.unsqueeze(2), false)
-                .squeeze_dim(2)
+        let (start_policy, start_values) = self.policy_now(&batch, flat.as_ref(), units)?;
+        let start_logp = start_policy
+            .gather(2, &batch.actions.unsqueeze(2), false)
+            .squeeze_dim(2);
+        // What the ratio and the value are clipped around: the actors' policy and
+        // values (classic PPO), or those at the update's start (decoupled), with
+        // the importance weights π_start / π_actor that correct for the lag.
+        let anchor = p.decoupled.then(|| {
+            (
+                &start_logp,
+                &start_values,
+                (&start_logp - &batch.old_log_probs)
+                    .exp()
+                    .clamp_max(p.max_is_weight),
+            )
         });
-        if let (Some(lp), Some(at_start)) = (&start_policy, &starts) {
+        if let Some((_, _, w)) = &anchor {
+            stats.is_weight_mean = Some(w.mean(Kind::Float).double_value(&[]));
+        }
+        // k3 estimate of KL(actor ‖ start) on the actions taken: 0 when the actors
+        // acted with the weights this update starts from.
+        tch::no_grad(|| {
+            let log_r = &start_logp - &batch.old_log_probs;
+            stats.actor_kl = ((log_r.exp() - 1.0) - log_r)
+                .mean(Kind::Float)
+                .double_value(&[]);
+        });
+        if let Some(at_start) = &starts {
+            let lp = &start_policy;
             tch::no_grad(|| {
                 let stop = lp.select(2, 0).exp();
                 stats.stop_prob = Some(stop.mean(Kind::Float).double_value(&[]));
@@ -754,9 +787,9 @@ impl Trainer {
                 // KL guard (`ppo.target_kl`): KL from the policy at the start of this
                 // update (not from the actors' policy, which lag has already moved
                 // away from); past the target, no more steps.
-                if let (true, Some(start)) = (p.target_kl > 0.0, &start_logp) {
+                if p.target_kl > 0.0 {
                     let kl = tch::no_grad(|| {
-                        let log_r = &new_logp - pick(start);
+                        let log_r = &new_logp - pick(&start_logp);
                         ((log_r.exp() - 1.0) - log_r)
                             .mean(Kind::Float)
                             .double_value(&[])
@@ -768,7 +801,11 @@ impl Trainer {
                         break 'epochs;
                     }
                 }
-                let log_ratio = &new_logp - &old_logp;
+                let (anchor_logp, anchor_v, weight) = match &anchor {
+                    Some((lp, v, w)) => (pick(lp), pick(v), Some(pick(w))),
+                    None => (old_logp, old_v, None),
+                };
+                let log_ratio = &new_logp - &anchor_logp;
                 let ratio = log_ratio.exp();
                 let adv = if p.normalize_advantages && adv.size()[0] > 1 {
                     (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8)
@@ -778,10 +815,14 @@ impl Trainer {
                 let clip = f64::from(p.clip);
                 let pg1 = -&adv * &ratio;
                 let pg2 = -&adv * ratio.clamp(1.0 - clip, 1.0 + clip);
-                let pg_loss = pg1.maximum(&pg2).mean(Kind::Float);
+                let pg = pg1.maximum(&pg2);
+                let pg_loss = match &weight {
+                    Some(w) => (pg * w).mean(Kind::Float),
+                    None => pg.mean(Kind::Float),
+                };
                 let v = &fwd.values;
                 let v_loss = if p.clip_value {
-                    let v_clipped = &old_v + (v - &old_v).clamp(-clip, clip);
+                    let v_clipped = &anchor_v + (v - &anchor_v).clamp(-clip, clip);
                     let a = (v - &ret).square();
                     let b = (v_clipped - &ret).square();
                     a.maximum(&b).mean(Kind::Float) * 0.5
@@ -941,60 +982,83 @@ mod update_tests {
     use descrl_proto::v1::{NamedTensor, Segment};
     use descrl_transport::tensor::{from_f32, from_i64, from_u8};
 
+    const BANDIT_T: usize = 64;
+    const BANDIT_N: usize = 2;
+
+    /// A trainer on a 4-float observation whose one-step episodes reward action 1.
+    fn bandit_trainer(decoupled: bool) -> Trainer {
+        let mut config = RunConfig::default();
+        config.ppo.lr = 3e-3;
+        config.ppo.lr_schedule = "constant".into();
+        config.ppo.entropy_coef = 0.0;
+        config.ppo.decoupled = decoupled;
+        config.actor.segment_steps = BANDIT_T as u32;
+        tch::manual_seed(0);
+        let agent = Agent::new(&config, &obs_spec(&config), 2, Device::Cpu).unwrap();
+        Trainer::new(agent, config)
+    }
+
+    /// π(action 1) for the bandit's observation.
+    fn prob_of_1(tr: &Trainer) -> f64 {
+        let x = Tensor::from_slice(&[0.1f32; 4]).view([1, 1, 4]);
+        let mut o = ObsTensors::default();
+        o.insert("state", x);
+        let f = tr.agent.forward(&o, None, None, false).unwrap();
+        f.logits.softmax(-1, Kind::Float).double_value(&[0, 1])
+    }
+
+    /// A bandit segment where actions 0 and 1 alternate and only 1 is rewarded
+    /// (advantage = r − V). The actors' log-probabilities are the trainer's own plus
+    /// `stale(action)`: 0 is data from the learner's current policy.
+    fn bandit_segment(tr: &Trainer, stale: impl Fn(i64) -> f32) -> Segment {
+        let (t, n) = (BANDIT_T, BANDIT_N);
+        let obs = vec![0.1f32; t * n * 4];
+        let actions: Vec<i64> = (0..t * n).map(|i| (i % 2) as i64).collect();
+        let rewards: Vec<f32> = actions.iter().map(|&a| a as f32).collect();
+        let logp = tch::no_grad(|| {
+            let x = Tensor::from_slice(&obs).view([t as i64, n as i64, 4]);
+            let mut o = ObsTensors::default();
+            o.insert("state", x);
+            let f = tr.agent.forward(&o, None, None, false).unwrap();
+            let lp = f.logits.log_softmax(-1, Kind::Float);
+            let a = Tensor::from_slice(&actions).view([-1, 1]);
+            Vec::<f32>::try_from(lp.gather(1, &a, false).view([-1])).unwrap()
+        });
+        let logp: Vec<f32> = logp
+            .iter()
+            .zip(&actions)
+            .map(|(lp, &a)| lp + stale(a))
+            .collect();
+        Segment {
+            steps: t as u32,
+            num_envs: n as u32,
+            observations: vec![NamedTensor {
+                name: "state".into(),
+                tensor: Some(from_f32(&[t, n, 4], &obs).unwrap()),
+            }],
+            actions: Some(from_i64(&[t, n], &actions).unwrap()),
+            log_probs: Some(from_f32(&[t, n], &logp).unwrap()),
+            values: Some(from_f32(&[t, n], &vec![0.0; t * n]).unwrap()),
+            rewards: Some(from_f32(&[t, n], &rewards).unwrap()),
+            terminated: Some(from_u8(&[t, n], &vec![1; t * n]).unwrap()),
+            truncated: Some(from_u8(&[t, n], &vec![0; t * n]).unwrap()),
+            bootstrap_value: Some(from_f32(&[n], &[0.0, 0.0]).unwrap()),
+            ..Default::default()
+        }
+    }
+
     /// A batch where action 1 was taken half the time and was the only one rewarded:
     /// after updates the policy prefers it, and the value moves towards the returns.
     #[test]
     fn updates_move_the_policy_towards_rewarded_actions() {
         let _torch = descrl_model::fixtures::torch_lock();
-        let mut config = RunConfig::default();
-        config.ppo.lr = 3e-3;
-        config.ppo.lr_schedule = "constant".into();
-        config.ppo.entropy_coef = 0.0;
-        config.actor.segment_steps = 64;
-        tch::manual_seed(0);
-        let agent = Agent::new(&config, &obs_spec(&config), 2, Device::Cpu).unwrap();
-        let mut trainer = Trainer::new(agent, config);
-        let (t, n) = (64usize, 2usize);
-        let obs = vec![0.1f32; t * n * 4];
-        let actions: Vec<i64> = (0..t * n).map(|i| (i % 2) as i64).collect();
-        let rewards: Vec<f32> = actions.iter().map(|&a| a as f32).collect();
-        let terminated = vec![1u8; t * n]; // one-step episodes: advantage = r - V
-        let prob_of_1 = |tr: &Trainer| {
-            let x = Tensor::from_slice(&[0.1f32; 4]).view([1, 1, 4]);
-            let mut o = ObsTensors::default();
-            o.insert("state", x);
-            let f = tr.agent.forward(&o, None, None, false).unwrap();
-            f.logits.softmax(-1, Kind::Float).double_value(&[0, 1])
-        };
+        let mut trainer = bandit_trainer(false);
         let before = prob_of_1(&trainer);
         for _ in 0..5 {
-            let logp = tch::no_grad(|| {
-                let x = Tensor::from_slice(&obs).view([t as i64, n as i64, 4]);
-                let mut o = ObsTensors::default();
-                o.insert("state", x);
-                let f = trainer.agent.forward(&o, None, None, false).unwrap();
-                let lp = f.logits.log_softmax(-1, Kind::Float);
-                let a = Tensor::from_slice(&actions).view([-1, 1]);
-                Vec::<f32>::try_from(lp.gather(1, &a, false).view([-1])).unwrap()
-            });
-            let seg = Segment {
-                steps: t as u32,
-                num_envs: n as u32,
-                observations: vec![NamedTensor {
-                    name: "state".into(),
-                    tensor: Some(from_f32(&[t, n, 4], &obs).unwrap()),
-                }],
-                actions: Some(from_i64(&[t, n], &actions).unwrap()),
-                log_probs: Some(from_f32(&[t, n], &logp).unwrap()),
-                values: Some(from_f32(&[t, n], &vec![0.0; t * n]).unwrap()),
-                rewards: Some(from_f32(&[t, n], &rewards).unwrap()),
-                terminated: Some(from_u8(&[t, n], &terminated).unwrap()),
-                truncated: Some(from_u8(&[t, n], &vec![0; t * n]).unwrap()),
-                bootstrap_value: Some(from_f32(&[n], &[0.0, 0.0]).unwrap()),
-                ..Default::default()
-            };
+            let seg = bandit_segment(&trainer, |_| 0.0);
             let stats = trainer.update(&[seg]).unwrap();
             assert!(stats.policy_loss.is_finite() && stats.value_loss.is_finite());
+            assert!(stats.actor_kl.abs() < 1e-6, "{stats:?}");
         }
         let after = prob_of_1(&trainer);
         assert!(
@@ -1002,7 +1066,39 @@ mod update_tests {
             "P(rewarded action) {before} -> {after}"
         );
         assert_eq!(trainer.counters.updates, 5);
-        assert_eq!(trainer.counters.env_steps, 5 * (t * n) as u64);
+        assert_eq!(trainer.counters.env_steps, (5 * BANDIT_T * BANDIT_N) as u64);
+    }
+
+    /// Lagged data: the actors' policy gave the rewarded action half the probability
+    /// the learner's gives it, the other one twice. Classic PPO's ratios all start
+    /// outside the clip on the side that has no gradient, so its policy does not
+    /// move; decoupled PPO clips around the update's start and weights by
+    /// π_start / π_actor, and learns.
+    #[test]
+    fn decoupled_ppo_learns_from_lagged_data() {
+        let _torch = descrl_model::fixtures::torch_lock();
+        let stale = |a: i64| if a == 1 { -(2f32.ln()) } else { 2f32.ln() };
+        let mut moved = Vec::new();
+        for decoupled in [false, true] {
+            let mut trainer = bandit_trainer(decoupled);
+            let before = prob_of_1(&trainer);
+            let seg = bandit_segment(&trainer, stale);
+            let stats = trainer.update(&[seg]).unwrap();
+            assert!(stats.actor_kl > 0.1, "{stats:?}");
+            if decoupled {
+                let w = stats.is_weight_mean.unwrap();
+                assert!(
+                    (w - 1.25).abs() < 1e-3,
+                    "mean weight (2 + 0.5) / 2, got {w}"
+                );
+            } else {
+                assert_eq!(stats.clip_fraction, 1.0);
+                assert!(stats.is_weight_mean.is_none());
+            }
+            moved.push(prob_of_1(&trainer) - before);
+        }
+        assert!(moved[0].abs() < 0.01, "classic PPO moved by {}", moved[0]);
+        assert!(moved[1] > 0.05, "decoupled PPO moved by {}", moved[1]);
     }
 
     /// SAVi's goal descriptor and every Table 5 auxiliary task on a real SAVNav
