@@ -311,29 +311,28 @@ impl Agent {
         sample_mask: &Tensor,
         soft: Option<(&Tensor, &Tensor)>,
     ) -> Result<Option<Tensor>> {
-        let (Net::Nav(p), Some(out)) = (&self.net, &fwd.policy) else {
-            return Ok(None);
-        };
-        if p.ad_predictor.is_none() {
-            return Ok(None);
-        }
         // The decoder runs on the labelled samples only (in a PPO batch a few per
-        // cent); the mean over them is the masked mean over all.
+        // cent); the mean over them is the masked mean over all. With every sample
+        // labelled (PT) nothing is selected.
         let rows = sample_mask.nonzero().squeeze_dim(1);
         let n = rows.size()[0];
         if n == 0 {
             return Ok(None);
         }
-        let targets = targets.index_select(0, &rows);
-        let logits = p.describe_logits_rows(out, Some(&rows), &targets, true)?;
+        let rows = (n < sample_mask.size()[0]).then_some(rows);
+        let pick = |t: &Tensor| match &rows {
+            Some(r) => t.index_select(0, r),
+            None => t.shallow_clone(),
+        };
+        let targets = pick(targets);
+        let Some(logits) = self.description_logits_rows(fwd, rows.as_ref(), &targets, true)? else {
+            return Ok(None);
+        };
         let every = Tensor::ones([n], (Kind::Bool, targets.device()));
         Ok(Some(match soft {
-            Some((ids, probs)) => descrl_model::loss::ce_soft(
-                &logits,
-                &ids.index_select(0, &rows),
-                &probs.index_select(0, &rows),
-                &every,
-            ),
+            Some((ids, probs)) => {
+                descrl_model::loss::ce_soft(&logits, &pick(ids), &pick(probs), &every)
+            }
             None => descrl_model::loss::ce_hard(&logits, &targets, &every),
         }))
     }
@@ -346,9 +345,21 @@ impl Agent {
         targets: &Tensor,
         train: bool,
     ) -> Result<Option<Tensor>> {
+        self.description_logits_rows(fwd, None, targets, train)
+    }
+
+    /// [`Agent::description_logits`] for the samples `rows` of `fwd` only (`targets`
+    /// holds those samples' words; None: every sample).
+    pub fn description_logits_rows(
+        &self,
+        fwd: &Forward,
+        rows: Option<&Tensor>,
+        targets: &Tensor,
+        train: bool,
+    ) -> Result<Option<Tensor>> {
         match (&self.net, &fwd.policy) {
             (Net::Nav(p), Some(out)) if p.ad_predictor.is_some() => {
-                Ok(Some(p.describe_logits(out, targets, train)?))
+                Ok(Some(p.describe_logits_rows(out, rows, targets, train)?))
             }
             _ => Ok(None),
         }

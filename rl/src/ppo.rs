@@ -124,6 +124,16 @@ pub struct Batch {
     pub soft: Option<(Tensor, Tensor)>,
 }
 
+/// The k3 estimate (Schulman; what CleanRL logs) of KL(p ‖ q) from `log_r = log q/p`
+/// on samples drawn from p: mean of (r − 1) − log r.
+fn approx_kl(log_r: &Tensor) -> f64 {
+    tch::no_grad(|| {
+        ((log_r.exp() - 1.0) - log_r)
+            .mean(Kind::Float)
+            .double_value(&[])
+    })
+}
+
 fn wire_to_tch(t: &descrl_proto::v1::Tensor, field: &str, device: Device) -> Result<Tensor> {
     use descrl_sim::obs::DType;
     let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
@@ -736,18 +746,12 @@ impl Trainer {
         if let Some((_, _, w)) = &anchor {
             stats.is_weight_mean = Some(w.mean(Kind::Float).double_value(&[]));
         }
-        // k3 estimate of KL(actor ‖ start) on the actions taken: 0 when the actors
-        // acted with the weights this update starts from.
-        tch::no_grad(|| {
-            let log_r = &start_logp - &batch.old_log_probs;
-            stats.actor_kl = ((log_r.exp() - 1.0) - log_r)
-                .mean(Kind::Float)
-                .double_value(&[]);
-        });
+        // KL(actor ‖ start) on the actions taken: 0 when the actors acted with the
+        // weights this update starts from.
+        stats.actor_kl = approx_kl(&(&start_logp - &batch.old_log_probs));
         if let Some(at_start) = &starts {
-            let lp = &start_policy;
             tch::no_grad(|| {
-                let stop = lp.select(2, 0).exp();
+                let stop = start_policy.select(2, 0).exp();
                 stats.stop_prob = Some(stop.mean(Kind::Float).double_value(&[]));
                 let n = at_start.sum(Kind::Float).double_value(&[]);
                 stats.stop_prob_start =
@@ -788,12 +792,7 @@ impl Trainer {
                 // update (not from the actors' policy, which lag has already moved
                 // away from); past the target, no more steps.
                 if p.target_kl > 0.0 {
-                    let kl = tch::no_grad(|| {
-                        let log_r = &new_logp - pick(&start_logp);
-                        ((log_r.exp() - 1.0) - log_r)
-                            .mean(Kind::Float)
-                            .double_value(&[])
-                    });
+                    let kl = tch::no_grad(|| approx_kl(&(&new_logp - pick(&start_logp))));
                     stats.kl_from_start = kl;
                     if kl > p.target_kl {
                         stats.kl_stopped = true;
@@ -869,10 +868,7 @@ impl Trainer {
                     stats.policy_loss += pg_loss.double_value(&[]);
                     stats.value_loss += v_loss.double_value(&[]);
                     stats.entropy += ent.double_value(&[]);
-                    // k3 estimator of KL(old ‖ new) (Schulman), as CleanRL logs it.
-                    stats.approx_kl += ((&ratio - 1.0) - &log_ratio)
-                        .mean(Kind::Float)
-                        .double_value(&[]);
+                    stats.approx_kl += approx_kl(&log_ratio);
                     stats.clip_fraction += (&ratio - 1.0)
                         .abs()
                         .gt(clip)
