@@ -11,7 +11,7 @@ use tch::{nn, nn::Module, Kind, Tensor};
 
 use crate::encoder::{VisualEncoder, VisualEncoderConfig, VisualEncoderKind};
 use crate::memory::Context;
-use crate::nn::{sinusoidal_positions, AttentionConfig, DecoderLayer, EncoderLayer};
+use crate::nn::{sinusoidal_positions, AttentionConfig, DecoderCache, DecoderLayer, EncoderLayer};
 use crate::vocab::BOS;
 use crate::{ModelError, Result};
 
@@ -225,8 +225,59 @@ impl AdGenerator {
         Ok(self.out.forward(&h))
     }
 
-    /// Generates descriptions for encoded windows.
+    /// Generates descriptions for encoded windows, one position per word (a key/value
+    /// cache per decoder layer; the memory's keys and values computed once), each
+    /// window leaving the batch at its EOS.
     pub fn generate(
+        &self,
+        ctx: &Context,
+        strategy: &crate::decoding::DecodeStrategy,
+    ) -> Result<Vec<Vec<i64>>> {
+        let b = ctx.context.size()[0];
+        let mut state = GeneratorState {
+            model: self,
+            caches: self
+                .decoder
+                .iter()
+                .map(|l| l.start_cache(&ctx.context, Some(&ctx.mask)))
+                .collect(),
+        };
+        crate::decoding::decode_incremental(
+            &mut state,
+            b,
+            ctx.context.device(),
+            BOS,
+            self.config.max_len,
+            strategy,
+        )
+    }
+
+    /// Teacher-forced logits `[B, L, V]` for `words [B, L]` as [`Self::forward`]
+    /// gives them, computed one position at a time through the decoding cache (what
+    /// the cached decoding's logits are checked against).
+    pub fn forced_logits_cached(&self, ctx: &Context, words: &Tensor) -> Result<Tensor> {
+        use crate::decoding::IncrementalDecoder;
+        let (b, l) = words.size2()?;
+        let mut state = GeneratorState {
+            model: self,
+            caches: self
+                .decoder
+                .iter()
+                .map(|layer| layer.start_cache(&ctx.context, Some(&ctx.mask)))
+                .collect(),
+        };
+        let mut last = Tensor::full([b], BOS, (Kind::Int64, words.device()));
+        let mut out = Vec::with_capacity(l as usize);
+        for pos in 0..l {
+            out.push(state.step(&last, pos)?);
+            last = words.select(1, pos);
+        }
+        Ok(Tensor::stack(&out, 1))
+    }
+
+    /// The same as [`Self::generate`] by re-running the decoder over the whole prefix
+    /// at every word: the reference the cached decoding is tested against.
+    pub fn generate_uncached(
         &self,
         ctx: &Context,
         strategy: &crate::decoding::DecodeStrategy,
@@ -249,5 +300,31 @@ impl AdGenerator {
                 Ok(self.forward(ctx, &words, false)?.select(1, l))
             },
         )
+    }
+}
+
+/// The ADGenerator part-way through decoding a batch of windows.
+struct GeneratorState<'a> {
+    model: &'a AdGenerator,
+    caches: Vec<DecoderCache>,
+}
+
+impl crate::decoding::IncrementalDecoder for GeneratorState<'_> {
+    fn step(&mut self, last: &Tensor, pos: i64) -> Result<Tensor> {
+        let m = self.model;
+        let x = m.word_proj.forward(&m.words.forward(&last.unsqueeze(1)))
+            + m.word_pos.narrow(0, pos, 1).unsqueeze(0);
+        let h = m
+            .decoder
+            .iter()
+            .zip(self.caches.iter_mut())
+            .fold(x, |h, (layer, cache)| layer.step(&h, cache));
+        Ok(m.out.forward(&h).select(1, 0))
+    }
+
+    fn keep(&mut self, rows: &Tensor) {
+        for c in &mut self.caches {
+            c.keep(rows);
+        }
     }
 }

@@ -141,6 +141,64 @@ pub fn decode(
         .collect())
 }
 
+/// A decoder that keeps its own state between words (a key/value cache): each call
+/// feeds one token per row and returns the next-token logits, so a word costs one
+/// position rather than the whole prefix.
+pub trait IncrementalDecoder {
+    /// Feeds `last [b]` at word position `pos` (0: the start token) and returns the
+    /// next-token logits `[b, V]` of the rows still decoding.
+    fn step(&mut self, last: &Tensor, pos: i64) -> Result<Tensor>;
+    /// Keeps only the rows `rows` (indices into the current rows), in that order.
+    fn keep(&mut self, rows: &Tensor);
+}
+
+/// Generates up to `max_len` tokens for `batch` rows with an [`IncrementalDecoder`],
+/// starting from token `start`. A row leaves the batch at its EOS (kept out of the
+/// result, as is a PAD), so the rest decode without it. With greedy decoding the output equals
+/// [`decode`]'s over the same network.
+pub fn decode_incremental(
+    dec: &mut impl IncrementalDecoder,
+    batch: i64,
+    device: tch::Device,
+    start: i64,
+    max_len: i64,
+    strategy: &DecodeStrategy,
+) -> Result<Vec<Vec<i64>>> {
+    strategy.validate()?;
+    let mut out: Vec<Vec<i64>> = vec![Vec::new(); batch as usize];
+    // `active[j]`: the output row of the decoder's row j.
+    let mut active: Vec<usize> = (0..batch as usize).collect();
+    let mut last = Tensor::full([batch], start, (Kind::Int64, device));
+    for pos in 0..max_len {
+        if active.is_empty() {
+            break;
+        }
+        let logits = tch::no_grad(|| dec.step(&last, pos))?;
+        let t = pick(&logits, strategy);
+        let ids: Vec<i64> = Vec::try_from(t.to_device(tch::Device::Cpu))?;
+        let mut keep = Vec::with_capacity(active.len());
+        for (j, &id) in ids.iter().enumerate() {
+            // PAD ends a row as it ends `decode`'s output.
+            if id != EOS && id != PAD {
+                out[active[j]].push(id);
+                keep.push(j as i64);
+            }
+        }
+        if keep.len() < active.len() {
+            active = keep.iter().map(|&j| active[j as usize]).collect();
+            if active.is_empty() {
+                break;
+            }
+            let rows = Tensor::from_slice(&keep).to_device(device);
+            dec.keep(&rows);
+            last = t.index_select(0, &rows);
+        } else {
+            last = t;
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

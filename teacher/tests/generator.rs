@@ -142,3 +142,54 @@ fn a_directory_without_a_checkpoint_is_refused() {
     };
     assert!(err.contains("is not an ADGenerator checkpoint"), "{err}");
 }
+
+/// The cached decoding (one position per word, each window leaving the batch at its
+/// EOS) says exactly what re-running the decoder over the whole prefix says, on the
+/// shipped generator and rendered windows of different lengths (the frame mask is
+/// exercised), and its word probabilities match the teacher-forced pass to 1e-5.
+#[test]
+fn cached_decoding_matches_the_full_prefix_decoding() {
+    use descrl_model::decoding::DecodeStrategy;
+    let _torch = torch_lock();
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/adgen-tiny");
+    let loaded = train::load(&dir, Device::Cpu).expect("the shipped generator loads");
+    let spec = &loaded.checkpoint.spec;
+    let mut data_spec = spec.val.clone();
+    data_spec.samples = 48;
+    data_spec.scenes = 3;
+    let val = Dataset::build(
+        &data_spec,
+        Split::Val,
+        spec.model.max_frames as usize,
+        spec.model.max_len as usize,
+    )
+    .expect("val data");
+    let idx: Vec<usize> = (0..val.len()).collect();
+    let batch = val.batch(&idx, Device::Cpu).expect("batch");
+    let mask = batch.frames.window().mask.shallow_clone();
+    let lens = mask.sum_dim_intlist(1, false, tch::Kind::Int64);
+    assert!(
+        lens.min().int64_value(&[]) < lens.max().int64_value(&[]),
+        "the windows should differ in length"
+    );
+    let _guard = tch::no_grad_guard();
+    let model = &loaded.model;
+    let ctx = model.encode(&batch.frames.window(), false).expect("encode");
+    let cached = model
+        .generate(&ctx, &DecodeStrategy::Greedy)
+        .expect("cached");
+    let full = model
+        .generate_uncached(&ctx, &DecodeStrategy::Greedy)
+        .expect("uncached");
+    assert_eq!(cached, full);
+    let lengths: std::collections::BTreeSet<usize> = cached.iter().map(Vec::len).collect();
+    assert!(lengths.len() > 1, "sentences should end at different words");
+    // Logits: the cached steps over a fixed sentence against the teacher-forced pass.
+    let words = batch.tokens.narrow(1, 0, 12);
+    let forced = model.forward(&ctx, &words, false).expect("forced");
+    let stepped = model.forced_logits_cached(&ctx, &words).expect("stepped");
+    // Soft targets are these logits' softmax: equal to 1e-5 as probabilities.
+    let p = |l: &tch::Tensor| l.softmax(-1, tch::Kind::Float);
+    let diff = (p(&forced) - p(&stepped)).abs().max().double_value(&[]);
+    assert!(diff < 1e-5, "cached word probabilities differ by {diff}");
+}

@@ -105,13 +105,8 @@ impl MultiHeadAttention {
         causal: bool,
         train: bool,
     ) -> Tensor {
-        let (b, lq, d) = query.size3().unwrap_or((0, 0, 0));
-        let lk = kv.size()[1];
-        let hd = d / self.heads;
-        let split = |t: Tensor, l: i64| t.view([b, l, self.heads, hd]).transpose(1, 2);
-        let q = split(self.q.forward(query), lq);
-        let k = split(self.k.forward(kv), lk);
-        let v = split(self.v.forward(kv), lk);
+        let (k, v) = self.keys_values(kv);
+        let (b, lq, lk) = (query.size()[0], query.size()[1], kv.size()[1]);
         let mut mask: Option<Tensor> = key_mask.map(|m| m.view([b, 1, 1, lk]));
         if causal {
             let c = causal_mask(lq, query.device()).view([1, 1, lq, lk]);
@@ -120,8 +115,35 @@ impl MultiHeadAttention {
                 None => c,
             });
         }
+        self.attend(query, &k, &v, mask, train)
+    }
+
+    /// The keys and values of `kv [B, L, D]`, split into heads: `[B, H, L, D / H]`
+    /// each. What a decoder caches, so a new word costs one position.
+    pub fn keys_values(&self, kv: &Tensor) -> (Tensor, Tensor) {
+        let (k, v) = (self.k.forward(kv), self.v.forward(kv));
+        (self.heads_of(k), self.heads_of(v))
+    }
+
+    fn heads_of(&self, t: Tensor) -> Tensor {
+        let (b, l, d) = t.size3().unwrap_or((0, 0, 0));
+        t.view([b, l, self.heads, d / self.heads]).transpose(1, 2)
+    }
+
+    /// `query [B, Lq, D]` attends to keys and values from [`Self::keys_values`];
+    /// `mask` broadcasts to `[B, H, Lq, Lk]` (`true` = may attend).
+    pub fn attend(
+        &self,
+        query: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        mask: Option<Tensor>,
+        train: bool,
+    ) -> Tensor {
+        let (b, lq, d) = query.size3().unwrap_or((0, 0, 0));
+        let q = self.heads_of(self.q.forward(query));
         let p = if train { self.dropout } else { 0.0 };
-        let out = Tensor::scaled_dot_product_attention(&q, &k, &v, mask, p, false, None, false);
+        let out = Tensor::scaled_dot_product_attention(&q, k, v, mask, p, false, None, false);
         self.o
             .forward(&out.transpose(1, 2).contiguous().view([b, lq, d]))
     }
@@ -234,6 +256,60 @@ impl DecoderLayer {
                 .dropout(d, train);
         let h = self.norm3.forward(&x);
         &x + self.ff.forward(&h, d, train).dropout(d, train)
+    }
+}
+
+/// What [`DecoderLayer::step`] keeps between words: the self-attention's keys and
+/// values of the words so far, and the cross-attention's of the memory (computed
+/// once).
+#[derive(Debug)]
+pub struct DecoderCache {
+    words: Option<(Tensor, Tensor)>,
+    memory: (Tensor, Tensor),
+    memory_mask: Option<Tensor>,
+}
+
+impl DecoderCache {
+    /// Keeps the batch rows `rows` (indices into the current rows), in that order:
+    /// how finished sequences leave the batch.
+    pub fn keep(&mut self, rows: &Tensor) {
+        let sel = |(k, v): &(Tensor, Tensor)| (k.index_select(0, rows), v.index_select(0, rows));
+        self.words = self.words.as_ref().map(sel);
+        self.memory = sel(&self.memory);
+        self.memory_mask = self.memory_mask.as_ref().map(|m| m.index_select(0, rows));
+    }
+}
+
+impl DecoderLayer {
+    /// A cache for decoding against `memory [B, S, D]` (`memory_mask [B, S]`).
+    pub fn start_cache(&self, memory: &Tensor, memory_mask: Option<&Tensor>) -> DecoderCache {
+        let b = memory.size()[0];
+        let s = memory.size()[1];
+        DecoderCache {
+            words: None,
+            memory: self.cross_attn.keys_values(memory),
+            memory_mask: memory_mask.map(|m| m.view([b, 1, 1, s])),
+        }
+    }
+
+    /// The next position: `x [B, 1, D]` attends to itself and the positions before it
+    /// (from `cache`, which it extends) and to the memory. Equals the last position of
+    /// [`Self::forward`] with `causal` over the whole prefix (inference, no dropout).
+    pub fn step(&self, x: &Tensor, cache: &mut DecoderCache) -> Tensor {
+        let h = self.norm1.forward(x);
+        let (k, v) = self.self_attn.keys_values(&h);
+        let (k, v) = match cache.words.take() {
+            Some((pk, pv)) => (Tensor::cat(&[pk, k], 2), Tensor::cat(&[pv, v], 2)),
+            None => (k, v),
+        };
+        let x = x + self.self_attn.attend(&h, &k, &v, None, false);
+        cache.words = Some((k, v));
+        let h = self.norm2.forward(&x);
+        let (mk, mv) = &cache.memory;
+        let mask = cache.memory_mask.as_ref().map(|m| m.shallow_clone());
+        let x = &x + self.cross_attn.attend(&h, mk, mv, mask, false);
+        let h = self.norm3.forward(&x);
+        &x + self.ff.forward(&h, 0.0, false)
     }
 }
 

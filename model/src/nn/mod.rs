@@ -6,6 +6,6 @@
 pub mod attention;
 
 pub use attention::{
-    causal_mask, sinusoidal_positions, AttentionConfig, DecoderLayer, EncoderLayer,
+    causal_mask, sinusoidal_positions, AttentionConfig, DecoderCache, DecoderLayer, EncoderLayer,
     MultiHeadAttention,
 };

@@ -34,6 +34,9 @@ pub trait Backend {
 pub struct AdgenBackend {
     generator: LoadedGenerator,
     device: Device,
+    /// Decode by re-running the decoder over the whole prefix at every word (the
+    /// reference `bench` times the cached decoding against).
+    pub uncached: bool,
 }
 
 impl AdgenBackend {
@@ -41,6 +44,7 @@ impl AdgenBackend {
         Ok(AdgenBackend {
             generator: train::load(dir, device)?,
             device,
+            uncached: false,
         })
     }
 }
@@ -70,7 +74,11 @@ impl Backend for AdgenBackend {
         let packed = Packed::new(windows, dev);
         let model = &self.generator.model;
         let ctx = model.encode(&packed.window(), false)?;
-        let generated = model.generate(&ctx, strategy)?;
+        let generated = if self.uncached {
+            model.generate_uncached(&ctx, strategy)?
+        } else {
+            model.generate(&ctx, strategy)?
+        };
         // Each sentence: its words, then EOS (added when decoding hit max_len).
         let sentences: Vec<Vec<i64>> = generated
             .iter()

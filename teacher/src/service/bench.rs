@@ -1,9 +1,11 @@
 //! `descrl-teacher bench`: labels/s of the adgen backend at each batch size (the
-//! backend called directly, greedy words plus top-k soft targets), and what a label
-//! costs through the service on loopback: a burst of requests on one `Label` stream
-//! (labels/s, and each request's time to its answer, p50/p99), then requests one at a
-//! time (the latency a label adds when the teacher is not loaded). Windows are real: the
-//! frames and actions of speaker paths in held-out tiny scenes, cut to `frames`.
+//! backend called directly, greedy words plus top-k soft targets; beside it, batch
+//! for batch, the reference decoding that re-runs the whole prefix at every word), and
+//! what a label costs through the service on loopback: a burst of requests on one
+//! `Label` stream (labels/s, and each request's time to its answer, p50/p99), then
+//! requests one at a time (the latency a label adds when the teacher is not loaded).
+//! Windows are real: the frames and actions of speaker paths in held-out tiny scenes,
+//! cut to `frames`.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -90,29 +92,47 @@ pub fn run(c: &BenchConfig) -> anyhow::Result<()> {
     for &b in &c.batches {
         let b = b.max(1);
         let batches = c.windows.div_ceil(b).max(1);
-        // One warm-up batch, then the clock.
+        // One warm-up batch each, then the clock, the cached decoding and the
+        // reference (the whole prefix re-run at every word) alternating batch by batch.
         let refs: Vec<&window::Window> = checked.iter().take(b).collect();
-        backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
-        let mut times = Vec::with_capacity(batches);
+        for uncached in [false, true] {
+            backend.uncached = uncached;
+            backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
+        }
+        let mut times = [Vec::with_capacity(batches), Vec::with_capacity(batches)];
         for i in 0..batches {
             let refs: Vec<&window::Window> = (0..b)
                 .map(|j| &checked[(i * b + j) % checked.len()])
                 .collect();
-            let t = Instant::now();
-            backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
-            times.push(t.elapsed().as_secs_f64());
+            for (k, uncached) in [false, true].into_iter().enumerate() {
+                backend.uncached = uncached;
+                let t = Instant::now();
+                backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
+                times[k].push(t.elapsed().as_secs_f64());
+            }
         }
-        times.sort_by(f64::total_cmp);
-        let median = percentile(&times, 0.5);
+        backend.uncached = false;
+        for t in &mut times {
+            t.sort_by(f64::total_cmp);
+        }
+        let median = percentile(&times[0], 0.5);
+        let reference = percentile(&times[1], 0.5);
         let row = json!({
             "bench": "backend", "batch": b, "frames": frames, "soft_top_k": c.soft_top_k,
             "batches": batches, "median_batch_s": median, "labels_per_s": b as f64 / median,
-            "threads": c.threads,
+            "uncached_median_batch_s": reference, "uncached_labels_per_s": b as f64 / reference,
+            "speedup": reference / median, "threads": c.threads,
         });
         if c.json {
             println!("{row}");
         } else {
-            println!("backend  batch {b:3}: {:8.1} labels/s (median batch {:.1} ms, {frames} frames/window)", b as f64 / median, median * 1e3);
+            println!(
+                "backend  batch {b:3}: {:8.1} labels/s (median batch {:.1} ms, {frames} frames/window); re-running the prefix: {:8.1} labels/s ({:.2}x)",
+                b as f64 / median,
+                median * 1e3,
+                b as f64 / reference,
+                reference / median
+            );
         }
     }
     let latency = service_latency(c, &pool)?;
