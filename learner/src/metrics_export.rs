@@ -94,6 +94,10 @@ fn describe() {
         "steps trained on with a teacher label (L_CE)"
     );
     describe_gauge!(
+        "descrl_label_coverage",
+        "labelled steps / trained steps of the last update (runs with L_CE)"
+    );
+    describe_gauge!(
         "descrl_episode_return_mean",
         "mean return of the last 20 episodes"
     );

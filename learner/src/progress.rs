@@ -189,6 +189,9 @@ pub struct Progress {
     /// Lengths of the training episodes that ended since the last update.
     update_lengths: (u64, u64),
     collapse: crate::collapse::CollapseWatch,
+    /// Labelled and trained steps over the run (label coverage, runs that train on
+    /// descriptions).
+    coverage: (u64, u64),
 }
 
 impl Progress {
@@ -222,6 +225,7 @@ impl Progress {
             after_update_at: None,
             update_lengths: (0, 0),
             collapse: crate::collapse::CollapseWatch::new(collapse.0, collapse.1),
+            coverage: (0, 0),
         })
     }
 
@@ -281,6 +285,7 @@ impl Progress {
             "success_20": mean(&self.successes),
             "spl_20": mean(&self.spls),
             "episode_length": episode_length,
+            "label_coverage": label_coverage(trainer, stats),
             "stats": stats,
             "extra": extra,
         });
@@ -303,6 +308,12 @@ impl Progress {
             metrics::gauge!("descrl_loss_goal", "part" => "category").set(cat);
         }
         metrics::counter!("descrl_labelled_steps_total").increment(stats.labelled_steps);
+        let coverage = label_coverage(trainer, stats);
+        if let Some(c) = coverage {
+            metrics::gauge!("descrl_label_coverage").set(c);
+            self.coverage.0 += stats.labelled_steps;
+            self.coverage.1 += stats.batch_steps;
+        }
         metrics::gauge!("descrl_grad_norm").set(stats.grad_norm);
         metrics::gauge!("descrl_learning_rate").set(stats.lr);
         metrics::gauge!("descrl_approx_kl").set(stats.approx_kl);
@@ -375,6 +386,9 @@ impl Progress {
             if let Some(ce) = stats.ce_loss {
                 msg += &format!("  ce {ce:.3}");
             }
+            if let Some(c) = coverage {
+                msg += &format!("  labelled {:.0}%", c * 100.0);
+            }
             for (task, l) in &stats.aux_losses {
                 msg += &format!("  {task} {l:.3}");
             }
@@ -439,6 +453,8 @@ impl Progress {
             "success_20": mean(&self.successes),
             "policy_lag_median": lags.get(lags.len() / 2),
             "policy_lag_max": lags.last(),
+            "label_coverage": (self.coverage.1 > 0)
+                .then(|| self.coverage.0 as f64 / self.coverage.1 as f64),
             "reached_target": self.target,
             "reached_target_wall_s": self.reached.map(|r| r.0),
             "reached_target_env_steps": self.reached.map(|r| r.1),
@@ -451,6 +467,13 @@ impl Progress {
         )?;
         Ok(s)
     }
+}
+
+/// Labelled steps / trained steps of an update, for runs that train on descriptions.
+fn label_coverage(trainer: &Trainer, stats: &UpdateStats) -> Option<f64> {
+    let p = &trainer.config.ppo;
+    (p.ce_coef > 0.0 && trainer.agent.has_ad_predictor() && stats.batch_steps > 0)
+        .then(|| stats.labelled_steps as f64 / stats.batch_steps as f64)
 }
 
 fn push_window(w: &mut VecDeque<f32>, v: f32) {
