@@ -126,7 +126,15 @@ pub struct PpoSection {
     /// Clip the value loss around the behaviour values with the same ε.
     pub clip_value: bool,
     pub value_coef: f32,
+    /// Weight of the entropy bonus (at the start, with `entropy_schedule = "linear"`).
     pub entropy_coef: f32,
+    /// `constant`, or `linear`: the entropy bonus's weight goes from `entropy_coef` at
+    /// the start to `entropy_coef_final` at `run.total_env_steps` (explore early, act
+    /// decisively late).
+    pub entropy_schedule: String,
+    /// The entropy bonus's weight at `run.total_env_steps` (`entropy_schedule =
+    /// "linear"`).
+    pub entropy_coef_final: f32,
     /// λ of the action-description CE loss (paper: 0.1); 0 turns it off.
     pub ce_coef: f32,
     /// Weight of each other auxiliary task's loss (`model...aux.tasks`, paper
@@ -342,6 +350,8 @@ impl Default for PpoSection {
             clip_value: true,
             value_coef: 0.5,
             entropy_coef: 0.01,
+            entropy_schedule: "constant".into(),
+            entropy_coef_final: 0.0,
             ce_coef: 0.0,
             aux_coef: 0.1,
             goal_coef: 1.0,
@@ -514,6 +524,14 @@ impl RunConfig {
         }
         non_negative("ppo.value_coef", p.value_coef)?;
         non_negative("ppo.entropy_coef", p.entropy_coef)?;
+        non_negative("ppo.entropy_coef_final", p.entropy_coef_final)?;
+        if !matches!(p.entropy_schedule.as_str(), "constant" | "linear") {
+            return Err(bad(
+                "ppo.entropy_schedule",
+                &p.entropy_schedule,
+                "allowed are constant, linear",
+            ));
+        }
         non_negative("ppo.ce_coef", p.ce_coef)?;
         non_negative("ppo.aux_coef", p.aux_coef)?;
         non_negative("ppo.goal_coef", p.goal_coef)?;
@@ -864,6 +882,14 @@ mod tests {
         for (text, field) in [
             ("[ppo]\ngamma = 1.5\n", "ppo.gamma"),
             ("[ppo]\nlr_schedule = \"cosine\"\n", "ppo.lr_schedule"),
+            (
+                "[ppo]\nentropy_schedule = \"step\"\n",
+                "ppo.entropy_schedule",
+            ),
+            (
+                "[ppo]\nentropy_coef_final = -0.1\n",
+                "ppo.entropy_coef_final",
+            ),
             ("[actor]\nnum_envs = 0\n", "actor.num_envs"),
             ("[model]\nkind = \"cnn\"\n", "model.kind"),
             ("[env]\nhouse = \"huge\"\n", "env.house"),

@@ -442,6 +442,9 @@ pub struct UpdateStats {
     #[serde(default)]
     pub actor_kl: f64,
     pub lr: f64,
+    /// The entropy bonus's weight in this update (`ppo.entropy_schedule`).
+    #[serde(default)]
+    pub entropy_coef: f64,
     pub batch_steps: u64,
     pub labelled_steps: u64,
 }
@@ -610,6 +613,21 @@ impl Trainer {
         }
     }
 
+    /// The entropy bonus's weight in the next update.
+    pub fn entropy_coef(&self) -> f64 {
+        let p = &self.config.ppo;
+        match p.entropy_schedule.as_str() {
+            "linear" => {
+                let frac = (self.counters.env_steps as f64
+                    / self.config.run.total_env_steps.max(1) as f64)
+                    .min(1.0);
+                f64::from(p.entropy_coef)
+                    + (f64::from(p.entropy_coef_final) - f64::from(p.entropy_coef)) * frac
+            }
+            _ => f64::from(p.entropy_coef),
+        }
+    }
+
     /// The forward pass over some of the batch's units (env sequences for a recurrent
     /// policy, single steps otherwise) and `pick`, which takes the same steps out of
     /// a `[T, B, ...]` batch tensor as `[N, ...]`, in the order the forward pass
@@ -700,8 +718,10 @@ impl Trainer {
         let mut rng = SimRng::seed_from_u64(seed);
         let vars = self.agent.trainable();
         let lr = self.lr();
+        let entropy_coef = self.entropy_coef();
         let mut stats = UpdateStats {
             lr,
+            entropy_coef,
             batch_steps: batch.len() as u64,
             labelled_steps: batch
                 .labels
@@ -829,8 +849,7 @@ impl Trainer {
                     (v - &ret).square().mean(Kind::Float) * 0.5
                 };
                 let ent = entropy.mean(Kind::Float);
-                let mut loss =
-                    &pg_loss + &v_loss * f64::from(p.value_coef) - &ent * f64::from(p.entropy_coef);
+                let mut loss = &pg_loss + &v_loss * f64::from(p.value_coef) - &ent * entropy_coef;
                 if let Some((ids, have)) = &labels {
                     if have.any().int64_value(&[]) != 0 {
                         let soft = soft.as_ref().map(|(i, p)| (i, p));
@@ -992,6 +1011,27 @@ mod update_tests {
         tch::manual_seed(0);
         let agent = Agent::new(&config, &obs_spec(&config), 2, Device::Cpu).unwrap();
         Trainer::new(agent, config)
+    }
+
+    #[test]
+    fn the_entropy_weight_follows_its_schedule() {
+        let mut tr = bandit_trainer(false);
+        tr.config.run.total_env_steps = 1000;
+        tr.config.ppo.entropy_coef = 0.02;
+        assert_eq!(tr.entropy_coef(), f64::from(0.02f32));
+        tr.config.ppo.entropy_schedule = "linear".into();
+        tr.config.ppo.entropy_coef_final = 0.004;
+        let at = |tr: &mut Trainer, steps: u64| {
+            tr.counters.env_steps = steps;
+            tr.entropy_coef()
+        };
+        assert!((at(&mut tr, 0) - 0.02).abs() < 1e-7);
+        assert!((at(&mut tr, 500) - 0.012).abs() < 1e-7);
+        assert!((at(&mut tr, 1000) - 0.004).abs() < 1e-7);
+        assert!(
+            (at(&mut tr, 5000) - 0.004).abs() < 1e-7,
+            "held after the end"
+        );
     }
 
     /// π(action 1) for the bandit's observation.
