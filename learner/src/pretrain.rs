@@ -52,8 +52,26 @@ pub struct PretrainArgs {
 }
 
 pub fn command(a: &PretrainArgs) -> anyhow::Result<()> {
-    let config = RunConfig::load(&a.config, &a.overrides)
+    let mut config = RunConfig::load(&a.config, &a.overrides)
         .with_context(|| format!("config {}", a.config.display()))?;
+    // PT trains from single steps. The SMT's weights do not depend on its memory
+    // size, so a config with a longer memory is pretrained with memory 1 and its
+    // weights start step 2 with the config's memory as they are.
+    if config.model.kind == "policy" {
+        let policy = config.policy_config()?;
+        if policy.memory.kind == descrl_model::memory::MemoryKind::Smt
+            && policy.memory.memory_size > 1
+        {
+            eprintln!(
+                "descrl-learner: PT trains single steps: the SMT runs with memory 1 here (the config's {} applies in step 2; the weights do not depend on it)",
+                policy.memory.memory_size
+            );
+            let mut overrides = a.overrides.clone();
+            overrides.push("model.preset_overrides.memory.memory_size=1".into());
+            config = RunConfig::load(&a.config, &overrides)
+                .with_context(|| format!("config {}", a.config.display()))?;
+        }
+    }
     tch::set_num_threads(a.threads.unwrap_or(config.learner.torch_threads).max(1));
     let seed = a.seed.unwrap_or(config.run.seed);
     tch::manual_seed(seed as i64);
