@@ -274,6 +274,7 @@ impl Progress {
         }
         let (len_sum, len_n) = std::mem::take(&mut self.update_lengths);
         let episode_length = (len_n > 0).then(|| len_sum as f64 / len_n as f64);
+        let coverage = label_coverage(trainer, stats);
         let line = json!({
             "time_s": t,
             "updates": c.updates,
@@ -285,7 +286,7 @@ impl Progress {
             "success_20": mean(&self.successes),
             "spl_20": mean(&self.spls),
             "episode_length": episode_length,
-            "label_coverage": label_coverage(trainer, stats),
+            "label_coverage": coverage,
             "stats": stats,
             "extra": extra,
         });
@@ -308,7 +309,6 @@ impl Progress {
             metrics::gauge!("descrl_loss_goal", "part" => "category").set(cat);
         }
         metrics::counter!("descrl_labelled_steps_total").increment(stats.labelled_steps);
-        let coverage = label_coverage(trainer, stats);
         if let Some(c) = coverage {
             metrics::gauge!("descrl_label_coverage").set(c);
             self.coverage.0 += stats.labelled_steps;

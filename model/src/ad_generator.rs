@@ -234,14 +234,7 @@ impl AdGenerator {
         strategy: &crate::decoding::DecodeStrategy,
     ) -> Result<Vec<Vec<i64>>> {
         let b = ctx.context.size()[0];
-        let mut state = GeneratorState {
-            model: self,
-            caches: self
-                .decoder
-                .iter()
-                .map(|l| l.start_cache(&ctx.context, Some(&ctx.mask)))
-                .collect(),
-        };
+        let mut state = self.start_decoding(ctx);
         crate::decoding::decode_incremental(
             &mut state,
             b,
@@ -258,14 +251,7 @@ impl AdGenerator {
     pub fn forced_logits_cached(&self, ctx: &Context, words: &Tensor) -> Result<Tensor> {
         use crate::decoding::IncrementalDecoder;
         let (b, l) = words.size2()?;
-        let mut state = GeneratorState {
-            model: self,
-            caches: self
-                .decoder
-                .iter()
-                .map(|layer| layer.start_cache(&ctx.context, Some(&ctx.mask)))
-                .collect(),
-        };
+        let mut state = self.start_decoding(ctx);
         let mut last = Tensor::full([b], BOS, (Kind::Int64, words.device()));
         let mut out = Vec::with_capacity(l as usize);
         for pos in 0..l {
@@ -273,6 +259,19 @@ impl AdGenerator {
             last = words.select(1, pos);
         }
         Ok(Tensor::stack(&out, 1))
+    }
+
+    /// A decoding state for the encoded windows `ctx`: each decoder layer's cache
+    /// with the windows' keys and values, no words yet.
+    fn start_decoding(&self, ctx: &Context) -> GeneratorState<'_> {
+        GeneratorState {
+            model: self,
+            caches: self
+                .decoder
+                .iter()
+                .map(|layer| layer.start_cache(&ctx.context, Some(&ctx.mask)))
+                .collect(),
+        }
     }
 
     /// The same as [`Self::generate`] by re-running the decoder over the whole prefix

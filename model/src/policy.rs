@@ -497,6 +497,17 @@ impl Policy {
         })
     }
 
+    /// The ADPredictor, or an error that names the switch when the network has none.
+    fn ad_predictor(&self) -> Result<&AdPredictor> {
+        self.ad_predictor.as_ref().ok_or_else(|| {
+            ModelError::config(
+                "ad_predictor.enabled",
+                false,
+                "must be true to predict descriptions",
+            )
+        })
+    }
+
     /// The ADPredictor's teacher-forced logits `[N, L, V]` for target words `[N, L]`.
     pub fn describe_logits(
         &self,
@@ -517,13 +528,7 @@ impl Policy {
         words: &Tensor,
         train: bool,
     ) -> Result<Tensor> {
-        let adp = self.ad_predictor.as_ref().ok_or_else(|| {
-            ModelError::config(
-                "ad_predictor.enabled",
-                false,
-                "must be true to predict descriptions",
-            )
-        })?;
+        let adp = self.ad_predictor()?;
         let pick = |t: &Tensor| match rows {
             Some(r) => t.index_select(0, r),
             None => t.shallow_clone(),
@@ -544,13 +549,7 @@ impl Policy {
         out: &PolicyOutput,
         strategy: &crate::decoding::DecodeStrategy,
     ) -> Result<Vec<Vec<i64>>> {
-        let adp = self.ad_predictor.as_ref().ok_or_else(|| {
-            ModelError::config(
-                "ad_predictor.enabled",
-                false,
-                "must be true to predict descriptions",
-            )
-        })?;
+        let adp = self.ad_predictor()?;
         let n = out.features.size()[0];
         let first = adp.first_token(out.v_lc.as_ref(), n)?;
         crate::decoding::decode(n, out.features.device(), adp.max_len, strategy, |prefix| {

@@ -517,6 +517,13 @@ impl RunConfig {
                 Err(bad(field, v, "must be a finite number >= 0"))
             }
         };
+        let schedule = |field: &str, v: &str| {
+            if matches!(v, "constant" | "linear") {
+                Ok(())
+            } else {
+                Err(bad(field, v, "allowed are constant, linear"))
+            }
+        };
         unit("ppo.gamma", p.gamma)?;
         unit("ppo.gae_lambda", p.gae_lambda)?;
         if !(p.clip > 0.0 && p.clip < 1.0) {
@@ -525,26 +532,14 @@ impl RunConfig {
         non_negative("ppo.value_coef", p.value_coef)?;
         non_negative("ppo.entropy_coef", p.entropy_coef)?;
         non_negative("ppo.entropy_coef_final", p.entropy_coef_final)?;
-        if !matches!(p.entropy_schedule.as_str(), "constant" | "linear") {
-            return Err(bad(
-                "ppo.entropy_schedule",
-                &p.entropy_schedule,
-                "allowed are constant, linear",
-            ));
-        }
+        schedule("ppo.entropy_schedule", &p.entropy_schedule)?;
         non_negative("ppo.ce_coef", p.ce_coef)?;
         non_negative("ppo.aux_coef", p.aux_coef)?;
         non_negative("ppo.goal_coef", p.goal_coef)?;
         if !(p.lr.is_finite() && p.lr > 0.0) {
             return Err(bad("ppo.lr", p.lr, "must be > 0"));
         }
-        if !matches!(p.lr_schedule.as_str(), "constant" | "linear") {
-            return Err(bad(
-                "ppo.lr_schedule",
-                &p.lr_schedule,
-                "allowed are constant, linear",
-            ));
-        }
+        schedule("ppo.lr_schedule", &p.lr_schedule)?;
         if !(p.adam_eps.is_finite() && p.adam_eps > 0.0) {
             return Err(bad("ppo.adam_eps", p.adam_eps, "must be > 0"));
         }

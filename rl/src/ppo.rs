@@ -600,15 +600,17 @@ impl Trainer {
         }
     }
 
+    /// The share of `run.total_env_steps` trained so far, at most 1: where the linear
+    /// schedules (learning rate, entropy weight) stand.
+    fn progress(&self) -> f64 {
+        (self.counters.env_steps as f64 / self.config.run.total_env_steps.max(1) as f64).min(1.0)
+    }
+
     /// The learning rate of the next update.
     pub fn lr(&self) -> f64 {
         let p = &self.config.ppo;
         match p.lr_schedule.as_str() {
-            "linear" => {
-                let frac =
-                    1.0 - self.counters.env_steps as f64 / self.config.run.total_env_steps as f64;
-                p.lr * frac.max(0.0)
-            }
+            "linear" => p.lr * (1.0 - self.progress()),
             _ => p.lr,
         }
     }
@@ -618,11 +620,9 @@ impl Trainer {
         let p = &self.config.ppo;
         match p.entropy_schedule.as_str() {
             "linear" => {
-                let frac = (self.counters.env_steps as f64
-                    / self.config.run.total_env_steps.max(1) as f64)
-                    .min(1.0);
                 f64::from(p.entropy_coef)
-                    + (f64::from(p.entropy_coef_final) - f64::from(p.entropy_coef)) * frac
+                    + (f64::from(p.entropy_coef_final) - f64::from(p.entropy_coef))
+                        * self.progress()
             }
             _ => f64::from(p.entropy_coef),
         }
@@ -812,7 +812,7 @@ impl Trainer {
                 // update (not from the actors' policy, which lag has already moved
                 // away from); past the target, no more steps.
                 if p.target_kl > 0.0 {
-                    let kl = tch::no_grad(|| approx_kl(&(&new_logp - pick(&start_logp))));
+                    let kl = approx_kl(&(&new_logp - pick(&start_logp)));
                     stats.kl_from_start = kl;
                     if kl > p.target_kl {
                         stats.kl_stopped = true;
