@@ -8,7 +8,7 @@
 //! stops reading, and the actors' sends wait in turn. The learner reads accepted
 //! segments from the [`SegmentReceiver`]. Every segment gets an [`Ack`].
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -151,11 +151,27 @@ impl Ingest {
         self.ack(actor_id, segment_id, outcome)
     }
 
-    /// Checks and queues a segment, blocking while the queue is full (thread side).
-    pub fn offer_blocking(&self, seg: Segment, via: Via) -> Ack {
+    /// Checks and queues a segment, blocking while the queue is full (thread side)
+    /// until `stop` is set: a transport thread that is told to stop while the learner
+    /// no longer reads (it is shutting down, or left on an error) gets "closed" instead
+    /// of waiting for a reader that never comes.
+    pub fn offer_blocking(&self, seg: Segment, via: Via, stop: &AtomicBool) -> Ack {
         let (actor_id, segment_id) = (seg.actor_id, seg.segment_id);
         let outcome = match self.check(&seg) {
-            Ok(()) => self.queue.send(received(seg, via)).map_err(|_| closed()),
+            Ok(()) => {
+                let mut item = received(seg, via);
+                loop {
+                    match self.queue.send_timeout(item, Duration::from_millis(50)) {
+                        Ok(()) => break Ok(()),
+                        Err(flume::SendTimeoutError::Timeout(back))
+                            if !stop.load(Ordering::Acquire) =>
+                        {
+                            item = back
+                        }
+                        Err(_) => break Err(closed()),
+                    }
+                }
+            }
             Err(r) => Err(r),
         };
         self.ack(actor_id, segment_id, outcome)
@@ -256,19 +272,39 @@ mod tests {
         }
     }
 
+    /// A transport thread blocked on a full queue ends when told to stop, even while
+    /// the receiver is alive but no longer read (the learner leaving on an error used
+    /// to hang in the shared-memory ingest's join).
+    #[test]
+    fn a_blocked_offer_ends_when_told_to_stop() {
+        let spec = spec_of_size(2048, 2, 1);
+        let (ingest, _rx) = Ingest::new(spec.clone(), None, 1);
+        let seg = segment_for(&spec, 1, 0).unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        assert!(ingest.offer_blocking(seg.clone(), Via::Shm, &stop).accepted);
+        let (i, s) = (ingest.clone(), stop.clone());
+        let blocked = std::thread::spawn(move || i.offer_blocking(seg, Via::Shm, &s));
+        std::thread::sleep(Duration::from_millis(200));
+        assert!(!blocked.is_finished(), "the queue is full: the offer waits");
+        stop.store(true, Ordering::Release);
+        let ack = blocked.join().unwrap();
+        assert!(!ack.accepted);
+        assert_eq!(ack.code(), AckCode::Unavailable);
+    }
+
     #[test]
     fn accepts_valid_refuses_bad_and_counts() {
         let spec = spec_of_size(2048, 2, 1);
         let (ingest, rx) = Ingest::new(spec.clone(), Some(Arc::new(NoActor7)), 4);
         let good = segment_for(&spec, 1, 0).unwrap();
-        let ack = ingest.offer_blocking(good.clone(), Via::Shm);
+        let ack = ingest.offer_blocking(good.clone(), Via::Shm, &AtomicBool::new(false));
         assert!(ack.accepted);
         assert_eq!(ack.code(), AckCode::Ok);
 
         let mut bad = good.clone();
         bad.segment_id = 1;
         bad.rewards = None;
-        let ack = ingest.offer_blocking(bad, Via::Shm);
+        let ack = ingest.offer_blocking(bad, Via::Shm, &AtomicBool::new(false));
         assert!(!ack.accepted);
         assert_eq!(ack.code(), AckCode::InvalidArgument);
         assert_eq!(
@@ -278,7 +314,7 @@ mod tests {
 
         let mut stranger = good;
         stranger.actor_id = 7;
-        let ack = ingest.offer_blocking(stranger, Via::Grpc);
+        let ack = ingest.offer_blocking(stranger, Via::Grpc, &AtomicBool::new(false));
         assert_eq!(ack.reason, "actor 7 is not registered");
 
         let got = rx

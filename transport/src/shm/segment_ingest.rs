@@ -180,7 +180,7 @@ fn run_ingest(
                     "segment {}: actor_id: expected {actor} (the sender), got {}",
                     seg.segment_id, seg.actor_id
                 )),
-                Ok(seg) => ingest.offer_blocking(seg, Via::Shm),
+                Ok(seg) => ingest.offer_blocking(seg, Via::Shm, stop),
                 Err(e) => ingest.undecodable(format!(
                     "segment from actor {actor}: cannot decode {} bytes: {e}",
                     bytes.remaining()
