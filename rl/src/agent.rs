@@ -456,13 +456,43 @@ impl Agent {
     /// [`Agent::load_weights_bytes`], except that the variables named in `keep` stay
     /// as they are (step 2 after PT keeps its fresh RL heads: PT never trains them).
     pub fn load_weights_bytes_keeping(&mut self, bytes: &[u8], keep: &[&str]) -> Result<()> {
+        self.load_weights(bytes, keep, false).map(|_| ())
+    }
+
+    /// Initialisation from another network's weights (`run.init_from`): as
+    /// [`Agent::load_weights_bytes_keeping`], and a layer that `bytes` does not have
+    /// at all (no variable under its path: a module this config adds, such as SAVi's
+    /// goal descriptor on PT weights made without one) keeps its fresh init. A layer
+    /// that is there with a variable missing or of another shape is an error, and
+    /// nothing changes. Returns the variables that kept their init for that reason.
+    pub fn init_weights_bytes(&mut self, bytes: &[u8], keep: &[&str]) -> Result<Vec<String>> {
+        self.load_weights(bytes, keep, true)
+    }
+
+    fn load_weights(
+        &mut self,
+        bytes: &[u8],
+        keep: &[&str],
+        new_layers: bool,
+    ) -> Result<Vec<String>> {
         let loaded = safetensors_to_tensors(bytes)?;
         let map: BTreeMap<&str, &Tensor> = loaded.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        let kept = |name: &str| keep.contains(&name);
-        for (name, var) in self.vars.iter().filter(|(n, _)| !kept(n)) {
-            let t = map
-                .get(name.as_str())
-                .ok_or_else(|| AgentError::Weights(format!("variable `{name}` missing")))?;
+        let layer = |name: &str| name.rsplit_once('.').map_or("", |(l, _)| l).to_string();
+        let file_layers: std::collections::BTreeSet<String> =
+            map.keys().map(|n| layer(n)).collect();
+        let mut fresh = Vec::new();
+        for (name, var) in self
+            .vars
+            .iter()
+            .filter(|(n, _)| !keep.contains(&n.as_str()))
+        {
+            let Some(t) = map.get(name.as_str()) else {
+                if new_layers && !file_layers.contains(&layer(name)) {
+                    fresh.push(name.clone());
+                    continue;
+                }
+                return Err(AgentError::Weights(format!("variable `{name}` missing")));
+            };
             if t.size() != var.size() {
                 return Err(AgentError::Weights(format!(
                     "variable `{name}`: shape {:?}, expected {:?}",
@@ -472,12 +502,17 @@ impl Agent {
             }
         }
         tch::no_grad(|| {
-            for (name, var) in self.vars.iter().filter(|(n, _)| !kept(n)) {
-                let mut v = var.shallow_clone();
-                v.copy_(map[name.as_str()]);
+            for (name, var) in self.vars.iter() {
+                if let Some(t) = map
+                    .get(name.as_str())
+                    .filter(|_| !keep.contains(&name.as_str()))
+                {
+                    let mut v = var.shallow_clone();
+                    v.copy_(t);
+                }
             }
         });
-        Ok(())
+        Ok(fresh)
     }
 }
 

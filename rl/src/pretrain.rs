@@ -388,14 +388,23 @@ pub fn init_from(agent: &mut Agent, dir: &Path) -> anyhow::Result<()> {
     }
     // PT trains no RL head: the actor and critic keep this run's fresh init (V ≈ 0),
     // not whatever init the PT run happened to draw.
-    agent
-        .load_weights_bytes_keeping(&bytes, &RL_HEADS)
+    let fresh = agent
+        .init_weights_bytes(&bytes, &RL_HEADS)
         .with_context(|| {
             format!(
                 "run.init_from: {} does not fit this network",
                 path.display()
             )
-        })
+        })?;
+    if !fresh.is_empty() {
+        tracing::warn!(
+            "run.init_from: {} has no weights for {} variable(s) of layers this network adds; they keep their fresh init: {}",
+            path.display(),
+            fresh.len(),
+            fresh.join(", ")
+        );
+    }
+    Ok(())
 }
 
 /// The navigation policy's RL heads, which step 1 leaves untrained.

@@ -102,3 +102,55 @@ fn step_two_from_pt_weights_keeps_a_fresh_critic() {
         );
     }
 }
+
+/// The shipped PT weights have no goal descriptor; a config that adds one starts from
+/// them with the goal descriptor's layers fresh and everything else loaded, while a
+/// layer that is in the file with another shape is refused and nothing changes.
+#[test]
+fn pt_weights_initialise_a_network_that_adds_the_goal_descriptor() {
+    let _torch = descrl_model::fixtures::torch_lock();
+    let with_goal = config(
+        "pdescrl-tiny.toml",
+        &["model.preset_overrides.goal_descriptor.enabled=true"],
+    );
+    let pt = repo().join("models/pdescrl-tiny-pt");
+    let pt_weights = std::fs::read(pt.join(descrl_rl::pretrain::MODEL)).unwrap();
+    let mut a = agent(&with_goal, 1);
+    let fresh_before = a.weights_bytes().unwrap();
+    let fresh = a
+        .init_weights_bytes(&pt_weights, &descrl_rl::pretrain::RL_HEADS)
+        .expect("PT weights fit the shared layers");
+    assert!(!fresh.is_empty());
+    for name in &fresh {
+        assert!(
+            name.starts_with("goal_descriptor.")
+                || name.starts_with("goal_proj.")
+                || name.starts_with("ad_predictor.goal_proj."),
+            "only the goal descriptor's layers stay fresh: {name}"
+        );
+    }
+    assert_ne!(
+        fresh_before,
+        a.weights_bytes().unwrap(),
+        "the shared layers loaded"
+    );
+    // The plain config's own layers all load: nothing is left fresh.
+    let mut plain = agent(&config("pdescrl-tiny.toml", &[]), 1);
+    let none = plain
+        .init_weights_bytes(&pt_weights, &descrl_rl::pretrain::RL_HEADS)
+        .unwrap();
+    assert!(none.is_empty(), "{none:?}");
+    // Another width: the layers are there with other shapes.
+    let wide = config(
+        "pdescrl-tiny.toml",
+        &["model.preset_overrides.ad_predictor.word_dim=24"],
+    );
+    let mut w = agent(&wide, 1);
+    let before = w.weights_bytes().unwrap();
+    let e = w
+        .init_weights_bytes(&pt_weights, &descrl_rl::pretrain::RL_HEADS)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("shape"), "{e}");
+    assert_eq!(before, w.weights_bytes().unwrap(), "nothing changed");
+}
