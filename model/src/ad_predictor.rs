@@ -10,7 +10,8 @@
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Tensor};
 
-use crate::decoder_stack::{DecoderStack, Task};
+use crate::decoder_stack::{DecoderStack, StackCache, Task};
+use crate::decoding::IncrementalDecoder;
 use crate::memory::Context;
 use crate::nn::sinusoidal_positions;
 use crate::{ModelError, Result};
@@ -151,6 +152,22 @@ impl AdPredictor {
         Ok(self.out.forward(&h))
     }
 
+    /// A word-by-word decoder of descriptions (a key/value cache per layer) for the
+    /// first tokens `first [B, D]` against `ctx`; see [`crate::decoding::decode_incremental`].
+    pub fn start_decoding<'a>(
+        &'a self,
+        stack: &'a DecoderStack,
+        first: &Tensor,
+        ctx: &Context,
+    ) -> PredictorState<'a> {
+        PredictorState {
+            adp: self,
+            stack,
+            first: first.shallow_clone(),
+            cache: stack.start_cache(Task::Ad, &ctx.context, &ctx.mask),
+        }
+    }
+
     /// Next-word logits `[B, V]` after the generated prefix `prefix [B, l]` (l may be 0).
     pub fn next_logits(
         &self,
@@ -165,5 +182,42 @@ impl AdPredictor {
         let words = Tensor::cat(&[prefix.shallow_clone(), dummy], 1);
         let logits = self.forward(stack, first, &words, ctx, false)?;
         Ok(logits.select(1, l))
+    }
+}
+
+/// [`AdPredictor::start_decoding`]'s state: the rows still decoding, their first
+/// tokens and the stack's caches.
+#[derive(Debug)]
+pub struct PredictorState<'a> {
+    adp: &'a AdPredictor,
+    stack: &'a DecoderStack,
+    first: Tensor,
+    cache: StackCache,
+}
+
+impl IncrementalDecoder for PredictorState<'_> {
+    /// Position 0 is ŵ_0 (the first token's vector; `last` is not read), later ones
+    /// the word fed back.
+    fn step(&mut self, last: &Tensor, pos: i64) -> Result<Tensor> {
+        if pos >= self.adp.max_len {
+            return Err(ModelError::input(
+                "description position",
+                format!("< {}", self.adp.max_len),
+                pos.to_string(),
+            ));
+        }
+        let x = if pos == 0 {
+            self.first.shallow_clone()
+        } else {
+            self.adp.word_proj.forward(&self.adp.words.forward(last))
+        };
+        let x = (x + self.adp.positions.get(pos)).unsqueeze(1);
+        let h = self.stack.step(&x, &mut self.cache);
+        Ok(self.adp.out.forward(&h).squeeze_dim(1))
+    }
+
+    fn keep(&mut self, rows: &Tensor) {
+        self.first = self.first.index_select(0, rows);
+        self.cache.keep(rows);
     }
 }

@@ -104,6 +104,7 @@ impl PolicyConfig {
                     out_dim: 128,
                 },
                 freeze_category: true,
+                share_audio: false,
             },
             ad_predictor: AdPredictorConfig {
                 enabled: true,

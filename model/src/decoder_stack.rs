@@ -9,7 +9,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{nn, Kind, Tensor};
 
-use crate::nn::{AttentionConfig, DecoderLayer};
+use crate::nn::{AttentionConfig, DecoderCache, DecoderLayer};
 use crate::{ModelError, Result};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,6 +87,15 @@ impl DecoderStack {
         }
     }
 
+    /// The task's embedding and its layers: the shared ones, then its own.
+    fn pass(&self, task: Task) -> (Option<&Tensor>, impl Iterator<Item = &DecoderLayer>) {
+        let (te, own) = match task {
+            Task::Rl => (&self.te_rl, &self.policy),
+            Task::Ad => (&self.te_ad, &self.ad),
+        };
+        (te.as_ref(), self.shared.iter().chain(own.iter()))
+    }
+
     /// `x [B, L, D]` through the shared layers (with the task's embedding) and then the
     /// task's own layers. The ADPredictor's pass is causal over L.
     pub fn forward(
@@ -97,17 +106,55 @@ impl DecoderStack {
         mask: &Tensor,
         train: bool,
     ) -> Tensor {
-        let (te, own, causal) = match task {
-            Task::Rl => (&self.te_rl, &self.policy, false),
-            Task::Ad => (&self.te_ad, &self.ad, true),
-        };
-        let mut h = match te {
-            Some(e) => x + e.to_kind(Kind::Float),
-            _ => x.shallow_clone(),
-        };
-        for l in self.shared.iter().chain(own.iter()) {
-            h = l.forward(&h, context, Some(mask), causal, train);
+        let (te, layers) = self.pass(task);
+        let mut h = with_task_embedding(x, te);
+        for l in layers {
+            h = l.forward(&h, context, Some(mask), task == Task::Ad, train);
         }
         h
+    }
+
+    /// Caches for decoding `task`'s pass word by word against `context [B, S, D]`
+    /// (`mask [B, S]`): each layer's cross-attention keys and values, computed once.
+    pub fn start_cache(&self, task: Task, context: &Tensor, mask: &Tensor) -> StackCache {
+        let (_, layers) = self.pass(task);
+        StackCache {
+            task,
+            layers: layers.map(|l| l.start_cache(context, Some(mask))).collect(),
+        }
+    }
+
+    /// The next position `x [B, 1, D]` of the cached pass: equals the last position of
+    /// [`Self::forward`] over the whole prefix (causal, inference).
+    pub fn step(&self, x: &Tensor, cache: &mut StackCache) -> Tensor {
+        let (te, layers) = self.pass(cache.task);
+        let mut h = with_task_embedding(x, te);
+        for (l, c) in layers.zip(cache.layers.iter_mut()) {
+            h = l.step(&h, c);
+        }
+        h
+    }
+}
+
+fn with_task_embedding(x: &Tensor, te: Option<&Tensor>) -> Tensor {
+    match te {
+        Some(e) => x + e.to_kind(Kind::Float),
+        None => x.shallow_clone(),
+    }
+}
+
+/// What [`DecoderStack::step`] keeps between words: one [`DecoderCache`] per layer.
+#[derive(Debug)]
+pub struct StackCache {
+    task: Task,
+    layers: Vec<DecoderCache>,
+}
+
+impl StackCache {
+    /// Keeps the batch rows `rows`, in that order (finished sentences leave).
+    pub fn keep(&mut self, rows: &Tensor) {
+        for c in &mut self.layers {
+            c.keep(rows);
+        }
     }
 }

@@ -21,10 +21,15 @@ use crate::Result;
 #[serde(deny_unknown_fields)]
 pub struct GoalDescriptorConfig {
     pub enabled: bool,
-    /// Its own audio CNN.
+    /// Its own audio CNN (unused with `share_audio`).
     pub audio: AudioEncoderConfig,
     /// Do not train the category classifier (SAVi: pre-trained, then frozen).
     pub freeze_category: bool,
+    /// Read the policy's audio features (its audio encoder, `audio.enabled`) instead
+    /// of an audio CNN of its own: the location and category losses then train the
+    /// encoder the policy reads, and the network has one audio CNN, not two.
+    #[serde(default)]
+    pub share_audio: bool,
 }
 
 /// Per-step predictions of the goal descriptor.
@@ -38,45 +43,72 @@ pub struct GoalPrediction {
 
 #[derive(Debug)]
 pub struct GoalDescriptor {
-    audio: AudioEncoder,
+    /// None with `share_audio`: the heads read the policy's audio features.
+    audio: Option<AudioEncoder>,
     location: nn::Linear,
     category: nn::Linear,
     pub num_categories: i64,
 }
 
 impl GoalDescriptor {
+    /// `shared_audio_dim`: the width of the policy's audio features, when it has an
+    /// audio encoder (required by `share_audio`).
     pub fn new(
         p: nn::Path,
         c: &GoalDescriptorConfig,
         spectrogram_shape: &[usize],
         num_categories: i64,
+        shared_audio_dim: Option<i64>,
     ) -> Result<Self> {
-        let audio = AudioEncoder::new(
-            &p / "audio",
-            &c.audio,
-            spectrogram_shape,
-            "goal_descriptor.audio",
-        )?;
+        let (audio, dim) = if c.share_audio {
+            let dim = shared_audio_dim.ok_or_else(|| {
+                crate::ModelError::config(
+                    "goal_descriptor.share_audio",
+                    true,
+                    "needs the policy's audio encoder (audio.enabled = true)",
+                )
+            })?;
+            (None, dim)
+        } else {
+            let audio = AudioEncoder::new(
+                &p / "audio",
+                &c.audio,
+                spectrogram_shape,
+                "goal_descriptor.audio",
+            )?;
+            (Some(audio), c.audio.out_dim)
+        };
         Ok(GoalDescriptor {
             audio,
-            location: nn::linear(&p / "location", c.audio.out_dim, 2, Default::default()),
-            category: nn::linear(
-                &p / "category",
-                c.audio.out_dim,
-                num_categories,
-                Default::default(),
-            ),
+            location: nn::linear(&p / "location", dim, 2, Default::default()),
+            category: nn::linear(&p / "category", dim, num_categories, Default::default()),
             num_categories,
         })
     }
 
-    /// `spectrogram [N, 2, F, T]` → per-step predictions.
-    pub fn forward(&self, spectrogram: &Tensor) -> GoalPrediction {
-        let h = self.audio.forward(spectrogram);
-        GoalPrediction {
+    /// Whether the heads read the policy's audio features.
+    pub fn shares_audio(&self) -> bool {
+        self.audio.is_none()
+    }
+
+    /// Per-step predictions from `spectrogram [N, 2, F, T]` through its own CNN, or,
+    /// with `share_audio`, from the policy's audio features `shared [N, D]`.
+    pub fn forward(&self, spectrogram: &Tensor, shared: Option<&Tensor>) -> Result<GoalPrediction> {
+        let h = match (&self.audio, shared) {
+            (Some(a), _) => a.forward(spectrogram),
+            (None, Some(h)) => h.shallow_clone(),
+            (None, None) => {
+                return Err(crate::ModelError::input(
+                    "goal descriptor input",
+                    "the policy's audio features (share_audio)",
+                    "none",
+                ))
+            }
+        };
+        Ok(GoalPrediction {
             location: self.location.forward(&h),
             category_logits: self.category.forward(&h),
-        }
+        })
     }
 }
 

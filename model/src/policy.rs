@@ -224,6 +224,7 @@ impl Policy {
                 &c.goal_descriptor,
                 shape,
                 c.num_categories,
+                c.audio.enabled.then_some(c.audio.out_dim),
             )?),
             _ => None,
         };
@@ -324,12 +325,21 @@ impl Policy {
 
     /// Per-step features `[N, step_dim]` of observations `[N, ...]`.
     pub fn step_features(&self, obs: &ObsTensors) -> Result<Tensor> {
+        Ok(self.step_parts(obs)?.0)
+    }
+
+    /// [`Policy::step_features`] and, apart, the audio encoder's part of them.
+    fn step_parts(&self, obs: &ObsTensors) -> Result<(Tensor, Option<Tensor>)> {
         let mut parts = Vec::new();
         if let Some(v) = self.visual_embedding(obs)? {
             parts.push(v);
         }
-        if let Some(a) = &self.audio {
-            parts.push(a.forward(&obs.get(names::SPECTROGRAM)?.to_kind(Kind::Float)));
+        let audio = match &self.audio {
+            Some(a) => Some(a.forward(&obs.get(names::SPECTROGRAM)?.to_kind(Kind::Float))),
+            None => None,
+        };
+        if let Some(a) = &audio {
+            parts.push(a.shallow_clone());
         }
         if let Some(a) = &self.action {
             parts.push(a.forward(obs.get(names::PREV_ACTION)?));
@@ -337,7 +347,7 @@ impl Policy {
         if self.config.use_category {
             parts.push(obs.get(names::CATEGORY)?.to_kind(Kind::Float));
         }
-        Ok(Tensor::cat(&parts, 1))
+        Ok((Tensor::cat(&parts, 1), audio))
     }
 
     /// Width of one memory entry (see [`Policy::memory_entries`]).
@@ -361,7 +371,7 @@ impl Policy {
     /// encoders (SAVi stage 2) the entries of earlier steps can be cached: the actor
     /// keeps the last M - 1 and ships them as the segment's start state.
     pub fn memory_entries(&self, obs: &ObsTensors) -> Result<(Tensor, Option<GoalPrediction>)> {
-        let feats = self.step_features(obs)?;
+        let (feats, audio) = self.step_parts(obs)?;
         let n = feats.size()[0];
         let device = feats.device();
         let pose = match obs.fields.get(names::POSE) {
@@ -372,7 +382,7 @@ impl Policy {
         let goal = match &self.goal {
             Some(gd) => {
                 let spec = obs.get(names::SPECTROGRAM)?.to_kind(Kind::Float);
-                let pred = gd.forward(&spec);
+                let pred = gd.forward(&spec, audio.as_ref())?;
                 let silent = spec
                     .abs()
                     .sum_dim_intlist(&[1i64, 2, 3][..], false, Kind::Float)
@@ -543,8 +553,31 @@ impl Policy {
         adp.forward(&self.stack, &first, words, &context, train)
     }
 
-    /// Generates descriptions (token ids, EOS excluded) for the samples of `out`.
+    /// Generates descriptions (token ids, EOS excluded) for the samples of `out`, one
+    /// cached decoder position per word; a sentence leaves the batch at its EOS.
     pub fn describe(
+        &self,
+        out: &PolicyOutput,
+        strategy: &crate::decoding::DecodeStrategy,
+    ) -> Result<Vec<Vec<i64>>> {
+        let adp = self.ad_predictor()?;
+        let n = out.features.size()[0];
+        let first = adp.first_token(out.v_lc.as_ref(), n)?;
+        let mut dec = adp.start_decoding(&self.stack, &first, &out.context);
+        // The start "token" is ŵ_0's vector, which the decoder feeds itself.
+        crate::decoding::decode_incremental(
+            &mut dec,
+            n,
+            out.features.device(),
+            crate::vocab::PAD,
+            adp.max_len,
+            strategy,
+        )
+    }
+
+    /// [`Policy::describe`] by re-running the decoder over the whole prefix at every
+    /// word: the reference the cached decoding is tested against.
+    pub fn describe_uncached(
         &self,
         out: &PolicyOutput,
         strategy: &crate::decoding::DecodeStrategy,

@@ -156,3 +156,55 @@ fn savi_stage_2_freezes_the_encoders() {
     c.freeze_encoders = true;
     assert_learns(&c, &["encoder.", "goal_descriptor.category."]);
 }
+
+/// `goal_descriptor.share_audio`: the goal losses alone train the policy's own audio
+/// encoder (there is no second audio CNN), every parameter still learns, and without
+/// the policy's audio encoder the option is refused by name.
+#[test]
+fn a_goal_descriptor_on_the_policys_audio_features_trains_that_encoder() {
+    let mut c = with_all_aux(PolicyConfig::tiny());
+    c.goal_descriptor.share_audio = true;
+    assert_learns(&c, &["goal_descriptor.category."]);
+
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let b = batch(3, 2, 32);
+    let (vs, policy) = build(&c, &b.spec);
+    let names: Vec<String> = vs.variables().into_keys().collect();
+    assert!(
+        !names.iter().any(|n| n.starts_with("goal_descriptor.audio")),
+        "one audio CNN: {names:?}"
+    );
+    let out = run(&policy, &b, true);
+    let pred = out.goal.as_ref().expect("goal predictions");
+    let m = pred.location.size()[0];
+    let (l, _) = goal_losses(
+        pred,
+        &Tensor::ones([m, 2], (Kind::Float, Device::Cpu)),
+        &Tensor::full([m], 3, (Kind::Int64, Device::Cpu)),
+        &Tensor::ones([m], (Kind::Bool, Device::Cpu)),
+    );
+    l.backward();
+    let audio: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("encoder.audio."))
+        .collect();
+    assert!(!audio.is_empty(), "{names:?}");
+    for (n, t) in &audio {
+        let g = t.grad();
+        assert!(
+            g.defined() && g.abs().sum(Kind::Double).double_value(&[]) > 0.0,
+            "{n}: the location loss does not reach the policy's audio encoder"
+        );
+    }
+
+    let mut no_audio = PolicyConfig::tiny();
+    no_audio.goal_descriptor.share_audio = true;
+    no_audio.audio.enabled = false;
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let e = match descrl_model::Policy::new(&vs.root(), &no_audio, &b.spec) {
+        Ok(_) => panic!("share_audio without the policy's audio encoder was accepted"),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("goal_descriptor.share_audio"), "{e}");
+}

@@ -53,6 +53,37 @@ fn ad_predictor_overfits_a_tiny_batch() {
         vocab.decode(&said[0]),
         vocab.decode(&vocab.encode(&texts[0], 48))
     );
+    // `describe` decodes with a key/value cache; the full-prefix decoding is the
+    // reference, on the trained weights (sentences of different lengths).
+    let full = policy
+        .describe_uncached(&out, &DecodeStrategy::Greedy)
+        .expect("decode");
+    assert_eq!(said, full);
+    let lengths: std::collections::BTreeSet<usize> = said.iter().map(Vec::len).collect();
+    assert!(lengths.len() > 1, "sentences of one length: {lengths:?}");
+}
+
+/// The cached decoding with the goal descriptor's belief as the first token ŵ_0 (and
+/// an untrained network, whose sentences run to `max_len`) equals the full-prefix one.
+#[test]
+fn cached_descriptions_match_with_the_goal_belief_as_first_token() {
+    let _torch = torch_lock();
+    tch::manual_seed(3);
+    let mut c = PolicyConfig::tiny();
+    c.goal_descriptor.enabled = true;
+    c.ad_predictor.max_len = 12;
+    let b = batch(6, 3, 32);
+    let (_vs, policy) = build(&c, &b.spec);
+    let out = run(&policy, &b, false);
+    assert!(out.v_lc.is_some(), "the goal belief feeds the first token");
+    let cached = policy
+        .describe(&out, &DecodeStrategy::Greedy)
+        .expect("cached");
+    let full = policy
+        .describe_uncached(&out, &DecodeStrategy::Greedy)
+        .expect("uncached");
+    assert_eq!(cached, full);
+    assert_eq!(cached.len(), 6);
 }
 
 #[test]
