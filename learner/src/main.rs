@@ -5,6 +5,7 @@
 //! `descrl-learner sync` runs the same rollout and update code in one process,
 //! alternating (the baseline the distributed run is measured against).
 
+mod bench;
 mod collapse;
 mod describe;
 mod eval;
@@ -128,6 +129,12 @@ enum Command {
         #[command(flatten)]
         args: plot::PlotArgs,
     },
+    /// Time the learner's update on real segments (synthetic descriptions where the
+    /// network has an ADPredictor) next to the f32 matmul peak of the same libtorch.
+    Bench {
+        #[command(flatten)]
+        args: bench::BenchArgs,
+    },
     /// Check a config file and print it with every default filled in.
     CheckConfig {
         #[arg(long)]
@@ -151,6 +158,7 @@ fn main() {
         Command::Eval { args } => eval::command(&args),
         Command::Describe { args } => describe::command(&args),
         Command::Plot { args } => plot::command(&args),
+        Command::Bench { args } => bench::command(&args),
         Command::Pretrain { args } => pretrain::command(&args),
         Command::CheckConfig { config, overrides } => RunConfig::load(&config, &overrides)
             .map(|c| print!("{}", c.to_toml()))

@@ -1,0 +1,213 @@
+//! `descrl-learner bench`: the learner's update (PPO, and λ·CE when the config trains
+//! on descriptions) on real segments from the embedded simulator, timed over several
+//! updates, next to what the same libtorch reaches on a large f32 matrix multiply
+//! with the same threads. The segments are collected once with the fresh agent; when
+//! the network has an ADPredictor, every `--label-stride`-th step of each env gets a
+//! synthetic description (random words, 8 to `max_len` tokens), so the CE pass costs
+//! what it costs with a teacher. The KL guard is off, so every update takes all its
+//! minibatch steps.
+
+use std::time::Instant;
+
+use anyhow::Context;
+use descrl_proto::v1::LabelSlots;
+use descrl_rl::rollout::Collector;
+use descrl_rl::{RunConfig, Trainer};
+use descrl_sim::vec_env::VecEnv;
+use descrl_transport::tensor::{from_i64, from_u8};
+use serde_json::json;
+use tch::{Device, Kind, Tensor};
+
+/// `descrl-learner bench`.
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[arg(long)]
+    pub config: std::path::PathBuf,
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Timed updates (after one untimed warm-up update).
+    #[arg(long, default_value_t = 5)]
+    pub updates: usize,
+    /// A synthetic description every this many steps of each env (default: the
+    /// config's `descrl.label_stride`; 1 = every step).
+    #[arg(long)]
+    pub label_stride: Option<usize>,
+    /// One JSON object on stdout instead of the text lines.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.updates >= 1, "--updates must be >= 1");
+    let mut config = RunConfig::load(&args.config, &args.overrides)
+        .with_context(|| format!("config {}", args.config.display()))?;
+    config.ppo.target_kl = 0.0;
+    let stride = args
+        .label_stride
+        .unwrap_or(config.descrl.label_stride as usize);
+    anyhow::ensure!(stride >= 1, "--label-stride must be >= 1");
+    tch::set_num_threads(config.learner.torch_threads);
+    tch::manual_seed(config.run.seed as i64);
+    let agent = crate::progress::new_agent(&config)?;
+    let segments = collect(&config, &agent, stride)?;
+    let labelled: usize = segments
+        .iter()
+        .filter_map(|s| s.labels.as_ref())
+        .map(|l| labelled_steps(l, &config))
+        .sum();
+    let mut trainer = Trainer::new(agent, config.clone());
+    let mut times = Vec::with_capacity(args.updates);
+    let mut steps = 0;
+    for i in 0..=args.updates {
+        let t = Instant::now();
+        let stats = trainer.update(&segments)?;
+        if i > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+        steps = stats.batch_steps;
+    }
+    let update_s = median(&mut times);
+    let peak = matmul_gflops(1024, 10, trainer.agent.device());
+    let out = json!({
+        "config": args.config.display().to_string(),
+        "threads": config.learner.torch_threads,
+        "batch_steps": steps,
+        "labelled_steps": labelled,
+        "label_stride": stride,
+        "epochs": config.ppo.epochs,
+        "minibatches": config.ppo.minibatches,
+        "updates": args.updates,
+        "update_s_median": update_s,
+        "update_s": times,
+        "samples_per_s": steps as f64 / update_s,
+        "sample_passes_per_s": (steps * config.ppo.epochs as u64) as f64 / update_s,
+        "matmul_1024_gflops": peak,
+    });
+    if args.json {
+        println!("{out}");
+    } else {
+        println!(
+            "update of {steps} steps ({labelled} labelled), {} epochs x {} minibatches, {} threads: median {:.3} s ({:.0} samples/s, {:.0} sample passes/s); f32 matmul 1024^3: {peak:.1} GFLOP/s",
+            config.ppo.epochs,
+            config.ppo.minibatches,
+            config.learner.torch_threads,
+            update_s,
+            steps as f64 / update_s,
+            (steps * config.ppo.epochs as u64) as f64 / update_s,
+        );
+    }
+    Ok(())
+}
+
+/// `learner.segments_per_update` segments of `actor.num_envs × actor.segment_steps`,
+/// as that many actors would send them, with synthetic labels when the network has
+/// an ADPredictor.
+fn collect(
+    config: &RunConfig,
+    agent: &descrl_rl::Agent,
+    stride: usize,
+) -> anyhow::Result<Vec<descrl_proto::v1::Segment>> {
+    let house = config.house()?;
+    let mut out = Vec::new();
+    for i in 0..config.learner.segments_per_update as u64 {
+        let env = VecEnv::new(
+            config.vec_env_config(i + 1),
+            house.clone(),
+            config.env.task_config.clone(),
+            config.env.cartpole,
+        )?;
+        let seed = descrl_sim::rng::mix_seed(config.run.seed, 7000 + i);
+        let mut c = Collector::new(env, config.actor.segment_steps, seed, agent);
+        let mut seg = c.collect(agent, i + 1, 1)?;
+        if let Some((vocab, max_len)) = agent.ad_dims() {
+            seg.labels = Some(synthetic_labels(
+                config.actor.segment_steps as usize,
+                config.actor.num_envs,
+                vocab,
+                max_len,
+                stride,
+                i,
+            )?);
+        }
+        out.push(seg);
+    }
+    Ok(out)
+}
+
+/// Descriptions of random words on every `stride`-th step of each env (staggered
+/// across envs as the actors' are), 8 to `max_len` tokens, EOS last.
+fn synthetic_labels(
+    steps: usize,
+    envs: usize,
+    vocab: i64,
+    max_len: i64,
+    stride: usize,
+    salt: u64,
+) -> anyhow::Result<LabelSlots> {
+    let l = max_len as usize;
+    let mut ids = vec![0i64; steps * envs * l];
+    let mut mask = vec![0u8; steps * envs * l];
+    let mut rng = descrl_sim::rng::mix_seed(0x1abe1, salt);
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng
+    };
+    for t in 0..steps {
+        for b in 0..envs {
+            if (t + b) % stride != 0 {
+                continue;
+            }
+            let n = (8 + next() as usize % l.saturating_sub(7).max(1)).min(l);
+            let at = (t * envs + b) * l;
+            for j in 0..n {
+                ids[at + j] = if j + 1 == n {
+                    descrl_model::vocab::EOS
+                } else {
+                    4 + (next() % (vocab as u64 - 4)) as i64
+                };
+                mask[at + j] = 1;
+            }
+        }
+    }
+    let shape = [steps, envs, l];
+    Ok(LabelSlots {
+        token_ids: Some(from_i64(&shape, &ids)?),
+        mask: Some(from_u8(&shape, &mask)?),
+        soft_ids: None,
+        soft_probs: None,
+    })
+}
+
+fn labelled_steps(l: &LabelSlots, config: &RunConfig) -> usize {
+    let Some(m) = &l.mask else { return 0 };
+    let len = m.bytes.len() / (config.actor.segment_steps as usize * config.actor.num_envs).max(1);
+    m.bytes
+        .chunks(len.max(1))
+        .filter(|c| c.iter().any(|&x| x != 0))
+        .count()
+}
+
+fn median(xs: &mut [f64]) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+/// GFLOP/s of an `n × n × n` f32 matrix multiply through libtorch on `device`, the
+/// update's (median of `reps`; reading one element back waits for the device).
+fn matmul_gflops(n: i64, reps: usize, device: Device) -> f64 {
+    let _guard = tch::no_grad_guard();
+    let a = Tensor::randn([n, n], (Kind::Float, device));
+    let b = Tensor::randn([n, n], (Kind::Float, device));
+    let _ = a.mm(&b);
+    let mut times: Vec<f64> = (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            let c = a.mm(&b);
+            let _ = c.double_value(&[0, 0]);
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    2.0 * (n * n * n) as f64 / median(&mut times) / 1e9
+}
