@@ -11,9 +11,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use descrl_proto::v1::LabelSlots;
-use descrl_rl::rollout::Collector;
 use descrl_rl::{RunConfig, Trainer};
-use descrl_sim::vec_env::VecEnv;
 use descrl_transport::tensor::{from_i64, from_u8};
 use serde_json::json;
 use tch::{Device, Kind, Tensor};
@@ -67,6 +65,7 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
         steps = stats.batch_steps;
     }
     let update_s = median(&mut times);
+    let passes_per_s = (steps * config.ppo.epochs as u64) as f64 / update_s;
     let peak = matmul_gflops(1024, 10, trainer.agent.device());
     let out = json!({
         "config": args.config.display().to_string(),
@@ -80,7 +79,7 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
         "update_s_median": update_s,
         "update_s": times,
         "samples_per_s": steps as f64 / update_s,
-        "sample_passes_per_s": (steps * config.ppo.epochs as u64) as f64 / update_s,
+        "sample_passes_per_s": passes_per_s,
         "matmul_1024_gflops": peak,
     });
     if args.json {
@@ -93,7 +92,7 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
             config.learner.torch_threads,
             update_s,
             steps as f64 / update_s,
-            (steps * config.ppo.epochs as u64) as f64 / update_s,
+            passes_per_s,
         );
     }
     Ok(())
@@ -107,17 +106,12 @@ fn collect(
     agent: &descrl_rl::Agent,
     stride: usize,
 ) -> anyhow::Result<Vec<descrl_proto::v1::Segment>> {
-    let house = config.house()?;
     let mut out = Vec::new();
-    for i in 0..config.learner.segments_per_update as u64 {
-        let env = VecEnv::new(
-            config.vec_env_config(i + 1),
-            house.clone(),
-            config.env.task_config.clone(),
-            config.env.cartpole,
-        )?;
-        let seed = descrl_sim::rng::mix_seed(config.run.seed, 7000 + i);
-        let mut c = Collector::new(env, config.actor.segment_steps, seed, agent);
+    for (i, mut c) in crate::sync::collectors(config, agent)?
+        .into_iter()
+        .enumerate()
+    {
+        let i = i as u64;
         let mut seg = c.collect(agent, i + 1, 1)?;
         if let Some((vocab, max_len)) = agent.ad_dims() {
             seg.labels = Some(synthetic_labels(

@@ -22,23 +22,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         stop,
         deadline,
     } = progress::start(args, &config, "learner-sync")?;
-    let house: HouseConfig = config.house()?;
-    let mut collectors = Vec::new();
-    for i in 0..config.learner.segments_per_update as u64 {
-        let env = VecEnv::new(
-            config.vec_env_config(i + 1),
-            house.clone(),
-            config.env.task_config.clone(),
-            config.env.cartpole,
-        )?;
-        let seed = descrl_sim::rng::mix_seed(config.run.seed, 7000 + i);
-        collectors.push(Collector::new(
-            env,
-            config.actor.segment_steps,
-            seed,
-            &trainer.agent,
-        ));
-    }
+    let mut collectors = collectors(&config, &trainer.agent)?;
     let (evaluator, mut progress) = progress::reporting(args, &config, &run_dir, &trainer)?;
     let (mut act_s, mut learn_s) = (0.0, 0.0);
     while trainer.counters.env_steps < config.run.total_env_steps
@@ -77,4 +61,25 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string_pretty(&summary)?);
     eprintln!("descrl-learner: run directory {}", run_dir.root.display());
     Ok(())
+}
+
+/// One collector per actor the config's update takes (`learner.segments_per_update`),
+/// each with `actor.num_envs` envs, as that many actors would step them.
+pub(crate) fn collectors(
+    config: &descrl_rl::RunConfig,
+    agent: &descrl_rl::Agent,
+) -> anyhow::Result<Vec<Collector>> {
+    let house: HouseConfig = config.house()?;
+    (0..config.learner.segments_per_update as u64)
+        .map(|i| {
+            let env = VecEnv::new(
+                config.vec_env_config(i + 1),
+                house.clone(),
+                config.env.task_config.clone(),
+                config.env.cartpole,
+            )?;
+            let seed = descrl_sim::rng::mix_seed(config.run.seed, 7000 + i);
+            Ok(Collector::new(env, config.actor.segment_steps, seed, agent))
+        })
+        .collect()
 }

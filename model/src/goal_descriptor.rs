@@ -86,11 +86,6 @@ impl GoalDescriptor {
         })
     }
 
-    /// Whether the heads read the policy's audio features.
-    pub fn shares_audio(&self) -> bool {
-        self.audio.is_none()
-    }
-
     /// Per-step predictions from `spectrogram [N, 2, F, T]` through its own CNN, or,
     /// with `share_audio`, from the policy's audio features `shared [N, D]`.
     pub fn forward(&self, spectrogram: &Tensor, shared: Option<&Tensor>) -> Result<GoalPrediction> {

@@ -502,11 +502,12 @@ impl Agent {
             }
         }
         tch::no_grad(|| {
-            for (name, var) in self.vars.iter() {
-                if let Some(t) = map
-                    .get(name.as_str())
-                    .filter(|_| !keep.contains(&name.as_str()))
-                {
+            for (name, var) in self
+                .vars
+                .iter()
+                .filter(|(n, _)| !keep.contains(&n.as_str()))
+            {
+                if let Some(t) = map.get(name.as_str()) {
                     let mut v = var.shallow_clone();
                     v.copy_(t);
                 }
