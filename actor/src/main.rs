@@ -72,6 +72,8 @@ struct Cli {
 
 fn main() {
     descrl_transport::init_tracing();
+    // Freed activations stay in the process for the next step (see the function).
+    descrl_model::device::keep_freed_tensor_memory();
     let cli = Cli::parse();
     if let Err(e) = run(&cli) {
         eprintln!("descrl-actor {}: error: {e:#}", cli.name);

@@ -5,7 +5,15 @@
 //! the network has an ADPredictor, every `--label-stride`-th step of each env gets a
 //! synthetic description (random words, 8 to `max_len` tokens), so the CE pass costs
 //! what it costs with a teacher. The KL guard is off, so every update takes all its
-//! minibatch steps.
+//! minibatch steps. With `--set run.init_from=RUN_DIR` the segments are collected
+//! with that run's weights (a trained policy's batches: its episode lengths, and how
+//! many of its steps are silent, which the audio CNN does not run on one by one).
+//!
+//! The update's floating-point operations are counted from the layers' shapes
+//! (`descrl_model::flops`: convolutions, linear layers, attention products; backward
+//! = 2× forward): every epoch's forward + backward over the batch (the ADPredictor on
+//! the labelled steps), and the forward pass without gradients over the batch with
+//! which an update starts (the policy its KL guard and statistics measure from).
 
 use std::time::Instant;
 
@@ -46,8 +54,12 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(stride >= 1, "--label-stride must be >= 1");
     tch::set_num_threads(config.learner.torch_threads);
     tch::manual_seed(config.run.seed as i64);
-    let agent = crate::progress::new_agent(&config)?;
+    let mut agent = crate::progress::new_agent(&config)?;
+    if let Some(dir) = &config.run.init_from {
+        descrl_rl::pretrain::init_from(&mut agent, std::path::Path::new(dir))?;
+    }
     let segments = collect(&config, &agent, stride)?;
+    let silent = silent_share(&segments);
     let labelled: usize = segments
         .iter()
         .filter_map(|s| s.labels.as_ref())
@@ -67,12 +79,20 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
     let update_s = median(&mut times);
     let passes_per_s = (steps * config.ppo.epochs as u64) as f64 / update_s;
     let peak = matmul_gflops(1024, 10, trainer.agent.device());
+    let flops = trainer.agent.forward_flops();
+    let update_flops = flops.map(|f| {
+        let epochs = config.ppo.epochs as f64;
+        3.0 * epochs * (steps as f64 * f.policy() + labelled as f64 * f.ad_predictor)
+            + steps as f64 * f.policy()
+    });
+    let gflops = update_flops.map(|x| x / update_s / 1e9);
     let out = json!({
         "config": args.config.display().to_string(),
         "threads": config.learner.torch_threads,
         "batch_steps": steps,
         "labelled_steps": labelled,
         "label_stride": stride,
+        "silent_share": silent,
         "epochs": config.ppo.epochs,
         "minibatches": config.ppo.minibatches,
         "updates": args.updates,
@@ -81,12 +101,21 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
         "samples_per_s": steps as f64 / update_s,
         "sample_passes_per_s": passes_per_s,
         "matmul_1024_gflops": peak,
+        "forward_mflop_per_step": flops.map(|f| json!({
+            "encoders": f.encoders / 1e6,
+            "memory_and_heads": f.memory_and_heads / 1e6,
+            "ad_predictor_per_label": f.ad_predictor / 1e6,
+        })),
+        "update_gflop": update_flops.map(|x| x / 1e9),
+        "update_gflops_per_s": gflops,
+        "share_of_matmul_peak": gflops.map(|g| g / peak),
     });
     if args.json {
         println!("{out}");
     } else {
         println!(
-            "update of {steps} steps ({labelled} labelled), {} epochs x {} minibatches, {} threads: median {:.3} s ({:.0} samples/s, {:.0} sample passes/s); f32 matmul 1024^3: {peak:.1} GFLOP/s",
+            "update of {steps} steps ({labelled} labelled, {:.0} % silent), {} epochs x {} minibatches, {} threads: median {:.3} s ({:.0} samples/s, {:.0} sample passes/s); f32 matmul 1024^3: {peak:.1} GFLOP/s",
+            100.0 * silent.unwrap_or(0.0),
             config.ppo.epochs,
             config.ppo.minibatches,
             config.learner.torch_threads,
@@ -94,6 +123,16 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
             steps as f64 / update_s,
             passes_per_s,
         );
+        if let (Some(f), Some(g)) = (flops, gflops) {
+            println!(
+                "forward per step: encoders {:.2} MFLOP, memory and heads {:.2}, ADPredictor {:.2} per label; the update: {:.1} GFLOP at {g:.1} GFLOP/s = {:.0} % of the matmul's",
+                f.encoders / 1e6,
+                f.memory_and_heads / 1e6,
+                f.ad_predictor / 1e6,
+                update_flops.unwrap_or(0.0) / 1e9,
+                100.0 * g / peak,
+            );
+        }
     }
     Ok(())
 }
@@ -181,6 +220,29 @@ fn labelled_steps(l: &LabelSlots, config: &RunConfig) -> usize {
         .chunks(len.max(1))
         .filter(|c| c.iter().any(|&x| x != 0))
         .count()
+}
+
+/// The share of the segments' steps whose spectrogram is silent (all zeros); None
+/// without a spectrogram.
+fn silent_share(segments: &[descrl_proto::v1::Segment]) -> Option<f64> {
+    let (mut silent, mut all) = (0usize, 0usize);
+    for seg in segments {
+        let spec = seg
+            .observations
+            .iter()
+            .find(|nt| nt.name == descrl_model::obs::names::SPECTROGRAM)?
+            .tensor
+            .as_ref()?;
+        let per_step = spec.shape.iter().skip(2).product::<u64>() as usize * 4;
+        for step in spec.bytes.chunks(per_step.max(1)) {
+            all += 1;
+            silent += step
+                .chunks(4)
+                .all(|f| f32::from_le_bytes([f[0], f[1], f[2], f[3]]) == 0.0)
+                as usize;
+        }
+    }
+    (all > 0).then(|| silent as f64 / all as f64)
 }
 
 fn median(xs: &mut [f64]) -> f64 {

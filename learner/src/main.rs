@@ -146,6 +146,8 @@ enum Command {
 
 fn main() {
     descrl_transport::init_tracing();
+    // Freed activations stay in the process for the next step (see the function).
+    descrl_model::device::keep_freed_tensor_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Train {

@@ -152,6 +152,17 @@ impl AdPredictor {
         Ok(self.out.forward(&h))
     }
 
+    /// FLOPs of one teacher-forced pass of `len` positions over a memory of `memory`
+    /// entries (one sample): the word projection, `stack`'s ADPredictor layers and the
+    /// vocabulary projection at every position.
+    pub fn flops(&self, stack: &DecoderStack, len: i64, memory: i64) -> f64 {
+        use crate::flops::linear;
+        let first = self.goal_proj.as_ref().map_or(0.0, linear);
+        first
+            + (linear(&self.word_proj) + linear(&self.out)) * len as f64
+            + stack.flops(Task::Ad, len, memory)
+    }
+
     /// A word-by-word decoder of descriptions (a key/value cache per layer) for the
     /// first tokens `first [B, D]` against `ctx`; see [`crate::decoding::decode_incremental`].
     pub fn start_decoding<'a>(

@@ -96,6 +96,12 @@ impl DecoderStack {
         (te.as_ref(), self.shared.iter().chain(own.iter()))
     }
 
+    /// FLOPs of `task`'s pass of `len` positions over a memory of `memory` entries
+    /// (one sample).
+    pub fn flops(&self, task: Task, len: i64, memory: i64) -> f64 {
+        self.pass(task).1.map(|l| l.flops(len, memory)).sum()
+    }
+
     /// `x [B, L, D]` through the shared layers (with the task's embedding) and then the
     /// task's own layers. The ADPredictor's pass is causal over L.
     pub fn forward(

@@ -96,6 +96,31 @@ pub fn cuda_device_count() -> usize {
     usize::try_from(tch::Cuda::device_count()).unwrap_or(0)
 }
 
+/// Makes freed tensor memory stay in the process. libtorch's CPU tensors come from
+/// glibc's `malloc`, which serves a block above its mmap threshold (128 KiB at first)
+/// with a fresh `mmap` and unmaps it again on free; a training step allocates and frees
+/// tens of MB of activations, so every step page-faulted and zeroed them anew (22 % of
+/// the tiny network's update, `descrl-learner bench`). This raises the threshold to
+/// glibc's largest (32 MiB) and turns off trimming the heap's top, so the next step
+/// reuses the memory the last one freed. Process-wide; call once at start. Returns
+/// whether glibc took both settings (false elsewhere: other allocators are left alone).
+pub fn keep_freed_tensor_memory() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        const MAX_MMAP_THRESHOLD: libc::c_int = 32 << 20;
+        // SAFETY: mallopt only sets allocator parameters; it is safe to call at any
+        // time, also with other threads allocating.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MAX_MMAP_THRESHOLD) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
 #[cfg(feature = "cuda")]
 mod cuda_link {
     #[link(name = "torch_cuda")]
@@ -129,5 +154,20 @@ mod tests {
         let err = "gpu0".parse::<DeviceSpec>().unwrap_err().to_string();
         assert!(err.contains("allowed are cpu, cuda, cuda:N"), "{err}");
         assert_eq!(DeviceSpec::Cpu.resolve().unwrap(), Device::Cpu);
+    }
+
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[test]
+    fn glibc_takes_the_allocator_settings() {
+        assert!(keep_freed_tensor_memory());
+        // Still an allocator that works: a 24 MB tensor (above the old threshold) made
+        // and freed twice.
+        for _ in 0..2 {
+            let t = tch::Tensor::ones([6 << 20], (tch::Kind::Float, Device::Cpu));
+            assert_eq!(
+                t.sum(tch::Kind::Float).double_value(&[]),
+                f64::from(6u32 << 20)
+            );
+        }
     }
 }

@@ -86,6 +86,14 @@ impl GoalDescriptor {
         })
     }
 
+    /// FLOPs of one step: its own audio CNN (none with `share_audio`) and its heads.
+    pub fn flops(&self) -> f64 {
+        use crate::flops::linear;
+        self.audio.as_ref().map_or(0.0, |a| a.flops())
+            + linear(&self.location)
+            + linear(&self.category)
+    }
+
     /// Per-step predictions from `spectrogram [N, 2, F, T]` through its own CNN, or,
     /// with `share_audio`, from the policy's audio features `shared [N, D]`.
     pub fn forward(&self, spectrogram: &Tensor, shared: Option<&Tensor>) -> Result<GoalPrediction> {

@@ -27,6 +27,7 @@ pub mod device;
 pub mod encoder;
 pub mod error;
 pub mod fixtures;
+pub mod flops;
 pub mod goal_descriptor;
 pub mod loss;
 pub mod memory;

@@ -507,6 +507,33 @@ impl Policy {
         })
     }
 
+    /// What one step's forward pass costs, in FLOPs (counted as `crate::flops` says),
+    /// with the memory window of the config: the encoders once per step, the memory
+    /// and heads per step, and the ADPredictor at its `max_len` per labelled step.
+    pub fn forward_flops(&self) -> crate::flops::PolicyFlops {
+        use crate::flops::linear;
+        let visual = self.visual.as_ref().map_or(0.0, |v| v.flops());
+        let audio = self.audio.as_ref().map_or(0.0, |a| a.flops());
+        let goal = self.goal.as_ref().map_or(0.0, |g| g.flops());
+        let (memory, entries) = match &self.memory {
+            Memory::Smt(smt) => {
+                let m = self.config.memory.memory_size.max(1);
+                (smt.flops(m), m)
+            }
+            Memory::Gru(gru) => (gru.flops(), 1),
+        };
+        let goal_proj = self.goal_proj.as_ref().map_or(0.0, linear);
+        let heads = linear(&self.actor) + linear(&self.critic);
+        crate::flops::PolicyFlops {
+            encoders: visual + audio + goal,
+            memory_and_heads: memory + goal_proj + self.stack.flops(Task::Rl, 1, entries) + heads,
+            ad_predictor: self
+                .ad_predictor
+                .as_ref()
+                .map_or(0.0, |a| a.flops(&self.stack, a.max_len, entries)),
+        }
+    }
+
     /// The ADPredictor, or an error that names the switch when the network has none.
     fn ad_predictor(&self) -> Result<&AdPredictor> {
         self.ad_predictor.as_ref().ok_or_else(|| {

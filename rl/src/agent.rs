@@ -211,6 +211,14 @@ impl Agent {
         }
     }
 
+    /// What one step's forward pass costs (`descrl_model::flops`); None for the MLP.
+    pub fn forward_flops(&self) -> Option<descrl_model::flops::PolicyFlops> {
+        match &self.net {
+            Net::Nav(p) => Some(p.forward_flops()),
+            Net::Mlp { .. } => None,
+        }
+    }
+
     /// Runs observations `[T, B, ...]` (GRU: from `h0 [L, B, H]`, resetting where
     /// `not_done [T, B]` is 0).
     pub fn forward(

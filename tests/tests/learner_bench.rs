@@ -1,6 +1,7 @@
 //! `descrl-learner bench` with the real binary: it times the update of the main job's
 //! network on real segments with synthetic descriptions on the steps asked for, next
-//! to the matmul peak, and refuses a label stride of 0 by name.
+//! to the matmul peak, with its counted FLOPs and their share of that peak, and refuses
+//! a label stride of 0 by name.
 
 use std::process::{Command, Output};
 
@@ -43,6 +44,19 @@ fn the_update_bench_reports_its_batch_labels_and_the_matmul_peak() {
     assert!(v["update_s_median"].as_f64().unwrap() > 0.0, "{v}");
     assert!(v["samples_per_s"].as_f64().unwrap() > 0.0, "{v}");
     assert!(v["matmul_1024_gflops"].as_f64().unwrap() > 0.0, "{v}");
+    // The counted work: 3 × (4 epochs × (32 steps' policy + 16 labels' ADPredictor))
+    // + the starting pass over the 32 steps, from the per-step counts it prints.
+    let f = &v["forward_mflop_per_step"];
+    let policy = f["encoders"].as_f64().unwrap() + f["memory_and_heads"].as_f64().unwrap();
+    let label = f["ad_predictor_per_label"].as_f64().unwrap();
+    assert!(policy > 1.0 && label > 0.1, "{v}");
+    let want = (3.0 * 4.0 * (32.0 * policy + 16.0 * label) + 32.0 * policy) / 1e3;
+    let got = v["update_gflop"].as_f64().unwrap();
+    assert!((got - want).abs() < 1e-9 * want.max(1.0), "{got} vs {want}: {v}");
+    let share = v["share_of_matmul_peak"].as_f64().unwrap();
+    assert!(share > 0.0 && share.is_finite(), "{v}");
+    let silent = v["silent_share"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&silent), "{v}");
 
     let bad = bench(&["--label-stride", "0"]);
     assert!(!bad.status.success());

@@ -3,7 +3,7 @@
 //! ReLU — SoundSpaces' AudioCNN with kernels sized for the 65×26 input.
 
 use serde::{Deserialize, Serialize};
-use tch::{nn, nn::Module, Tensor};
+use tch::{nn, nn::Module, Kind, Tensor};
 
 use super::conv_out;
 use crate::{ModelError, Result};
@@ -30,6 +30,8 @@ fn out_hw(h: i64, w: i64) -> Option<(i64, i64)> {
 pub struct AudioEncoder {
     convs: Vec<nn::Conv2D>,
     fc: nn::Linear,
+    /// Frequency bins and time frames of the input.
+    input_hw: (i64, i64),
 }
 
 impl AudioEncoder {
@@ -80,14 +82,133 @@ impl AudioEncoder {
             ));
         }
         let fc = nn::linear(&p / "fc", cin * oh * ow, c.out_dim, Default::default());
-        Ok(AudioEncoder { convs, fc })
+        Ok(AudioEncoder {
+            convs,
+            fc,
+            input_hw: (f, t),
+        })
     }
 
+    /// FLOPs of one spectrogram's forward pass (see `crate::flops`).
+    pub fn flops(&self) -> f64 {
+        let (mut h, mut w) = self.input_hw;
+        let mut total = crate::flops::linear(&self.fc);
+        for (c, &(_, k, s)) in self.convs.iter().zip(LAYERS.iter()) {
+            h = crate::flops::conv_side(h, k, s, 0);
+            w = crate::flops::conv_side(w, k, s, 0);
+            total += crate::flops::conv(c, h, w);
+        }
+        total
+    }
+
+    /// `spectrogram [N, C, F, T]` → `[N, out_dim]`. Silent steps (the sound has
+    /// stopped: the simulator gives exact zeros) all have the same features, so one
+    /// zero spectrogram is run for all of them and its features copied to their rows;
+    /// the gradient of those rows sums into that one pass, as it would over the copies.
+    /// After the sound stops an episode's steps are all silent, so in a SAVNav batch
+    /// this is a large share of the CNN's work.
     pub fn forward(&self, spectrogram: &Tensor) -> Tensor {
-        let h = self
-            .convs
-            .iter()
-            .fold(spectrogram.shallow_clone(), |h, c| c.forward(&h).relu());
+        let n = spectrogram.size()[0];
+        let heard = spectrogram.ne(0.0).flatten(1, -1).any_dim(1, false);
+        let rows = heard.nonzero().squeeze_dim(1);
+        let k = rows.size()[0];
+        if k == n || n < 2 {
+            return self.cnn(spectrogram);
+        }
+        let input = Tensor::cat(
+            &[
+                spectrogram.index_select(0, &rows),
+                spectrogram.narrow(0, 0, 1).zeros_like(),
+            ],
+            0,
+        );
+        // Row i reads its own pass (its rank among the heard rows) or the zero one (k).
+        let rank = heard.to_kind(Kind::Int64).cumsum(0, Kind::Int64) - 1;
+        let at = rank.where_scalarother(&heard, k);
+        self.cnn(&input).index_select(0, &at)
+    }
+
+    fn cnn(&self, spectrogram: &Tensor) -> Tensor {
+        // Channels-last (NHWC strides, the same NCHW tensor): oneDNN's convolutions run
+        // on it without reordering, and the layers after keep it (fwd + bwd of this CNN
+        // ~10 % faster on a 512-sample minibatch).
+        let x = spectrogram
+            .permute([0, 2, 3, 1])
+            .contiguous()
+            .permute([0, 3, 1, 2]);
+        let h = self.convs.iter().fold(x, |h, c| c.forward(&h).relu());
         self.fc.forward(&h.flatten(1, -1)).relu()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    /// Silent rows served by one zero pass give the features and weight gradients of
+    /// running every row through the CNN.
+    #[test]
+    fn silent_rows_share_one_pass_exactly() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let c = AudioEncoderConfig {
+            enabled: true,
+            out_dim: 16,
+        };
+        let enc = AudioEncoder::new(vs.root(), &c, &[2, 65, 26], "audio").expect("encoder");
+        tch::manual_seed(3);
+        let heard = Tensor::rand([5, 2, 65, 26], (Kind::Float, Device::Cpu));
+        let silent = Tensor::zeros([1, 2, 65, 26], (Kind::Float, Device::Cpu));
+        // Rows: silent, heard, heard, silent, silent, heard, heard, heard.
+        let x = Tensor::cat(
+            &[
+                silent.shallow_clone(),
+                heard.narrow(0, 0, 2),
+                silent.shallow_clone(),
+                silent.shallow_clone(),
+                heard.narrow(0, 2, 3),
+            ],
+            0,
+        );
+        let weights = Tensor::rand([8, 16], (Kind::Float, Device::Cpu));
+        let grads = |f: &dyn Fn(&Tensor) -> Tensor| {
+            for v in vs.trainable_variables() {
+                let mut g = v.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            }
+            let out = f(&x);
+            (&out * &weights).sum(Kind::Float).backward();
+            let g: Vec<Tensor> = vs
+                .trainable_variables()
+                .iter()
+                .map(|v| v.grad().copy())
+                .collect();
+            (out.detach(), g)
+        };
+        let (shared, g_shared) = grads(&|x| enc.forward(x));
+        let (each, g_each) = grads(&|x| enc.cnn(x));
+        let diff = (&shared - &each).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "features differ by {diff}");
+        for (a, b) in g_shared.iter().zip(&g_each) {
+            let d = (a - b).abs().max().double_value(&[]);
+            let scale = b.abs().max().double_value(&[]).max(1e-6);
+            assert!(d / scale < 1e-4, "gradients differ by {d} (scale {scale})");
+        }
+        // The silent rows' features are the same vector.
+        assert_eq!(
+            (shared.get(0) - shared.get(3))
+                .abs()
+                .max()
+                .double_value(&[]),
+            0.0
+        );
+        // All silent and all heard take the other paths.
+        let all_silent = silent.repeat([3, 1, 1, 1]);
+        let d = (enc.forward(&all_silent) - enc.cnn(&all_silent))
+            .abs()
+            .max();
+        assert!(d.double_value(&[]) < 1e-6);
     }
 }

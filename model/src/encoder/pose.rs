@@ -48,6 +48,11 @@ impl PoseEncoder {
         }
     }
 
+    /// FLOPs of one entry's encoding.
+    pub fn flops(&self) -> f64 {
+        crate::flops::linear(&self.lin)
+    }
+
     /// `relative [B, M, 5] -> [B, M, dim]`.
     pub fn forward(&self, relative: &Tensor) -> Tensor {
         self.lin.forward(relative)

@@ -108,6 +108,7 @@ struct BasicBlock {
     c2: nn::Conv2D,
     g2: nn::GroupNorm,
     down: Option<(nn::Conv2D, nn::GroupNorm)>,
+    stride: i64,
 }
 
 impl BasicBlock {
@@ -141,7 +142,19 @@ impl BasicBlock {
             c2: conv("c2", cout, 1),
             g2: gn("g2"),
             down,
+            stride,
         }
+    }
+
+    /// FLOPs on an input of side `n`, and the output's side.
+    fn flops(&self, n: i64) -> (f64, i64) {
+        use crate::flops::{conv, conv_side};
+        let out = conv_side(n, 3, self.stride, 1);
+        let down = self.down.as_ref().map_or(0.0, |(c, _)| conv(c, out, out));
+        (
+            conv(&self.c1, out, out) + conv(&self.c2, out, out) + down,
+            out,
+        )
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
@@ -239,6 +252,34 @@ impl VisualEncoder {
             fc: nn::linear(&p / "fc", flat, c.out_dim, Default::default()),
             input_size: c.input_size,
         }
+    }
+
+    /// FLOPs of one frame's forward pass after the resize (see `crate::flops`).
+    pub fn flops(&self) -> f64 {
+        use crate::flops::{conv, conv_side};
+        let n = self.input_size;
+        let cnn = match &self.cnn {
+            Cnn::AvNav { convs } => {
+                let mut side = n;
+                let mut total = 0.0;
+                for (c, (k, s)) in convs.iter().zip([(8, 4), (4, 2), (3, 1)]) {
+                    side = conv_side(side, k, s, 0);
+                    total += conv(c, side, side);
+                }
+                total
+            }
+            Cnn::Resnet { stem, blocks, .. } => {
+                let mut side = conv_side(n, 3, 2, 1);
+                let mut total = conv(stem, side, side);
+                for b in blocks {
+                    let (f, out) = b.flops(side);
+                    total += f;
+                    side = out;
+                }
+                total
+            }
+        };
+        cnn + crate::flops::linear(&self.fc)
     }
 
     /// `frames [N, H, W, C]` float (RGB already in [0, 1]) → `[N, out_dim]`.

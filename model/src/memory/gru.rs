@@ -9,6 +9,7 @@ pub struct GruMemory {
     gru: nn::GRU,
     layers: i64,
     hidden: i64,
+    input_dim: i64,
 }
 
 impl GruMemory {
@@ -22,7 +23,20 @@ impl GruMemory {
             gru: nn::gru(p / "gru", input_dim, hidden, cfg),
             layers,
             hidden,
+            input_dim,
         }
+    }
+
+    /// FLOPs of one step (one sample): three gates, each a product with the input
+    /// and one with the state, per layer.
+    pub fn flops(&self) -> f64 {
+        let h = self.hidden as f64;
+        (0..self.layers)
+            .map(|i| {
+                let input = if i == 0 { self.input_dim as f64 } else { h };
+                2.0 * 3.0 * (input * h + h * h)
+            })
+            .sum()
     }
 
     /// A zero state `[layers, B, hidden]`.

@@ -38,6 +38,14 @@ impl SmtMemory {
         }
     }
 
+    /// FLOPs over a window of `m` entries (one sample): the pose encoding and the
+    /// projection of every entry, and the encoder layers.
+    pub fn flops(&self, m: i64) -> f64 {
+        use crate::flops::linear;
+        let per_entry = linear(&self.proj) + self.pose.as_ref().map_or(0.0, |p| p.flops());
+        per_entry * m as f64 + self.layers.iter().map(|l| l.flops(m)).sum::<f64>()
+    }
+
     /// `features [B, M, F]`, `poses [B, M, 4]`, `mask [B, M]` (the last entry valid).
     pub fn forward(
         &self,

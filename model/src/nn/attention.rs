@@ -96,6 +96,17 @@ impl MultiHeadAttention {
         }
     }
 
+    /// FLOPs of `lq` queries attending to `lk` keys (one sample, see `crate::flops`):
+    /// the four projections and the two attention products.
+    pub fn flops(&self, lq: i64, lk: i64) -> f64 {
+        use crate::flops::linear;
+        let d = self.q.ws.size()[0] as f64;
+        let (lq, lk) = (lq as f64, lk as f64);
+        (linear(&self.q) + linear(&self.o)) * lq
+            + (linear(&self.k) + linear(&self.v)) * lk
+            + 2.0 * 2.0 * lq * lk * d
+    }
+
     /// `query [B, Lq, D]` attends to `kv [B, Lk, D]`.
     pub fn forward(
         &self,
@@ -162,6 +173,10 @@ impl FeedForward {
             l2: nn::linear(&p / "l2", c.ff_dim, c.d_model, Default::default()),
         }
     }
+    fn flops(&self, l: i64) -> f64 {
+        (crate::flops::linear(&self.l1) + crate::flops::linear(&self.l2)) * l as f64
+    }
+
     fn forward(&self, x: &Tensor, dropout: f64, train: bool) -> Tensor {
         self.l2
             .forward(&self.l1.forward(x).relu().dropout(dropout, train))
@@ -191,6 +206,11 @@ impl EncoderLayer {
             ff: FeedForward::new(&p / "ff", c),
             dropout: c.dropout,
         }
+    }
+
+    /// FLOPs over `len` positions (one sample).
+    pub fn flops(&self, len: i64) -> f64 {
+        self.attn.flops(len, len) + self.ff.flops(len)
     }
 
     pub fn forward(&self, x: &Tensor, key_mask: Option<&Tensor>, train: bool) -> Tensor {
@@ -231,6 +251,12 @@ impl DecoderLayer {
             ff: FeedForward::new(&p / "ff", c),
             dropout: c.dropout,
         }
+    }
+
+    /// FLOPs of `len` positions attending to a memory of `memory` entries (one
+    /// sample; a causal self-attention is counted whole, as it is computed).
+    pub fn flops(&self, len: i64, memory: i64) -> f64 {
+        self.self_attn.flops(len, len) + self.cross_attn.flops(len, memory) + self.ff.flops(len)
     }
 
     /// `x [B, L, D]` (causal over L when `causal`) attends to `memory [B, S, D]`.
