@@ -105,7 +105,13 @@ pub fn after_update(
         if ckpt_due {
             checkpoint(trainer, run_dir)?;
         }
-        return maybe_eval(evaluator, trainer, run_dir, progress, false);
+        maybe_eval(evaluator, trainer, run_dir, progress, false)?;
+        if ckpt_due || eval_due {
+            // What the evaluation's envs and the last 50 updates' peaks left free goes
+            // back (freed memory otherwise stays: `keep_freed_tensor_memory`).
+            descrl_model::device::release_freed_memory();
+        }
+        return Ok(());
     }
     // At the end, skip what the call after the same update already did (it would
     // write the same checkpoint or evaluation twice).

@@ -102,8 +102,11 @@ pub fn cuda_device_count() -> usize {
 /// tens of MB of activations, so every step page-faulted and zeroed them anew (22 % of
 /// the tiny network's update, `descrl-learner bench`). This raises the threshold to
 /// glibc's largest (32 MiB) and turns off trimming the heap's top, so the next step
-/// reuses the memory the last one freed. Process-wide; call once at start. Returns
-/// whether glibc took both settings (false elsewhere: other allocators are left alone).
+/// reuses the memory the last one freed, and keeps the threads to two malloc arenas
+/// (each arena keeps what it freed: with one per thread a main-job learner peaked at
+/// 1.7–2.1 GB, with two at 1.4 GB, at the same speed). Process-wide; call once at start,
+/// before other threads allocate. Returns whether glibc took the settings (false
+/// elsewhere: other allocators are left alone).
 pub fn keep_freed_tensor_memory() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
@@ -113,11 +116,25 @@ pub fn keep_freed_tensor_memory() -> bool {
         unsafe {
             libc::mallopt(libc::M_MMAP_THRESHOLD, MAX_MMAP_THRESHOLD) == 1
                 && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
+                && libc::mallopt(libc::M_ARENA_MAX, 2) == 1
         }
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     {
         false
+    }
+}
+
+/// Hands the free memory of every malloc arena back to the system (`malloc_trim`).
+/// With [`keep_freed_tensor_memory`] nothing is given back by itself, so the memory a
+/// process's threads once needed at the same time stays resident; the learner calls
+/// this after its checkpoints and evaluations (every 50 updates by default), so what
+/// stays is what the updates in between reuse. Does nothing outside glibc.
+pub fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free pages; it is safe at any time.
+    unsafe {
+        libc::malloc_trim(0);
     }
 }
 
@@ -168,6 +185,8 @@ mod tests {
                 t.sum(tch::Kind::Float).double_value(&[]),
                 f64::from(6u32 << 20)
             );
+            drop(t);
+            release_freed_memory();
         }
     }
 }

@@ -52,7 +52,10 @@ fn the_update_bench_reports_its_batch_labels_and_the_matmul_peak() {
     assert!(policy > 1.0 && label > 0.1, "{v}");
     let want = (3.0 * 4.0 * (32.0 * policy + 16.0 * label) + 32.0 * policy) / 1e3;
     let got = v["update_gflop"].as_f64().unwrap();
-    assert!((got - want).abs() < 1e-9 * want.max(1.0), "{got} vs {want}: {v}");
+    assert!(
+        (got - want).abs() < 1e-9 * want.max(1.0),
+        "{got} vs {want}: {v}"
+    );
     let share = v["share_of_matmul_peak"].as_f64().unwrap();
     assert!(share > 0.0 && share.is_finite(), "{v}");
     let silent = v["silent_share"].as_f64().unwrap();
