@@ -60,21 +60,17 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
     }
     let segments = collect(&config, &agent, stride)?;
     let silent = silent_share(&segments);
-    let labelled: usize = segments
-        .iter()
-        .filter_map(|s| s.labels.as_ref())
-        .map(|l| labelled_steps(l, &config))
-        .sum();
     let mut trainer = Trainer::new(agent, config.clone());
     let mut times = Vec::with_capacity(args.updates);
-    let mut steps = 0;
+    // The batch's steps and the labelled ones L_CE trained on, as the update counts them.
+    let (mut steps, mut labelled) = (0, 0);
     for i in 0..=args.updates {
         let t = Instant::now();
         let stats = trainer.update(&segments)?;
         if i > 0 {
             times.push(t.elapsed().as_secs_f64());
         }
-        steps = stats.batch_steps;
+        (steps, labelled) = (stats.batch_steps, stats.labelled_steps);
     }
     let update_s = median(&mut times);
     let passes_per_s = (steps * config.ppo.epochs as u64) as f64 / update_s;
@@ -211,15 +207,6 @@ fn synthetic_labels(
         soft_ids: None,
         soft_probs: None,
     })
-}
-
-fn labelled_steps(l: &LabelSlots, config: &RunConfig) -> usize {
-    let Some(m) = &l.mask else { return 0 };
-    let len = m.bytes.len() / (config.actor.segment_steps as usize * config.actor.num_envs).max(1);
-    m.bytes
-        .chunks(len.max(1))
-        .filter(|c| c.iter().any(|&x| x != 0))
-        .count()
 }
 
 /// The share of the segments' steps whose spectrogram is silent (all zeros); None

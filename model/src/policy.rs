@@ -383,10 +383,8 @@ impl Policy {
             Some(gd) => {
                 let spec = obs.get(names::SPECTROGRAM)?.to_kind(Kind::Float);
                 let pred = gd.forward(&spec, audio.as_ref())?;
-                let silent = spec
-                    .abs()
-                    .sum_dim_intlist(&[1i64, 2, 3][..], false, Kind::Float)
-                    .eq(0.0)
+                let silent = crate::encoder::audio::heard(&spec)
+                    .logical_not()
                     .to_kind(Kind::Float)
                     .view([n, 1]);
                 parts.push(pred.location.detach());

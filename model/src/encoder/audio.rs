@@ -25,6 +25,12 @@ fn out_hw(h: i64, w: i64) -> Option<(i64, i64)> {
     })
 }
 
+/// `[N]` bool: which of the spectrograms `[N, C, F, T]` hold any sound. A silent step
+/// (the sound has stopped) is exact zeros in the simulator.
+pub fn heard(spectrogram: &Tensor) -> Tensor {
+    spectrogram.ne(0.0).flatten(1, -1).any_dim(1, false)
+}
+
 /// `[N, C, F, T]` spectrograms → `[N, out_dim]`.
 #[derive(Debug)]
 pub struct AudioEncoder {
@@ -109,7 +115,7 @@ impl AudioEncoder {
     /// this is a large share of the CNN's work.
     pub fn forward(&self, spectrogram: &Tensor) -> Tensor {
         let n = spectrogram.size()[0];
-        let heard = spectrogram.ne(0.0).flatten(1, -1).any_dim(1, false);
+        let heard = heard(spectrogram);
         let rows = heard.nonzero().squeeze_dim(1);
         let k = rows.size()[0];
         if k == n || n < 2 {

@@ -57,11 +57,7 @@ impl VisualEncoderConfig {
         }
         match self.kind {
             VisualEncoderKind::AvNav => {
-                let ok = conv_out(self.input_size, 8, 4)
-                    .and_then(|n| conv_out(n, 4, 2))
-                    .and_then(|n| conv_out(n, 3, 1))
-                    .is_some();
-                if !ok {
+                if av_nav_out(self.input_size).is_none() {
                     return Err(ModelError::config(
                         &format!("{prefix}.input_size"),
                         self.input_size,
@@ -99,6 +95,16 @@ impl VisualEncoderConfig {
     pub fn in_channels(&self) -> i64 {
         3 * self.use_rgb as i64 + self.use_depth as i64
     }
+}
+
+/// AV-Nav's SimpleCNN: (output channels, kernel, stride) of its unpadded convolutions.
+const AV_NAV_CONVS: [(i64, i64, i64); 3] = [(32, 8, 4), (64, 4, 2), (64, 3, 1)];
+
+/// Side of AV-Nav's last feature map for frames of side `n`; None if too small.
+fn av_nav_out(n: i64) -> Option<i64> {
+    AV_NAV_CONVS
+        .iter()
+        .try_fold(n, |n, &(_, k, s)| conv_out(n, k, s))
 }
 
 #[derive(Debug)]
@@ -194,28 +200,27 @@ impl VisualEncoder {
     pub fn new(p: nn::Path, c: &VisualEncoderConfig, in_channels: i64) -> Self {
         let (cnn, flat) = match c.kind {
             VisualEncoderKind::AvNav => {
-                let specs = [(in_channels, 32, 8, 4), (32, 64, 4, 2), (64, 64, 3, 1)];
-                let convs = specs
+                let mut cin = in_channels;
+                let convs = AV_NAV_CONVS
                     .iter()
                     .enumerate()
-                    .map(|(i, &(ci, co, k, s))| {
-                        nn::conv2d(
+                    .map(|(i, &(co, k, s))| {
+                        let conv = nn::conv2d(
                             &p / format!("conv{i}"),
-                            ci,
+                            cin,
                             co,
                             k,
                             nn::ConvConfig {
                                 stride: s,
                                 ..Default::default()
                             },
-                        )
+                        );
+                        cin = co;
+                        conv
                     })
                     .collect();
-                let n = conv_out(c.input_size, 8, 4)
-                    .and_then(|n| conv_out(n, 4, 2))
-                    .and_then(|n| conv_out(n, 3, 1))
-                    .unwrap_or(1);
-                (Cnn::AvNav { convs }, 64 * n * n)
+                let n = av_nav_out(c.input_size).unwrap_or(1);
+                (Cnn::AvNav { convs }, cin * n * n)
             }
             VisualEncoderKind::SaviResnet => {
                 let w = c.base_channels;
@@ -262,7 +267,7 @@ impl VisualEncoder {
             Cnn::AvNav { convs } => {
                 let mut side = n;
                 let mut total = 0.0;
-                for (c, (k, s)) in convs.iter().zip([(8, 4), (4, 2), (3, 1)]) {
+                for (c, &(_, k, s)) in convs.iter().zip(AV_NAV_CONVS.iter()) {
                     side = conv_side(side, k, s, 0);
                     total += conv(c, side, side);
                 }
