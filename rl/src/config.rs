@@ -663,6 +663,15 @@ impl RunConfig {
             .task_config
             .validate()
             .map_err(|e| bad("env.task_config", "(see message)", &e.to_string()))?;
+        // The camera's and the audio's settings, named as the config spells them.
+        self.env.obs.sensors.validate().map_err(|e| match e {
+            descrl_sim::SimError::InvalidConfig {
+                field,
+                value,
+                allowed,
+            } => bad(&format!("env.obs.sensors.{field}"), value, &allowed),
+            e => bad("env.obs.sensors", "(see message)", &e.to_string()),
+        })?;
         if self.env.num_scenes == 0 {
             return Err(bad("env.num_scenes", 0, "must be >= 1"));
         }
@@ -891,6 +900,14 @@ mod tests {
             (
                 "[learner]\nsegments_per_update = 0\n",
                 "learner.segments_per_update",
+            ),
+            (
+                "[env.obs.sensors]\nspectrogram = true\n[env.obs.sensors.audio]\near_azimuth_deg = 200\n",
+                "env.obs.sensors.audio.ear_azimuth_deg",
+            ),
+            (
+                "[env.obs.sensors]\ndepth = true\n[env.obs.sensors.camera]\nresolution = 4\n",
+                "env.obs.sensors.camera.resolution",
             ),
         ] {
             let m = RunConfig::from_toml(text).unwrap_err().to_string();

@@ -33,6 +33,12 @@ pub struct AudioConfig {
     pub ild_db: f32,
     /// Brown & Duda head shadow: far ear's highs cut, near ear's boosted (default true).
     pub head_shadow: bool,
+    /// Where the ears sit on the head for the head shadow, degrees from straight ahead
+    /// (default 90: at the sides, so a source straight behind the listener sounds the
+    /// same as one straight ahead). Brown & Duda put them at 100°, a little behind the
+    /// head's centre line: then a source behind sounds brighter than the same source in
+    /// front, the front/back cue a spherical head gives (tried on the main job: no gain).
+    pub ear_azimuth_deg: f32,
     /// Transmission loss per wall on the direct path, dB (default 10).
     pub wall_loss_db: f32,
     /// Cutoff of the one-pole low-pass applied per wall crossed, Hz (default 1200).
@@ -72,6 +78,7 @@ impl Default for AudioConfig {
             head_radius_m: 0.0875,
             ild_db: 6.0,
             head_shadow: true,
+            ear_azimuth_deg: 90.0,
             wall_loss_db: 10.0,
             wall_lowpass_hz: 1200.0,
             indirect: true,
@@ -126,6 +133,13 @@ impl AudioConfig {
             0.0,
             40.0,
             "must be in [0, 40] dB",
+        )?;
+        in_range(
+            "audio.ear_azimuth_deg",
+            self.ear_azimuth_deg,
+            45.0,
+            135.0,
+            "must be in [45, 135] degrees from straight ahead (90: ears at the sides)",
         )?;
         in_range(
             "audio.wall_loss_db",

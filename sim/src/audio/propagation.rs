@@ -378,7 +378,7 @@ pub fn render_brir_with_noise(
                 active = one_pole(window, active, arrival.lowpass_hz);
             }
             if config.head_shadow && arrival.bearing.is_some() {
-                let theta = azimuth(az, 0) - side * PI / 2.0;
+                let theta = az - side * config.ear_azimuth_deg.to_radians();
                 let alpha = shadow_alpha(azimuth(theta, 0).abs());
                 active = head_shadow(window, active, alpha, config.head_radius_m, c);
             }
@@ -488,6 +488,26 @@ mod tests {
         // Facing east (straight at it): the ears agree.
         render_brir(&p, 1, &config, [&mut l, &mut r], &mut tmp);
         assert!((energy(&l) / energy(&r) - 1.0).abs() < 1e-3);
+        let front = [energy(&l), energy(&r)];
+        // Facing west (back to it): with the ears at the sides (the default) the head is
+        // front/back symmetric, so it sounds as it did from in front.
+        render_brir(&p, 3, &config, [&mut l, &mut r], &mut tmp);
+        for (back, front) in [energy(&l), energy(&r)].into_iter().zip(front) {
+            assert!((back / front - 1.0).abs() < 1e-3, "{back} vs {front}");
+        }
+        // With Brown & Duda's ears at ±100° the source behind is nearer each ear's axis
+        // than from in front, so both ears hear more of its highs: a front/back cue.
+        let behind_ears = AudioConfig {
+            ear_azimuth_deg: 100.0,
+            ..config.clone()
+        };
+        render_brir(&p, 1, &behind_ears, [&mut l, &mut r], &mut tmp);
+        let front = [energy(&l), energy(&r)];
+        render_brir(&p, 3, &behind_ears, [&mut l, &mut r], &mut tmp);
+        assert!((energy(&l) / energy(&r) - 1.0).abs() < 1e-3);
+        for (back, front) in [energy(&l), energy(&r)].into_iter().zip(front) {
+            assert!(back > 1.1 * front, "front/back cue: {back} vs {front}");
+        }
     }
 
     #[test]
