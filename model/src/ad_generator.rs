@@ -172,6 +172,18 @@ impl AdGenerator {
     /// Encodes a window: the context the decoder attends to.
     pub fn encode(&self, w: &FrameWindow, train: bool) -> Result<Context> {
         let (b, t) = w.mask.size2()?;
+        self.check_frames(t)?;
+        let f = self
+            .frame_features(
+                &w.rgb.flatten(0, 1),
+                &w.depth.flatten(0, 1),
+                &w.semantic.flatten(0, 1),
+            )
+            .view([b, t, -1]);
+        self.encode_features(&f, w.actions, w.mask, train)
+    }
+
+    fn check_frames(&self, t: i64) -> Result<()> {
         if t > self.config.max_frames {
             return Err(ModelError::input(
                 "frames",
@@ -179,29 +191,50 @@ impl AdGenerator {
                 format!("{t}"),
             ));
         }
-        let rgb = w.rgb.to_kind(Kind::Float).flatten(0, 1) / 255.0;
-        let depth = w.depth.to_kind(Kind::Float).flatten(0, 1);
+        Ok(())
+    }
+
+    /// The frame CNN's features `[N, frame.out_dim]` of single frames: `rgb` u8 (or
+    /// 0–255 float) `[N, H, W, 3]`, `depth [N, H, W, 1]`, `semantic` u8 `[N, H, W]`. A
+    /// frame's features depend on that frame alone (GroupNorm, no batch statistics), so
+    /// they can be computed once and reused by every window that holds the frame.
+    pub fn frame_features(&self, rgb: &Tensor, depth: &Tensor, semantic: &Tensor) -> Tensor {
+        let n = rgb.size()[0];
+        let rgb = rgb.to_kind(Kind::Float) / 255.0;
+        let depth = depth.to_kind(Kind::Float);
         let sem = self
             .palette
-            .index_select(0, &w.semantic.to_kind(Kind::Int64).flatten(0, -1));
-        let sem = sem.view([b * t, depth.size()[1], depth.size()[2], 3]);
+            .index_select(0, &semantic.to_kind(Kind::Int64).flatten(0, -1));
+        let sem = sem.view([n, depth.size()[1], depth.size()[2], 3]);
         let frames = Tensor::cat(&[rgb, depth, sem], -1);
-        let f = self.frame_cnn.forward(&frames).view([b, t, -1]);
-        let a = w
-            .actions
+        self.frame_cnn.forward(&frames)
+    }
+
+    /// [`Self::encode`] from the frames' features `[B, T, frame.out_dim]` (see
+    /// [`Self::frame_features`]), the actions `i64 [B, T]` and the mask `bool [B, T]`.
+    pub fn encode_features(
+        &self,
+        f: &Tensor,
+        actions: &Tensor,
+        mask: &Tensor,
+        train: bool,
+    ) -> Result<Context> {
+        let t = mask.size2()?.1;
+        self.check_frames(t)?;
+        let a = actions
             .clamp(0, self.config.num_actions - 1)
             .one_hot(self.config.num_actions)
             .to_kind(Kind::Float);
-        let x = self.in_proj.forward(&Tensor::cat(&[f, a], 2))
+        let x = self.in_proj.forward(&Tensor::cat(&[f, &a], 2))
             + self.frame_pos.narrow(0, 0, t).unsqueeze(0);
         let context = self
             .encoder
             .iter()
-            .fold(x, |h, l| l.forward(&h, Some(w.mask), train));
+            .fold(x, |h, l| l.forward(&h, Some(mask), train));
         Ok(Context {
             query: context.select(1, 0),
             context,
-            mask: w.mask.shallow_clone(),
+            mask: mask.shallow_clone(),
         })
     }
 
@@ -243,6 +276,44 @@ impl AdGenerator {
             self.config.max_len,
             strategy,
         )
+    }
+
+    /// [`Self::generate`], also giving each window's top-`k` soft targets: at every
+    /// position of the sentence produced (its words, then the token that ended it), the
+    /// `k` most likely next words and their probabilities under the generator, row-major
+    /// `[positions, k]`. They come from the decoding's own logits, which are the
+    /// teacher-forced ones of that sentence, so no second pass is run.
+    #[allow(clippy::type_complexity)]
+    pub fn generate_with_soft_targets(
+        &self,
+        ctx: &Context,
+        strategy: &crate::decoding::DecodeStrategy,
+        k: i64,
+    ) -> Result<(Vec<Vec<i64>>, Vec<(Vec<f32>, Vec<i64>)>)> {
+        let b = ctx.context.size()[0];
+        let k = k.clamp(1, self.config.vocab_size);
+        let mut soft: Vec<(Vec<f32>, Vec<i64>)> = vec![(Vec::new(), Vec::new()); b as usize];
+        let mut state = self.start_decoding(ctx);
+        let words = crate::decoding::decode_incremental_observed(
+            &mut state,
+            b,
+            ctx.context.device(),
+            BOS,
+            self.config.max_len,
+            strategy,
+            |logits, rows| {
+                let (p, ids) = logits.softmax(-1, Kind::Float).topk(k, -1, true, true);
+                let p = Vec::<f32>::try_from(p.to_device(tch::Device::Cpu).flatten(0, -1))?;
+                let ids = Vec::<i64>::try_from(ids.to_device(tch::Device::Cpu).flatten(0, -1))?;
+                let k = k as usize;
+                for (j, &r) in rows.iter().enumerate() {
+                    soft[r].0.extend_from_slice(&p[j * k..(j + 1) * k]);
+                    soft[r].1.extend_from_slice(&ids[j * k..(j + 1) * k]);
+                }
+                Ok(())
+            },
+        )?;
+        Ok((words, soft))
     }
 
     /// Teacher-forced logits `[B, L, V]` for `words [B, L]` as [`Self::forward`]

@@ -164,6 +164,25 @@ pub fn decode_incremental(
     max_len: i64,
     strategy: &DecodeStrategy,
 ) -> Result<Vec<Vec<i64>>> {
+    decode_incremental_observed(dec, batch, device, start, max_len, strategy, |_, _| Ok(()))
+}
+
+/// [`decode_incremental`], calling `observe(logits, rows)` at every word position with
+/// the next-token logits `[n, V]` the decoder gave and, for each of their rows, the
+/// output row it belongs to. A row's observed positions are exactly those of its words and
+/// of the token that ended it, so the logits are the teacher-forced ones of the
+/// sentence produced (what the ADGenerator's soft targets are). (Ended rows leave the
+/// decoder's batch at once; leaving them in until a quarter of the batch had ended
+/// measured no faster on the 2-core machine.)
+pub fn decode_incremental_observed(
+    dec: &mut impl IncrementalDecoder,
+    batch: i64,
+    device: tch::Device,
+    start: i64,
+    max_len: i64,
+    strategy: &DecodeStrategy,
+    mut observe: impl FnMut(&Tensor, &[usize]) -> Result<()>,
+) -> Result<Vec<Vec<i64>>> {
     strategy.validate()?;
     let mut out: Vec<Vec<i64>> = vec![Vec::new(); batch as usize];
     // `active[j]`: the output row of the decoder's row j.
@@ -174,6 +193,7 @@ pub fn decode_incremental(
             break;
         }
         let logits = tch::no_grad(|| dec.step(&last, pos))?;
+        observe(&logits, &active)?;
         let t = pick(&logits, strategy);
         let ids: Vec<i64> = Vec::try_from(t.to_device(tch::Device::Cpu))?;
         let mut keep = Vec::with_capacity(active.len());

@@ -9,11 +9,9 @@
 //!
 //! - [`service`]: `descrl-teacher serve`, the `Teacher` gRPC service — checked
 //!   windows, batched across clients onto the backend (the ADGenerator or the VLM),
-//!   cached by content.
+//!   cached by content; also over iceoryx2 for actors on its host.
 //! - [`pretrain_data`]: `descrl-teacher build-dataset`, the step-1 (PT) dataset of
 //!   oracle episodes labelled by the ADGenerator.
-//!
-//! Not here (yet): the service over iceoryx2.
 
 pub mod generator;
 pub mod pretrain_data;

@@ -110,8 +110,10 @@ impl Episode {
             actions: self.actions[from..=to].to_vec(),
             mask: vec![true; frames],
             mode,
+            frame_keys: Vec::new(),
             key: 0,
         }
+        .keyed()
     }
 }
 

@@ -193,3 +193,173 @@ fn cached_decoding_matches_the_full_prefix_decoding() {
     let diff = (p(&forced) - p(&stepped)).abs().max().double_value(&[]);
     assert!(diff < 1e-5, "cached word probabilities differ by {diff}");
 }
+
+/// Frames `from..to` of `w` as a window of their own, keyed as a request's would be.
+fn cut(
+    w: &descrl_teacher::service::window::Window,
+    from: usize,
+    to: usize,
+) -> descrl_teacher::service::window::Window {
+    let px = w.resolution * w.resolution;
+    descrl_teacher::service::window::Window {
+        frames: to - from,
+        resolution: w.resolution,
+        rgb: w.rgb[from * px * 3..to * px * 3].to_vec(),
+        depth: w.depth[from * px..to * px].to_vec(),
+        semantic: w.semantic[from * px..to * px].to_vec(),
+        actions: w.actions[from..to].to_vec(),
+        mask: w.mask[from..to].to_vec(),
+        mode: w.mode,
+        frame_keys: Vec::new(),
+        key: 0,
+    }
+    .keyed()
+}
+
+/// Token ids and soft targets (ids, probabilities) of one answer.
+fn answer(d: &descrl_proto::v1::Description) -> (Vec<i64>, Vec<i64>, Vec<f32>) {
+    use descrl_transport::tensor;
+    let s = d
+        .soft_targets
+        .as_ref()
+        .expect("soft targets were asked for");
+    (
+        d.token_ids.clone(),
+        tensor::to_i64(s.ids.as_ref().expect("ids"), "ids").expect("ids"),
+        tensor::to_f32(s.probs.as_ref().expect("probs"), "probs").expect("probs"),
+    )
+}
+
+fn same_answers(a: &[(Vec<i64>, Vec<i64>, Vec<f32>)], b: &[(Vec<i64>, Vec<i64>, Vec<f32>)]) {
+    assert_eq!(a.len(), b.len());
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert_eq!(x.0, y.0, "window {i}: the words differ");
+        assert_eq!(x.1, y.1, "window {i}: the soft-target ids differ");
+        let diff =
+            x.2.iter()
+                .zip(&y.2)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0f32, f32::max);
+        assert!(
+            diff < 1e-5,
+            "window {i}: soft-target probabilities differ by {diff}"
+        );
+    }
+}
+
+fn label_all(
+    backend: &mut descrl_teacher::service::adgen::AdgenBackend,
+    windows: &[descrl_teacher::service::window::Window],
+) -> Vec<(Vec<i64>, Vec<i64>, Vec<f32>)> {
+    use descrl_model::decoding::DecodeStrategy;
+    use descrl_teacher::service::adgen::Backend;
+    let refs: Vec<_> = windows.iter().collect();
+    backend
+        .label(&refs, &DecodeStrategy::Greedy, 5)
+        .expect("labelled")
+        .iter()
+        .map(|d| answer(d.as_ref().expect("a label")))
+        .collect()
+}
+
+/// The shipped generator, its val windows, and overlapping windows cut from them (as
+/// an actor's consecutive windows overlap), of different lengths.
+fn shipped_windows() -> (
+    std::path::PathBuf,
+    Vec<descrl_teacher::service::window::Window>,
+) {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/adgen-tiny");
+    let loaded = train::load(&dir, Device::Cpu).expect("the shipped generator loads");
+    let spec = &loaded.checkpoint.spec;
+    let mut data_spec = spec.val.clone();
+    data_spec.samples = 16;
+    data_spec.scenes = 2;
+    let val = Dataset::build(
+        &data_spec,
+        Split::Val,
+        spec.model.max_frames as usize,
+        spec.model.max_len as usize,
+    )
+    .expect("val data");
+    let mut windows = Vec::new();
+    for i in 0..6.min(val.len()) {
+        let w = val.window(i).expect("window");
+        let n = w.frames;
+        windows.push(cut(&w, 0, n));
+        windows.push(cut(&w, n / 2, n));
+        windows.push(cut(&w, 0, (n / 2).max(1)));
+    }
+    (dir, windows)
+}
+
+#[test]
+fn the_fast_labeller_matches_the_reference_and_reuses_shared_frames() {
+    use descrl_teacher::service::adgen::AdgenBackend;
+    let _torch = torch_lock();
+    let (dir, windows) = shipped_windows();
+    let mut reference = AdgenBackend::load(&dir, Device::Cpu).expect("load");
+    reference.uncached = true;
+    let want = label_all(&mut reference, &windows);
+    let mut fast = AdgenBackend::load(&dir, Device::Cpu).expect("load");
+    let got = label_all(&mut fast, &windows);
+    same_answers(&got, &want);
+    // Each distinct frame went through the CNN once; the overlapping windows' shared
+    // frames came from the cache.
+    let positions: usize = windows.iter().map(|w| w.frames).sum();
+    let distinct: std::collections::HashSet<u128> = windows
+        .iter()
+        .flat_map(|w| w.frame_keys.iter().copied())
+        .collect();
+    let s = fast.last_stages;
+    assert_eq!(s.frames_computed, distinct.len());
+    assert_eq!(
+        s.frames_cached, 0,
+        "nothing was cached before the first batch"
+    );
+    assert!(
+        distinct.len() < positions,
+        "the windows should share frames"
+    );
+    // Again: every frame from the cache, the same answers.
+    let again = label_all(&mut fast, &windows);
+    assert_eq!(fast.last_stages.frames_computed, 0);
+    assert_eq!(fast.last_stages.frames_cached, positions);
+    same_answers(&again, &want);
+}
+
+#[test]
+fn a_changed_frame_is_never_served_from_the_frame_cache() {
+    use descrl_teacher::service::adgen::AdgenBackend;
+    let _torch = torch_lock();
+    let (dir, windows) = shipped_windows();
+    let a = windows
+        .iter()
+        .find(|w| w.frames >= 3)
+        .expect("a window of 3+ frames")
+        .clone();
+    let mut fast = AdgenBackend::load(&dir, Device::Cpu).expect("load");
+    label_all(&mut fast, std::slice::from_ref(&a));
+    // One depth value of the last frame moved: only that frame's key changes.
+    let mut b = a.clone();
+    let px = b.resolution * b.resolution;
+    b.depth[(b.frames - 1) * px + 7] += 0.5;
+    let b = b.keyed();
+    let n = a.frames;
+    assert_eq!(a.frame_keys[..n - 1], b.frame_keys[..n - 1]);
+    assert_ne!(a.frame_keys[n - 1], b.frame_keys[n - 1]);
+    assert_ne!(a.key, b.key);
+    let got = label_all(&mut fast, std::slice::from_ref(&b));
+    assert_eq!(
+        fast.last_stages.frames_computed, 1,
+        "the changed frame went through the CNN"
+    );
+    assert_eq!(fast.last_stages.frames_cached, n - 1);
+    let mut fresh = AdgenBackend::load(&dir, Device::Cpu).expect("load");
+    same_answers(&got, &label_all(&mut fresh, std::slice::from_ref(&b)));
+    // Another action on the same frames: the frame keys stay, the window's key does not.
+    let mut c = a.clone();
+    c.actions[0] = (c.actions[0] + 1) % 4;
+    let c = c.keyed();
+    assert_eq!(a.frame_keys, c.frame_keys);
+    assert_ne!(a.key, c.key);
+}

@@ -152,6 +152,7 @@ impl Dataset {
             actions: e.sample.actions.iter().map(|&a| a as i64).collect(),
             mask: vec![true; n],
             mode: WindowMode::Past,
+            frame_keys: Vec::new(),
             key: 0,
         };
         for &state in &e.sample.states {

@@ -55,17 +55,17 @@ struct Job {
 
 /// A bounded FIFO map: the oldest entry goes first when full.
 struct Cache {
-    map: HashMap<(u64, usize), Description>,
-    order: VecDeque<(u64, usize)>,
+    map: HashMap<(u128, usize), Description>,
+    order: VecDeque<(u128, usize)>,
     cap: usize,
 }
 
 impl Cache {
-    fn get(&self, key: &(u64, usize)) -> Option<Description> {
+    fn get(&self, key: &(u128, usize)) -> Option<Description> {
         self.map.get(key).cloned()
     }
 
-    fn put(&mut self, key: (u64, usize), d: Description) {
+    fn put(&mut self, key: (u128, usize), d: Description) {
         if self.cap == 0 || self.map.contains_key(&key) {
             return;
         }
@@ -265,9 +265,37 @@ fn work(
                 tch::manual_seed(seed as i64);
             }
             let t = Instant::now();
-            let windows: Vec<&Window> = group.iter().map(|j| &j.window).collect();
-            let out = backend.label(&windows, &group[0].strategy, group[0].soft_top_k);
-            metrics::histogram!("descrl_teacher_batch_size").record(group.len() as f64);
+            // Identical greedy windows in one batch are labelled once and get the one
+            // answer (their rows would otherwise differ in the last bits).
+            let mut first_of: HashMap<u128, usize> = HashMap::new();
+            let mut windows: Vec<&Window> = Vec::with_capacity(group.len());
+            let slot: Vec<usize> = group
+                .iter()
+                .map(|j| {
+                    let fresh = windows.len();
+                    let at = if j.cacheable {
+                        *first_of.entry(j.window.key).or_insert(fresh)
+                    } else {
+                        fresh
+                    };
+                    if at == fresh {
+                        windows.push(&j.window);
+                    }
+                    at
+                })
+                .collect();
+            let out = backend
+                .label(&windows, &group[0].strategy, group[0].soft_top_k)
+                .map(|descs| {
+                    slot.iter()
+                        .map(|&i| {
+                            descs.get(i).cloned().unwrap_or_else(|| {
+                                Err("the backend gave fewer answers than windows".into())
+                            })
+                        })
+                        .collect::<Vec<_>>()
+                });
+            metrics::histogram!("descrl_teacher_batch_size").record(windows.len() as f64);
             metrics::histogram!("descrl_teacher_backend_seconds").record(t.elapsed().as_secs_f64());
             match out {
                 Ok(descs) => {

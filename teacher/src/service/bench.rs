@@ -5,7 +5,9 @@
 //! `Label` stream (labels/s, and each request's time to its answer, p50/p99), then
 //! requests one at a time (the latency a label adds when the teacher is not loaded).
 //! Windows are real: the frames and actions of speaker paths in held-out tiny scenes,
-//! cut to `frames`.
+//! cut to `frames`; two patterns: unrelated windows (every frame through the CNN) and
+//! the actors' stream at label stride 1 (consecutive windows of an env share all
+//! frames but one, so the frame cache serves the rest).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -65,6 +67,69 @@ fn windows(
     Ok(out)
 }
 
+/// `envs` streams of windows as P-DescRL actors send them at label stride 1: per env a
+/// long run of real frames (held-out speaker paths one after another) and, at each
+/// step, the window of its last `frames` frames, so consecutive windows of an env
+/// share all frames but one. `streams[s][e]`: env `e`'s window at step `s`.
+fn streams(
+    spec: &DataSpec,
+    max_frames: usize,
+    frames: usize,
+    envs: usize,
+    steps: usize,
+) -> anyhow::Result<Vec<Vec<ObservationWindow>>> {
+    let mut spec = spec.clone();
+    let need = envs * (frames + steps - 1);
+    spec.samples = need.div_ceil(8).clamp(16, 4096);
+    let data = Dataset::build(&spec, Split::Val, max_frames, 64)?;
+    let r = spec.resolution as usize;
+    let px = r * r;
+    let (mut rgb, mut depth, mut sem, mut act) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut i = 0;
+    while act.len() < need {
+        let w = data.window(i % data.len())?;
+        rgb.extend_from_slice(&w.rgb);
+        depth.extend_from_slice(&w.depth);
+        sem.extend_from_slice(&w.semantic);
+        act.extend_from_slice(&w.actions);
+        i += 1;
+        anyhow::ensure!(
+            i <= 64 * data.len(),
+            "the held-out paths hold too few frames"
+        );
+    }
+    let len = frames + steps - 1;
+    (0..steps)
+        .map(|s| {
+            (0..envs)
+                .map(|e| {
+                    let from = e * len + s;
+                    let to = from + frames;
+                    window::encode(
+                        r,
+                        &rgb[from * px * 3..to * px * 3],
+                        &depth[from * px..to * px],
+                        &sem[from * px..to * px],
+                        &act[from..to],
+                        WindowMode::Past,
+                    )
+                    .map_err(anyhow::Error::from)
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// How the benchmark's windows relate to each other.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Pattern {
+    /// Unrelated windows, the frame cache emptied before each batch: every frame goes
+    /// through the CNN.
+    Independent,
+    /// The actors' pattern (see [`streams`]): one new frame per window.
+    Stream,
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -89,50 +154,94 @@ pub fn run(c: &BenchConfig) -> anyhow::Result<()> {
         .iter()
         .map(|w| window::decode(w, backend.spec()).map_err(anyhow::Error::msg))
         .collect::<anyhow::Result<_>>()?;
-    for &b in &c.batches {
-        let b = b.max(1);
-        let batches = c.windows.div_ceil(b).max(1);
-        // One warm-up batch each, then the clock, the cached decoding and the
-        // reference (the whole prefix re-run at every word) alternating batch by batch.
-        let refs: Vec<&window::Window> = checked.iter().take(b).collect();
-        for uncached in [false, true] {
-            backend.uncached = uncached;
-            backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
-        }
-        let mut times = [Vec::with_capacity(batches), Vec::with_capacity(batches)];
-        for i in 0..batches {
-            let refs: Vec<&window::Window> = (0..b)
-                .map(|j| &checked[(i * b + j) % checked.len()])
-                .collect();
-            for (k, uncached) in [false, true].into_iter().enumerate() {
+    for pattern in [Pattern::Independent, Pattern::Stream] {
+        for &b in &c.batches {
+            let b = b.max(1);
+            let batches = c.windows.div_ceil(b).max(8);
+            // Batch i's windows (one extra at the front: the warm-up batch).
+            let batch_windows: Vec<Vec<window::Window>> = match pattern {
+                Pattern::Independent => (0..=batches)
+                    .map(|i| {
+                        (0..b)
+                            .map(|j| checked[(i * b + j) % checked.len()].clone())
+                            .collect()
+                    })
+                    .collect(),
+                Pattern::Stream => streams(&spec.val, max_frames, frames, b, batches + 1)?
+                    .iter()
+                    .map(|step| {
+                        step.iter()
+                            .map(|w| window::decode(w, backend.spec()).map_err(anyhow::Error::msg))
+                            .collect::<anyhow::Result<Vec<_>>>()
+                    })
+                    .collect::<anyhow::Result<_>>()?,
+            };
+            backend.clear_frame_cache();
+            // The warm-up batch, then the clock: the fast path and the reference
+            // alternating batch by batch.
+            let refs: Vec<&window::Window> = batch_windows[0].iter().collect();
+            for uncached in [false, true] {
                 backend.uncached = uncached;
-                let t = Instant::now();
                 backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
-                times[k].push(t.elapsed().as_secs_f64());
             }
-        }
-        backend.uncached = false;
-        for t in &mut times {
-            t.sort_by(f64::total_cmp);
-        }
-        let median = percentile(&times[0], 0.5);
-        let reference = percentile(&times[1], 0.5);
-        let row = json!({
-            "bench": "backend", "batch": b, "frames": frames, "soft_top_k": c.soft_top_k,
-            "batches": batches, "median_batch_s": median, "labels_per_s": b as f64 / median,
-            "uncached_median_batch_s": reference, "uncached_labels_per_s": b as f64 / reference,
-            "speedup": reference / median, "threads": c.threads,
-        });
-        if c.json {
-            println!("{row}");
-        } else {
-            println!(
-                "backend  batch {b:3}: {:8.1} labels/s (median batch {:.1} ms, {frames} frames/window); re-running the prefix: {:8.1} labels/s ({:.2}x)",
-                b as f64 / median,
-                median * 1e3,
-                b as f64 / reference,
-                reference / median
-            );
+            let mut times = [Vec::with_capacity(batches), Vec::with_capacity(batches)];
+            let mut stages = [Vec::new(), Vec::new(), Vec::new()];
+            let (mut frames_cached, mut frames_computed) = (0, 0);
+            for ws in &batch_windows[1..] {
+                let refs: Vec<&window::Window> = ws.iter().collect();
+                if pattern == Pattern::Independent {
+                    backend.clear_frame_cache();
+                }
+                for (k, uncached) in [false, true].into_iter().enumerate() {
+                    backend.uncached = uncached;
+                    let t = Instant::now();
+                    backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
+                    times[k].push(t.elapsed().as_secs_f64());
+                    if !uncached {
+                        let s = backend.last_stages;
+                        frames_cached += s.frames_cached;
+                        frames_computed += s.frames_computed;
+                        for (v, x) in stages.iter_mut().zip([s.encode_s, s.decode_s, s.soft_s]) {
+                            v.push(x);
+                        }
+                    }
+                }
+            }
+            backend.uncached = false;
+            for t in times.iter_mut().chain(stages.iter_mut()) {
+                t.sort_by(f64::total_cmp);
+            }
+            let [encode_s, decode_s, soft_s] = stages.map(|v| percentile(&v, 0.5));
+            let median = percentile(&times[0], 0.5);
+            let reference = percentile(&times[1], 0.5);
+            let pattern_name = match pattern {
+                Pattern::Independent => "independent",
+                Pattern::Stream => "stream",
+            };
+            let row = json!({
+                "bench": "backend", "pattern": pattern_name, "batch": b, "frames": frames,
+                "soft_top_k": c.soft_top_k, "batches": batches, "median_batch_s": median,
+                "labels_per_s": b as f64 / median,
+                "uncached_median_batch_s": reference, "uncached_labels_per_s": b as f64 / reference,
+                "speedup": reference / median, "threads": c.threads,
+                "median_encode_s": encode_s, "median_decode_s": decode_s, "median_soft_s": soft_s,
+                "frames_cached": frames_cached, "frames_computed": frames_computed,
+            });
+            if c.json {
+                println!("{row}");
+            } else {
+                println!(
+                    "backend  {pattern_name:11} batch {b:3}: {:8.1} labels/s (median batch {:.1} ms: encode {:.1}, words {:.1}, soft targets {:.1}; {frames} frames/window, {:.0} % of frames cached); reference: {:8.1} labels/s ({:.2}x)",
+                    b as f64 / median,
+                    median * 1e3,
+                    encode_s * 1e3,
+                    decode_s * 1e3,
+                    soft_s * 1e3,
+                    100.0 * frames_cached as f64 / (frames_cached + frames_computed).max(1) as f64,
+                    b as f64 / reference,
+                    reference / median
+                );
+            }
         }
     }
     let latency = service_latency(c, &pool)?;

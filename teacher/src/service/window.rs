@@ -4,8 +4,6 @@
 //! `max_frames`, R its frame size. Every refusal names the field, what was sent and
 //! what is allowed.
 
-use std::hash::{Hash, Hasher};
-
 use descrl_model::ad_generator::FrameWindow;
 use descrl_proto::v1::{Dtype, NamedTensor, ObservationWindow, Tensor as PbTensor, WindowMode};
 use descrl_transport::tensor;
@@ -29,8 +27,65 @@ pub struct Window {
     pub actions: Vec<i64>,
     pub mask: Vec<bool>,
     pub mode: WindowMode,
-    /// Hash of the content (frames, actions, mask, mode): the cache key.
-    pub key: u64,
+    /// One key per frame: xxh3-128 of its rgb, depth and semantic bytes (what the frame
+    /// CNN's features depend on; the backend caches them under it). Empty for a window
+    /// built without [`Window::keyed`]: then nothing about it is cached.
+    pub frame_keys: Vec<u128>,
+    /// xxh3-128 of the frame keys, actions, mask and mode: the answer cache's key.
+    pub key: u128,
+}
+
+impl Window {
+    /// The window with its content keys computed (for windows built in the process
+    /// rather than decoded from a request, which [`decode`] keys).
+    pub fn keyed(mut self) -> Window {
+        let depth: Vec<u8> = self.depth.iter().flat_map(|v| v.to_le_bytes()).collect();
+        (self.frame_keys, self.key) = content_keys(
+            self.frames,
+            &self.rgb,
+            &depth,
+            &self.semantic,
+            &self.actions,
+            &self.mask,
+            self.mode,
+        );
+        self
+    }
+}
+
+/// A window's content keys from its bytes (depth as little-endian f32): one per frame,
+/// and one for the whole window (frame keys, actions, mask, mode).
+pub fn content_keys(
+    frames: usize,
+    rgb: &[u8],
+    depth: &[u8],
+    semantic: &[u8],
+    actions: &[i64],
+    mask: &[bool],
+    mode: WindowMode,
+) -> (Vec<u128>, u128) {
+    use xxhash_rust::xxh3::Xxh3;
+    let n = frames.max(1);
+    let (r, d, s) = (rgb.len() / n, depth.len() / n, semantic.len() / n);
+    let frame_keys: Vec<u128> = (0..frames)
+        .map(|i| {
+            let mut h = Xxh3::new();
+            h.update(&rgb[i * r..(i + 1) * r]);
+            h.update(&depth[i * d..(i + 1) * d]);
+            h.update(&semantic[i * s..(i + 1) * s]);
+            h.digest128()
+        })
+        .collect();
+    let mut h = Xxh3::new();
+    for k in &frame_keys {
+        h.update(&k.to_le_bytes());
+    }
+    for a in actions {
+        h.update(&a.to_le_bytes());
+    }
+    h.update(&mask.iter().map(|&m| m as u8).collect::<Vec<u8>>());
+    h.update(&(mode as i32).to_le_bytes());
+    (frame_keys, h.digest128())
 }
 
 fn dtype_name(raw: i32) -> &'static str {
@@ -166,13 +221,15 @@ pub fn decode(w: &ObservationWindow, spec: WindowSpec) -> Result<Window, String>
         ));
     }
     let actions_v = tensor::to_i64(actions, "window.actions").map_err(|e| e.to_string())?;
-    let mut h = std::collections::hash_map::DefaultHasher::new();
-    rgb.bytes.hash(&mut h);
-    depth.bytes.hash(&mut h);
-    semantic.bytes.hash(&mut h);
-    actions.bytes.hash(&mut h);
-    mask.hash(&mut h);
-    (mode as i32).hash(&mut h);
+    let (frame_keys, key) = content_keys(
+        n,
+        &rgb.bytes,
+        &depth.bytes,
+        &semantic.bytes,
+        &actions_v,
+        &mask,
+        mode,
+    );
     Ok(Window {
         frames: n,
         resolution: res,
@@ -182,7 +239,8 @@ pub fn decode(w: &ObservationWindow, spec: WindowSpec) -> Result<Window, String>
         actions: actions_v,
         mask,
         mode,
-        key: h.finish(),
+        frame_keys,
+        key,
     })
 }
 
