@@ -151,19 +151,7 @@ fn a_directory_without_a_checkpoint_is_refused() {
 fn cached_decoding_matches_the_full_prefix_decoding() {
     use descrl_model::decoding::DecodeStrategy;
     let _torch = torch_lock();
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/adgen-tiny");
-    let loaded = train::load(&dir, Device::Cpu).expect("the shipped generator loads");
-    let spec = &loaded.checkpoint.spec;
-    let mut data_spec = spec.val.clone();
-    data_spec.samples = 48;
-    data_spec.scenes = 3;
-    let val = Dataset::build(
-        &data_spec,
-        Split::Val,
-        spec.model.max_frames as usize,
-        spec.model.max_len as usize,
-    )
-    .expect("val data");
+    let (_, loaded, val) = shipped_val(48, 3);
     let idx: Vec<usize> = (0..val.len()).collect();
     let batch = val.batch(&idx, Device::Cpu).expect("batch");
     let mask = batch.frames.window().mask.shallow_clone();
@@ -192,6 +180,28 @@ fn cached_decoding_matches_the_full_prefix_decoding() {
     let p = |l: &tch::Tensor| l.softmax(-1, tch::Kind::Float);
     let diff = (p(&forced) - p(&stepped)).abs().max().double_value(&[]);
     assert!(diff < 1e-5, "cached word probabilities differ by {diff}");
+}
+
+/// The shipped generator (its directory and the loaded model) and `samples` val
+/// windows of its own data spec from `scenes` scenes.
+fn shipped_val(
+    samples: usize,
+    scenes: usize,
+) -> (std::path::PathBuf, train::LoadedGenerator, Dataset) {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/adgen-tiny");
+    let loaded = train::load(&dir, Device::Cpu).expect("the shipped generator loads");
+    let spec = &loaded.checkpoint.spec;
+    let mut data_spec = spec.val.clone();
+    data_spec.samples = samples;
+    data_spec.scenes = scenes;
+    let val = Dataset::build(
+        &data_spec,
+        Split::Val,
+        spec.model.max_frames as usize,
+        spec.model.max_len as usize,
+    )
+    .expect("val data");
+    (dir, loaded, val)
 }
 
 /// Frames `from..to` of `w` as a window of their own, keyed as a request's would be.
@@ -268,19 +278,7 @@ fn shipped_windows() -> (
     std::path::PathBuf,
     Vec<descrl_teacher::service::window::Window>,
 ) {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/adgen-tiny");
-    let loaded = train::load(&dir, Device::Cpu).expect("the shipped generator loads");
-    let spec = &loaded.checkpoint.spec;
-    let mut data_spec = spec.val.clone();
-    data_spec.samples = 16;
-    data_spec.scenes = 2;
-    let val = Dataset::build(
-        &data_spec,
-        Split::Val,
-        spec.model.max_frames as usize,
-        spec.model.max_len as usize,
-    )
-    .expect("val data");
+    let (dir, _, val) = shipped_val(16, 2);
     let mut windows = Vec::new();
     for i in 0..6.min(val.len()) {
         let w = val.window(i).expect("window");

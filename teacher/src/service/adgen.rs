@@ -2,19 +2,19 @@
 //! words (or sampled, for `Describe`), and the top-k soft targets of its own next-word
 //! distribution at every position of the sentence it produced.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use std::time::Instant;
 
 use descrl_model::decoding::DecodeStrategy;
+use descrl_model::memory::Context;
 use descrl_model::vocab::{EOS, PAD};
 use descrl_proto::v1::{Description, SoftTargets};
 use descrl_sim::speaker;
 use descrl_transport::tensor;
 use tch::{Device, Kind, Tensor};
 
-use descrl_model::memory::Context;
-
+use super::fifo::FifoMap;
 use super::window::{Packed, Window, WindowSpec};
 use crate::generator::train::{self, LoadedGenerator};
 
@@ -69,26 +69,9 @@ pub struct Stages {
 /// Consecutive windows of one env share all frames but one, so with a cache an actor's
 /// label costs one frame through the CNN, not `k + 1`.
 struct FrameCache {
-    map: HashMap<u128, Box<[f32]>>,
-    order: VecDeque<u128>,
-    cap: usize,
+    features: FifoMap<u128, Box<[f32]>>,
     /// The features of an all-zero frame (what padding positions hold).
     pad: Option<Box<[f32]>>,
-}
-
-impl FrameCache {
-    fn put(&mut self, key: u128, f: Box<[f32]>) {
-        if self.cap == 0 || self.map.contains_key(&key) {
-            return;
-        }
-        if self.map.len() >= self.cap {
-            if let Some(old) = self.order.pop_front() {
-                self.map.remove(&old);
-            }
-        }
-        self.order.push_back(key);
-        self.map.insert(key, f);
-    }
 }
 
 /// Frames whose features the backend keeps (at 64 features each, 4 MiB).
@@ -102,9 +85,7 @@ impl AdgenBackend {
             uncached: false,
             last_stages: Stages::default(),
             frames: FrameCache {
-                map: HashMap::new(),
-                order: VecDeque::new(),
-                cap: FRAME_CACHE_ENTRIES,
+                features: FifoMap::new(FRAME_CACHE_ENTRIES),
                 pad: None,
             },
         })
@@ -112,8 +93,7 @@ impl AdgenBackend {
 
     /// Forgets every cached frame feature.
     pub fn clear_frame_cache(&mut self) {
-        self.frames.map.clear();
-        self.frames.order.clear();
+        self.frames.features.clear();
     }
 
     /// Encodes `windows` with each distinct frame through the CNN once, and not at all
@@ -137,7 +117,7 @@ impl AdgenBackend {
         let mut cached = 0;
         for w in windows {
             for (j, &key) in w.frame_keys.iter().enumerate() {
-                if self.frames.map.contains_key(&key) {
+                if self.frames.features.contains_key(&key) {
                     cached += 1;
                 } else if queued.insert(key) {
                     todo.push((key, w, j));
@@ -182,7 +162,7 @@ impl AdgenBackend {
             for j in 0..t {
                 let at = (i * t + j) * dim;
                 let f = match w.frame_keys.get(j) {
-                    Some(key) => fresh.get(key).or_else(|| self.frames.map.get(key)),
+                    Some(key) => fresh.get(key).or_else(|| self.frames.features.get(key)),
                     None => self.frames.pad.as_ref(),
                 };
                 let f = f.ok_or_else(|| anyhow::anyhow!("frame features missing"))?;
@@ -192,7 +172,7 @@ impl AdgenBackend {
             mask[i * t..i * t + w.frames].copy_from_slice(&w.mask);
         }
         for (key, f) in fresh {
-            self.frames.put(key, f);
+            self.frames.features.put(key, f);
         }
         let (bi, ti) = (b as i64, t as i64);
         let ctx = model.encode_features(

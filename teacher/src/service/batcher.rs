@@ -5,7 +5,7 @@
 //! front is bounded (a full queue makes callers wait: back-pressure to the actors),
 //! and answers are cached by window content, so the same window is labelled once.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -15,6 +15,7 @@ use descrl_proto::v1::Description;
 use tokio::sync::oneshot;
 
 use super::adgen::Backend;
+use super::fifo::FifoMap;
 use super::window::{Window, WindowSpec};
 
 #[derive(Debug, Clone)]
@@ -53,31 +54,8 @@ struct Job {
     reply: oneshot::Sender<Result<Description, String>>,
 }
 
-/// A bounded FIFO map: the oldest entry goes first when full.
-struct Cache {
-    map: HashMap<(u128, usize), Description>,
-    order: VecDeque<(u128, usize)>,
-    cap: usize,
-}
-
-impl Cache {
-    fn get(&self, key: &(u128, usize)) -> Option<Description> {
-        self.map.get(key).cloned()
-    }
-
-    fn put(&mut self, key: (u128, usize), d: Description) {
-        if self.cap == 0 || self.map.contains_key(&key) {
-            return;
-        }
-        if self.map.len() >= self.cap {
-            if let Some(old) = self.order.pop_front() {
-                self.map.remove(&old);
-            }
-        }
-        self.order.push_back(key);
-        self.map.insert(key, d);
-    }
-}
+/// Greedy answers by (window key, soft-target k).
+type Cache = FifoMap<(u128, usize), Description>;
 
 /// The handle clients submit to; cheap to clone.
 #[derive(Clone)]
@@ -104,11 +82,7 @@ impl Batcher {
     ) -> anyhow::Result<Batcher> {
         let (tx, rx) = flume::bounded::<Job>(config.queue.max(1));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-        let cache = Arc::new(Mutex::new(Cache {
-            map: HashMap::new(),
-            order: VecDeque::new(),
-            cap: config.cache_entries,
-        }));
+        let cache = Arc::new(Mutex::new(Cache::new(config.cache_entries)));
         let worker_cache = cache.clone();
         let stop = Arc::new(AtomicBool::new(false));
         let worker_stop = stop.clone();
@@ -188,7 +162,7 @@ impl Batcher {
         if cacheable {
             if let Some(d) = self.cache.lock().expect("cache lock").get(&key) {
                 metrics::counter!("descrl_teacher_cache_hits_total").increment(1);
-                return Ok(d);
+                return Ok(d.clone());
             }
         }
         let (reply, answer) = oneshot::channel();

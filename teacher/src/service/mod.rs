@@ -10,6 +10,7 @@
 pub mod adgen;
 pub mod batcher;
 pub mod bench;
+pub mod fifo;
 pub mod grpc;
 pub mod shm;
 pub mod vlm_backend;
