@@ -1,7 +1,2 @@
-//! Embeds the libtorch rpath that descrl-model found (see model/build.rs).
-fn main() {
-    println!("cargo:rerun-if-env-changed=DEP_DESCRL_MODEL_LIBTORCH_LIB");
-    if let Ok(dir) = std::env::var("DEP_DESCRL_MODEL_LIBTORCH_LIB") {
-        println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
-    }
-}
+//! Embeds the libtorch rpath that descrl-model found (see model/rpath-build.rs).
+include!("../model/rpath-build.rs");

@@ -167,18 +167,32 @@ async fn labels_describe_and_refusals() {
     let a = answers.next().await.expect("an answer").expect("ok status");
     assert!(!a.ok && a.error.contains("deadline"), "{a:?}");
 
-    // Describe: a bad mode is INVALID_ARGUMENT naming the field.
-    let mut w = random_window(5, 4, res);
-    w.mode = 0;
-    let err = client
-        .describe(DescribeRequest {
-            window: Some(w),
-            ..Default::default()
-        })
-        .await
-        .expect_err("refused");
-    assert_eq!(err.code(), tonic::Code::InvalidArgument);
-    assert!(err.message().contains("window.mode"), "{}", err.message());
+    // Describe: a window that does not fit is INVALID_ARGUMENT naming the field: a bad
+    // mode; an action outside the four (refused, not clamped into one of them).
+    let mut bad_mode = random_window(5, 4, res);
+    bad_mode.mode = 0;
+    let mut bad_action = random_window(5, 4, res);
+    let actions = bad_action.actions.as_mut().expect("actions");
+    let mut bytes = actions.bytes.to_vec();
+    bytes[8..16].copy_from_slice(&7i64.to_le_bytes());
+    actions.bytes = bytes.into();
+    for (w, want) in [
+        (bad_mode, "window.mode"),
+        (
+            bad_action,
+            "window.actions: element 1 is 7; allowed 0..4 (the action taken at each frame)",
+        ),
+    ] {
+        let err = client
+            .describe(DescribeRequest {
+                window: Some(w),
+                ..Default::default()
+            })
+            .await
+            .expect_err("refused");
+        assert_eq!(err.code(), tonic::Code::InvalidArgument);
+        assert!(err.message().contains(want), "{}", err.message());
+    }
 
     // Seeded sampling is reproducible.
     let sample = |seed| DescribeRequest {

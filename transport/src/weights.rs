@@ -49,7 +49,29 @@ pub enum WeightError {
     },
     #[error("weights version {version}: total_chunks is 0")]
     NoChunks { version: u64 },
+    #[error("weights version {version}: total_bytes {total_bytes} is over this receiver's limit of {limit} bytes")]
+    TooLarge {
+        version: u64,
+        total_bytes: u64,
+        limit: u64,
+    },
+    #[error("weights version {version}: chunk {index} brings the blob to {got} bytes, past its header's total of {expected}")]
+    Overrun {
+        version: u64,
+        index: u32,
+        expected: u64,
+        got: u64,
+    },
 }
+
+/// The largest blob an [`Assembler`] takes unless told otherwise (1 GiB; the shipped
+/// networks are a few MB, the paper-size one tens of MB).
+pub const MAX_WEIGHT_BYTES: u64 = 1 << 30;
+
+/// What an [`Assembler`] reserves when a version starts, at most: the header's
+/// `total_bytes` is the sender's claim, not a reason to allocate; past this the buffer
+/// grows as the bytes arrive.
+const RESERVE_BYTES: u64 = 16 << 20;
 
 /// CRC-32 (IEEE) of a blob.
 pub fn checksum(bytes: &[u8]) -> u32 {
@@ -81,15 +103,31 @@ pub fn to_chunks(w: &Weights, chunk_bytes: usize) -> Vec<WeightChunk> {
 
 /// Puts chunks back together, one version at a time. A chunk 0 starts a new version
 /// (dropping any half-received one: the sender moved on).
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct Assembler {
     current: Option<(WeightChunk, BytesMut)>,
     next_index: u32,
+    limit: u64,
+}
+
+impl Default for Assembler {
+    fn default() -> Self {
+        Self::with_limit(MAX_WEIGHT_BYTES)
+    }
 }
 
 impl Assembler {
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An assembler that refuses versions of more than `limit` bytes.
+    pub fn with_limit(limit: u64) -> Self {
+        Assembler {
+            current: None,
+            next_index: 0,
+            limit,
+        }
     }
 
     /// Feeds one chunk; returns the whole version after its last chunk.
@@ -100,8 +138,16 @@ impl Assembler {
             });
         }
         if chunk.chunk_index == 0 {
-            let mut buf = BytesMut::with_capacity(chunk.total_bytes.min(1 << 32) as usize);
-            buf.extend_from_slice(&chunk.bytes);
+            self.current = None;
+            if chunk.total_bytes > self.limit {
+                return Err(WeightError::TooLarge {
+                    version: chunk.version,
+                    total_bytes: chunk.total_bytes,
+                    limit: self.limit,
+                });
+            }
+            let mut buf = BytesMut::with_capacity(chunk.total_bytes.min(RESERVE_BYTES) as usize);
+            Self::append(&mut buf, &chunk, chunk.total_bytes)?;
             let head = WeightChunk {
                 bytes: Bytes::new(),
                 ..chunk
@@ -153,7 +199,10 @@ impl Assembler {
                     return Err(e);
                 }
             }
-            buf.extend_from_slice(&chunk.bytes);
+            if let Err(e) = Self::append(buf, &chunk, head.total_bytes) {
+                self.current = None;
+                return Err(e);
+            }
             self.next_index += 1;
         }
         let done = self
@@ -187,6 +236,21 @@ impl Assembler {
             format: head.format,
             bytes,
         }))
+    }
+
+    /// Adds `chunk`'s bytes to `buf`, unless they would take it past `total` bytes.
+    fn append(buf: &mut BytesMut, chunk: &WeightChunk, total: u64) -> Result<(), WeightError> {
+        let got = buf.len() as u64 + chunk.bytes.len() as u64;
+        if got > total {
+            return Err(WeightError::Overrun {
+                version: chunk.version,
+                index: chunk.chunk_index,
+                expected: total,
+                got,
+            });
+        }
+        buf.extend_from_slice(&chunk.bytes);
+        Ok(())
     }
 }
 
@@ -244,6 +308,50 @@ mod tests {
             a.push(chunks[2].clone()),
             Err(WeightError::Checksum { .. })
         ));
+    }
+
+    #[test]
+    fn a_claimed_size_over_the_limit_is_refused_without_allocating_it() {
+        let mut chunks = to_chunks(&w(30), 10);
+        chunks[0].total_bytes = u64::MAX;
+        let mut a = Assembler::new();
+        let e = a.push(chunks[0].clone()).unwrap_err();
+        assert!(matches!(e, WeightError::TooLarge { .. }), "{e}");
+        let mut small = Assembler::with_limit(20);
+        let e = small.push(to_chunks(&w(30), 10)[0].clone()).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "weights version 3: total_bytes 30 is over this receiver's limit of 20 bytes"
+        );
+    }
+
+    #[test]
+    fn bytes_past_the_declared_total_are_refused_when_they_come() {
+        // A header that claims 30 bytes in 1,000 chunks: before, every chunk was
+        // kept until the 1,000th, however many bytes they brought.
+        let mut chunks = to_chunks(&w(30), 10);
+        for c in &mut chunks {
+            c.total_chunks = 1000;
+        }
+        let mut a = Assembler::new();
+        for c in &chunks {
+            assert!(a.push(c.clone()).unwrap().is_none());
+        }
+        let mut extra = chunks[2].clone();
+        extra.chunk_index = 3;
+        let e = a.push(extra).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "weights version 3: chunk 3 brings the blob to 40 bytes, past its header's total of 30"
+        );
+        // The next version starts clean.
+        let mut b = Assembler::new();
+        let weights = w(25);
+        let mut out = None;
+        for c in to_chunks(&weights, 10) {
+            out = b.push(c).unwrap();
+        }
+        assert_eq!(out.unwrap(), weights);
     }
 
     #[test]

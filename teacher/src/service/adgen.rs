@@ -195,6 +195,7 @@ impl Backend for AdgenBackend {
         WindowSpec {
             resolution: c.frame.input_size as usize,
             max_frames: c.max_frames as usize,
+            num_actions: c.num_actions as usize,
         }
     }
 

@@ -137,6 +137,7 @@ impl Backend for VlmBackend {
         WindowSpec {
             resolution: self.resolution,
             max_frames: vlm::MAX_WINDOW_FRAMES,
+            num_actions: descrl_sim::graph::NUM_ACTIONS,
         }
     }
 

@@ -1,7 +1,7 @@
 //! Checking and unpacking an `ObservationWindow` for the ADGenerator: the frames
 //! `rgb` u8 [W, R, R, 3], `depth` f32 [W, R, R, 1] (or [W, R, R]), `semantic` u8
 //! [W, R, R], `actions` i64 [W], optional `frame_mask` u8 [W]; 1 ≤ W ≤ the model's
-//! `max_frames`, R its frame size. Every refusal names the field, what was sent and
+//! `max_frames`, R its frame size, every action in `0..num_actions`. Every refusal names the field, what was sent and
 //! what is allowed.
 
 use descrl_model::ad_generator::FrameWindow;
@@ -14,6 +14,8 @@ use tch::{Device, Tensor};
 pub struct WindowSpec {
     pub resolution: usize,
     pub max_frames: usize,
+    /// Every action must lie in `0..num_actions`.
+    pub num_actions: usize,
 }
 
 /// A checked window, plain data.
@@ -221,6 +223,15 @@ pub fn decode(w: &ObservationWindow, spec: WindowSpec) -> Result<Window, String>
         ));
     }
     let actions_v = tensor::to_i64(actions, "window.actions").map_err(|e| e.to_string())?;
+    if let Some(i) = actions_v
+        .iter()
+        .position(|&a| a < 0 || a >= spec.num_actions as i64)
+    {
+        return Err(format!(
+            "window.actions: element {i} is {}; allowed 0..{} (the action taken at each frame)",
+            actions_v[i], spec.num_actions
+        ));
+    }
     let (frame_keys, key) = content_keys(
         n,
         &rgb.bytes,

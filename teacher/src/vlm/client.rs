@@ -17,7 +17,7 @@ use super::config::VlmConfig;
 use super::error::{snippet, FailureReason, VlmError};
 use super::labels::{label, Label, LabelError};
 use super::request::{build_request, ChatRequest};
-use super::response::{Answer, ChatResponse};
+use super::response::{parse_body, Answer, BodyError};
 use super::stats::{VlmStats, VlmStatsSnapshot};
 use super::window::Window;
 
@@ -251,23 +251,19 @@ impl VlmClient {
             };
             return Err((error, retry_after));
         }
-        let value: serde_json::Value = serde_json::from_slice(&bytes).map_err(|_| {
-            let error = VlmError::NonJson {
-                url: url.clone(),
-                snippet: snippet(&text, SNIPPET_CHARS),
+        parse_body(&bytes).map_err(|e| {
+            let error = match e {
+                BodyError::NonJson => VlmError::NonJson {
+                    url: url.clone(),
+                    snippet: snippet(&text, SNIPPET_CHARS),
+                },
+                BodyError::Bad(message) => VlmError::BadResponse {
+                    url: url.clone(),
+                    message,
+                },
             };
             (error, None)
-        })?;
-        let bad = |message: String| {
-            let error = VlmError::BadResponse {
-                url: url.clone(),
-                message,
-            };
-            (error, None)
-        };
-        let response: ChatResponse =
-            serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
-        response.into_answer().map_err(bad)
+        })
     }
 
     fn transport_error(&self, e: reqwest::Error) -> VlmError {

@@ -79,6 +79,24 @@ pub struct Answer {
     pub finish_reason: Option<String>,
 }
 
+/// Why a 2xx body gave no [`Answer`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BodyError {
+    /// Not JSON at all (a proxy's HTML page, a cut-off body).
+    NonJson,
+    /// JSON, but not a chat completion with a text: what is missing or wrong.
+    Bad(String),
+}
+
+/// Reads a chat-completions response body (the bytes of a 2xx answer) into its
+/// [`Answer`]. Whatever the bytes, this returns; it never panics.
+pub fn parse_body(bytes: &[u8]) -> Result<Answer, BodyError> {
+    let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|_| BodyError::NonJson)?;
+    let response: ChatResponse =
+        serde_json::from_value(value).map_err(|e| BodyError::Bad(e.to_string()))?;
+    response.into_answer().map_err(BodyError::Bad)
+}
+
 impl ChatResponse {
     /// The first choice's text and log-probabilities; an error message when the answer
     /// has no choice or no text.

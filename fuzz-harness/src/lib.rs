@@ -1,0 +1,73 @@
+//! The bodies of the fuzz targets in `fuzz/` (cargo fuzz, libFuzzer), one function per
+//! target, and the seed inputs they start from ([`seeds`]). Each body takes what a peer
+//! could send and runs the code that reads it, exactly as the services do; it panics
+//! only when that code breaks a promise: a panic inside it, a refusal without a reason,
+//! or an input that is accepted and then cannot be used.
+//!
+//! | target | input | what reads it |
+//! |---|---|---|
+//! | `segment` | spec selector byte + protobuf bytes | `Segment` decode, `validate_segment` against a shipped config's spec, then the learner's `Batch` |
+//! | `segment_edits` | structured edits of a real segment | the same, from inputs that mostly pass decoding |
+//! | `tensor` | protobuf bytes | `Tensor` decode and every typed read of it |
+//! | `weight_chunks` | structured chunk streams | the weight-chunk `Assembler` |
+//! | `label_request` | protobuf bytes | `LabelRequest` decode, the teacher's window check, the ADGenerator's packing |
+//! | `vlm_response` | bytes of an HTTP body | the VLM client's body parser and its text/logprob → label mapping |
+//! | `config` | TOML text, then override lines | `RunConfig::from_toml_with` and `validate` |
+//!
+//! Over shared memory the same protobuf messages travel (a segment or label request
+//! per sample, the actor id in the user header), so `segment` and `label_request`
+//! cover what an iceoryx2 peer can send too.
+//!
+//! `tests/regressions.rs` runs every target on its seeds and on every kept input in
+//! `fuzz/regressions/<target>/` (crashes found and fixed), in `scripts/test`.
+
+use arbitrary::{Arbitrary, Unstructured};
+
+mod chunks;
+mod config;
+pub mod seeds;
+mod segment;
+mod tensor;
+mod vlm;
+mod window;
+
+pub use chunks::{weight_chunks, ChunkEdit, ChunkStream};
+pub use config::config;
+pub use segment::{receivers, segment, segment_edits, Edit, Receiver, SegmentEdits};
+pub use tensor::tensor;
+pub use vlm::vlm_response;
+pub use window::{adgen_window_spec, label_request};
+
+/// Every target, by the name its `fuzz/fuzz_targets/<name>.rs` and corpus folder have.
+pub const TARGETS: &[&str] = &[
+    "segment",
+    "segment_edits",
+    "tensor",
+    "weight_chunks",
+    "label_request",
+    "vlm_response",
+    "config",
+];
+
+/// Runs target `name` on one input, as libFuzzer would hand it over (structured
+/// targets read their input through `arbitrary`, as `fuzz_target!` does).
+pub fn run(name: &str, data: &[u8]) {
+    match name {
+        "segment" => segment(data),
+        "segment_edits" => {
+            if let Ok(input) = SegmentEdits::arbitrary_take_rest(Unstructured::new(data)) {
+                segment_edits(input)
+            }
+        }
+        "tensor" => tensor(data),
+        "weight_chunks" => {
+            if let Ok(input) = ChunkStream::arbitrary_take_rest(Unstructured::new(data)) {
+                weight_chunks(input)
+            }
+        }
+        "label_request" => label_request(data),
+        "vlm_response" => vlm_response(data),
+        "config" => config(data),
+        other => panic!("no fuzz target {other}; the targets are {TARGETS:?}"),
+    }
+}
