@@ -115,11 +115,6 @@ pub fn weight_chunks(input: ChunkStream) {
             Err(e) => assert!(!e.to_string().is_empty()),
         }
     }
-    for w in &out {
-        // What comes out passed its CRC, so it is one of the blobs sent (or a chunk
-        // stream the edits built to be whole and self-consistent).
-        let _ = checksum(&w.bytes);
-    }
     if !edited {
         assert_eq!(
             out,
