@@ -1,6 +1,6 @@
 //! Compiles `proto/descrl/v1/*.proto` with `protox` (a protobuf compiler in Rust, so
-//! no system `protoc` is needed) and generates the prost messages and tonic
-//! clients/servers from the resulting descriptor set.
+//! no system `protoc` is needed) and generates the prost messages, and with the
+//! `grpc` feature the tonic clients/servers, from the resulting descriptor set.
 
 use std::path::PathBuf;
 
@@ -19,12 +19,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!("cargo:rerun-if-changed={}", f.display());
     }
     let fds = protox::compile(&files, [&root])?;
+    // Every `bytes` field decodes into `bytes::Bytes`: decoding a tensor from a
+    // `Bytes` buffer shares it instead of copying the payload.
+    #[cfg(feature = "grpc")]
     tonic_prost_build::configure()
         .build_client(true)
         .build_server(true)
-        // Every `bytes` field decodes into `bytes::Bytes`: decoding a tensor from a
-        // `Bytes` buffer shares it instead of copying the payload.
         .bytes(".")
         .compile_fds(fds)?;
+    #[cfg(not(feature = "grpc"))]
+    prost_build::Config::new().bytes(["."]).compile_fds(fds)?;
     Ok(())
 }

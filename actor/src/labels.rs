@@ -1,4 +1,4 @@
-//! Description windows and their labels (paper §3.3, DESIGN §2).
+//! Description windows and their labels (paper §3.3, docs/ARCHITECTURE.md §2).
 //!
 //! Per env a ring of the last k+1 frames (RGB, depth, semantic) and actions is kept:
 //! one frame is written per step in place, nothing shifts. Every `label_stride`-th
@@ -19,7 +19,7 @@ use descrl_proto::v1::{LabelRequest, LabelResponse, LabelSlots, Segment, WindowM
 use descrl_rl::config::{DescrlSection, Variant};
 use descrl_rl::rollout::StepHook;
 use descrl_sim::graph::Action;
-use descrl_sim::obs::{Buffer, ObsSpec};
+use descrl_sim::obs::{names, Buffer, ObsSpec};
 use descrl_sim::oracle::lookahead;
 use descrl_sim::render::ViewMut;
 use descrl_sim::vec_env::VecEnv;
@@ -212,11 +212,11 @@ impl Labeler {
                 .position(|f| f.name == name)
                 .ok_or_else(|| anyhow::anyhow!("descrl: the observation has no `{name}` field (needed for the teacher's windows)"))
         };
-        let rgb = find("rgb")?;
+        let rgb = find(names::RGB)?;
         let fields = Fields {
             rgb,
-            depth: find("depth")?,
-            semantic: find("semantic")?,
+            depth: find(names::DEPTH)?,
+            semantic: find(names::SEMANTIC)?,
             resolution: spec.fields[rgb].shape[0],
         };
         let px = fields.resolution * fields.resolution;

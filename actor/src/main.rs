@@ -1,4 +1,4 @@
-//! `descrl-actor`: the rollout actor service (DESIGN §1).
+//! `descrl-actor`: the rollout actor service (docs/ARCHITECTURE.md §1).
 //!
 //! It registers with the learner (which hands it the run config), steps
 //! `actor.num_envs` embedded simulators with batched CPU inference on the newest

@@ -1,4 +1,4 @@
-//! `descrl-learner`: the learner service (DESIGN §1). It serves the `Learner` gRPC
+//! `descrl-learner`: the learner service (docs/ARCHITECTURE.md §1). It serves the `Learner` gRPC
 //! service and the run's iceoryx2 services, checks every segment, runs PPO + λ·CE
 //! updates, broadcasts weights, checkpoints, evaluates and exports metrics.
 //!

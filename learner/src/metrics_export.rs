@@ -1,4 +1,4 @@
-//! Prometheus metrics on `--metrics-addr` (DESIGN §6: names start with `descrl_` and
+//! Prometheus metrics on `--metrics-addr` (docs/ARCHITECTURE.md §6: names start with `descrl_` and
 //! carry units).
 
 use std::net::SocketAddr;

@@ -57,7 +57,7 @@ pub fn command(a: &PretrainArgs) -> anyhow::Result<()> {
     // PT trains from single steps. The SMT's weights do not depend on its memory
     // size, so a config with a longer memory is pretrained with memory 1 and its
     // weights start step 2 with the config's memory as they are.
-    if config.model.kind == "policy" {
+    if config.model.kind == descrl_rl::config::ModelKind::Policy {
         let policy = config.policy_config()?;
         if policy.memory.kind == descrl_model::memory::MemoryKind::Smt
             && policy.memory.memory_size > 1

@@ -13,19 +13,7 @@ use tch::{Device, Kind, Tensor};
 use crate::{ModelError, Result};
 
 /// Field names the networks read (the simulator's names).
-pub mod names {
-    pub const RGB: &str = "rgb";
-    pub const DEPTH: &str = "depth";
-    pub const SEMANTIC: &str = "semantic";
-    pub const SPECTROGRAM: &str = "spectrogram";
-    pub const POSE: &str = "pose";
-    pub const PREV_ACTION: &str = "prev_action";
-    pub const CATEGORY: &str = "category";
-    pub const INSTRUCTION: &str = "instruction";
-    pub const POINT_GOAL: &str = "point_goal";
-    pub const GOAL_CATEGORY: &str = "goal_category";
-    pub const IS_SILENT: &str = "is_silent";
-}
+pub use descrl_sim::obs::names;
 
 /// Named tensors sharing their leading (batch) dimensions.
 #[derive(Debug, Default)]

@@ -1,13 +1,16 @@
-//! The DescRL wire protocol, package `descrl.v1` (DESIGN §5).
+//! The DescRL wire protocol, package `descrl.v1` (docs/ARCHITECTURE.md §5).
 //!
 //! The `.proto` files under `proto/descrl/v1/` are the source of truth and document
 //! every field; this crate is the Rust code `prost` and `tonic` generate from them at
 //! build time (with `protox`, so no system `protoc` is needed), plus the
 //! [`PROTOCOL_VERSION`] both sides of a connection must agree on.
 //!
-//! It holds types only. Encoding observation buffers into [`v1::Tensor`]s, checking
-//! received messages against a spec, and moving messages over gRPC or shared memory
-//! live in `descrl-transport`.
+//! Besides the types: [`tensor`], the codec between observation buffers and
+//! [`v1::Tensor`]s, and [`spec`], what a run's segments must contain. Checking
+//! received messages against a spec and moving messages over gRPC or shared memory
+//! live in `descrl-transport`. Without the default `grpc` feature the crate has no
+//! tonic services, so a crate that only encodes and decodes (`descrl-rl`) does not
+//! pull in a network stack.
 
 /// Version of the messages and services below. Bump it on any change that an older
 /// peer would misread; the learner refuses actors whose version differs.
@@ -16,8 +19,11 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// Package `descrl.v1`: messages, `Learner`, `Teacher` and `Simulator` services.
 pub mod v1 {
     #![allow(clippy::large_enum_variant, clippy::doc_lazy_continuation)]
-    tonic::include_proto!("descrl.v1");
+    include!(concat!(env!("OUT_DIR"), "/descrl.v1.rs"));
 }
+
+pub mod spec;
+pub mod tensor;
 
 pub use v1::*;
 

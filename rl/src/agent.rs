@@ -29,7 +29,7 @@ use safetensors::tensor::{Dtype as StDtype, TensorView};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use crate::config::RunConfig;
+use crate::config::{ModelKind, RunConfig};
 
 /// Name of the GRU state in segments' `initial_state`: `[N, layers, hidden]` f32.
 pub const GRU_STATE: &str = "gru_h";
@@ -94,8 +94,8 @@ impl Agent {
     ) -> Result<Agent> {
         let vs = nn::VarStore::new(device);
         let root = vs.root();
-        let net = match config.model.kind.as_str() {
-            "mlp" => {
+        let net = match config.model.kind {
+            ModelKind::Mlp => {
                 let field = spec
                     .fields
                     .iter()
@@ -120,7 +120,7 @@ impl Agent {
                     critic: mlp(&(&root / "critic"), in_dim, &config.model.hidden, 1, 1.0),
                 }
             }
-            _ => {
+            ModelKind::Policy => {
                 let pc: PolicyConfig = config.policy_config().map_err(|e| AgentError::Config {
                     field: "model".into(),
                     reason: e.to_string(),

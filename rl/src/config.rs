@@ -33,6 +33,21 @@ pub enum ConfigError {
     Override { arg: String, reason: String },
 }
 
+/// toml's message for a value that does not deserialise ends in a line "in `KEY`";
+/// this puts the key first: "field `ppo.lr_schedule`: unknown variant `cosine`,
+/// expected `constant` or `linear`".
+fn field_error(message: &str) -> ConfigError {
+    let message = message.trim_end();
+    match message.rsplit_once("\nin `") {
+        Some((what, key)) if key.ends_with('`') => ConfigError::Parse(format!(
+            "field `{}`: {}",
+            &key[..key.len() - 1],
+            what.trim_end()
+        )),
+        _ => ConfigError::Parse(message.to_string()),
+    }
+}
+
 fn bad(field: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
     ConfigError::Value {
         field: field.to_string(),
@@ -99,7 +114,7 @@ pub struct EnvSection {
 pub struct ModelSection {
     /// `mlp` (vector observations, e.g. CartPole: separate actor and critic MLPs,
     /// tanh, orthogonal init as CleanRL) or `policy` (the DescRL navigation policy).
-    pub kind: String,
+    pub kind: ModelKind,
     /// Hidden widths of the MLPs (kind = mlp).
     pub hidden: Vec<i64>,
     /// Preset of the navigation policy (kind = policy): savi (= paper), av_nav, tiny.
@@ -131,7 +146,7 @@ pub struct PpoSection {
     /// `constant`, or `linear`: the entropy bonus's weight goes from `entropy_coef` at
     /// the start to `entropy_coef_final` at `run.total_env_steps` (explore early, act
     /// decisively late).
-    pub entropy_schedule: String,
+    pub entropy_schedule: Schedule,
     /// The entropy bonus's weight at `run.total_env_steps` (`entropy_schedule =
     /// "linear"`).
     pub entropy_coef_final: f32,
@@ -146,7 +161,7 @@ pub struct PpoSection {
     /// Adam learning rate at the start.
     pub lr: f64,
     /// `constant`, or `linear` (annealed to 0 at `run.total_env_steps`).
-    pub lr_schedule: String,
+    pub lr_schedule: Schedule,
     pub adam_eps: f64,
     /// Global gradient-norm clip; 0 turns it off.
     pub max_grad_norm: f64,
@@ -237,6 +252,39 @@ pub struct EvalSection {
     pub greedy: bool,
     /// Envs stepped together.
     pub num_envs: usize,
+}
+
+/// The agent network's kind (`model.kind`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// Separate actor and critic MLPs over one vector observation (CartPole).
+    #[default]
+    Mlp,
+    /// The DescRL navigation policy (`model.preset`, `model.policy`).
+    Policy,
+}
+
+/// How a weight changes over a run (`ppo.lr_schedule`, `ppo.entropy_schedule`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// The start value throughout.
+    #[default]
+    Constant,
+    /// Linear from the start value at step 0 to the end value at
+    /// `run.total_env_steps`.
+    Linear,
+}
+
+impl Schedule {
+    /// The value at `progress` (the share of the run done, in [0, 1]).
+    pub fn at(self, start: f64, end: f64, progress: f64) -> f64 {
+        match self {
+            Schedule::Constant => start,
+            Schedule::Linear => start + (end - start) * progress,
+        }
+    }
 }
 
 /// Which windows the teacher describes (paper §3.3).
@@ -330,7 +378,7 @@ impl Default for EnvSection {
 impl Default for ModelSection {
     fn default() -> Self {
         ModelSection {
-            kind: "mlp".into(),
+            kind: ModelKind::Mlp,
             hidden: vec![64, 64],
             preset: "tiny".into(),
             preset_overrides: toml::Table::new(),
@@ -350,13 +398,13 @@ impl Default for PpoSection {
             clip_value: true,
             value_coef: 0.5,
             entropy_coef: 0.01,
-            entropy_schedule: "constant".into(),
+            entropy_schedule: Schedule::Constant,
             entropy_coef_final: 0.0,
             ce_coef: 0.0,
             aux_coef: 0.1,
             goal_coef: 1.0,
             lr: 2.5e-4,
-            lr_schedule: "linear".into(),
+            lr_schedule: Schedule::Linear,
             adam_eps: 1e-5,
             max_grad_norm: 0.5,
             epochs: 4,
@@ -427,7 +475,7 @@ impl RunConfig {
         }
         let config: RunConfig = toml::Value::Table(value)
             .try_into()
-            .map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
+            .map_err(|e: toml::de::Error| field_error(&e.to_string()))?;
         config.validate()?;
         Ok(config)
     }
@@ -517,13 +565,6 @@ impl RunConfig {
                 Err(bad(field, v, "must be a finite number >= 0"))
             }
         };
-        let schedule = |field: &str, v: &str| {
-            if matches!(v, "constant" | "linear") {
-                Ok(())
-            } else {
-                Err(bad(field, v, "allowed are constant, linear"))
-            }
-        };
         unit("ppo.gamma", p.gamma)?;
         unit("ppo.gae_lambda", p.gae_lambda)?;
         if !(p.clip > 0.0 && p.clip < 1.0) {
@@ -532,14 +573,12 @@ impl RunConfig {
         non_negative("ppo.value_coef", p.value_coef)?;
         non_negative("ppo.entropy_coef", p.entropy_coef)?;
         non_negative("ppo.entropy_coef_final", p.entropy_coef_final)?;
-        schedule("ppo.entropy_schedule", &p.entropy_schedule)?;
         non_negative("ppo.ce_coef", p.ce_coef)?;
         non_negative("ppo.aux_coef", p.aux_coef)?;
         non_negative("ppo.goal_coef", p.goal_coef)?;
         if !(p.lr.is_finite() && p.lr > 0.0) {
             return Err(bad("ppo.lr", p.lr, "must be > 0"));
         }
-        schedule("ppo.lr_schedule", &p.lr_schedule)?;
         if !(p.adam_eps.is_finite() && p.adam_eps > 0.0) {
             return Err(bad("ppo.adam_eps", p.adam_eps, "must be > 0"));
         }
@@ -624,8 +663,8 @@ impl RunConfig {
         if self.run.total_env_steps == 0 {
             return Err(bad("run.total_env_steps", 0, "must be >= 1"));
         }
-        match self.model.kind.as_str() {
-            "mlp" => {
+        match self.model.kind {
+            ModelKind::Mlp => {
                 if self.model.hidden.is_empty() || self.model.hidden.iter().any(|&h| h < 1) {
                     return Err(bad(
                         "model.hidden",
@@ -634,7 +673,7 @@ impl RunConfig {
                     ));
                 }
             }
-            "policy" => {
+            ModelKind::Policy => {
                 if self.env.task == TaskKind::CartPole {
                     return Err(bad(
                         "model.kind",
@@ -646,7 +685,6 @@ impl RunConfig {
                 pc.validate()
                     .map_err(|e| bad("model.policy", "(see message)", &e.to_string()))?;
             }
-            other => return Err(bad("model.kind", other, "allowed are mlp, policy")),
         }
         self.model
             .device
@@ -700,7 +738,7 @@ impl RunConfig {
     /// Auxiliary tasks and the goal descriptor learn from privileged fields (the
     /// point goal, the goal category, the geodesic distance) or the spectrogram.
     fn validate_aux(&self) -> Result<(), ConfigError> {
-        if self.model.kind != "policy" {
+        if self.model.kind != ModelKind::Policy {
             return Ok(());
         }
         let pc = self.policy_config()?;
@@ -744,7 +782,7 @@ impl RunConfig {
             return Ok(());
         }
         let v = d.variant.name();
-        if self.model.kind != "policy" {
+        if self.model.kind != ModelKind::Policy {
             return Err(bad(
                 "descrl.variant",
                 v,
@@ -912,6 +950,23 @@ mod tests {
         ] {
             let m = RunConfig::from_toml(text).unwrap_err().to_string();
             assert!(m.contains(field), "{text}: {m}");
+        }
+    }
+
+    #[test]
+    fn a_closed_set_names_the_field_and_what_is_allowed_on_one_line() {
+        for (text, start) in [
+            (
+                "[ppo]\nlr_schedule = \"cosine\"\n",
+                "config: field `ppo.lr_schedule`: unknown variant `cosine`, expected `constant` or `linear`",
+            ),
+            (
+                "[model]\nkind = \"cnn\"\n",
+                "config: field `model.kind`: unknown variant `cnn`, expected `mlp` or `policy`",
+            ),
+        ] {
+            let m = RunConfig::from_toml(text).unwrap_err().to_string();
+            assert_eq!(m, start, "{text}");
         }
     }
 

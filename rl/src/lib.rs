@@ -1,4 +1,4 @@
-//! `descrl-rl`: what the DescRL actor and learner share (DESIGN §3: code two services
+//! `descrl-rl`: what the DescRL actor and learner share (docs/ARCHITECTURE.md §3: code two services
 //! need lives in a lower crate, once).
 //!
 //! - [`config`]: the run config (`configs/*.toml`), validated, with `--set` overrides.
@@ -19,11 +19,11 @@ pub mod pretrain;
 pub mod pretrain_set;
 pub mod rollout;
 
+use descrl_proto::spec::SegmentSpec;
 use descrl_sim::env::nav_spec;
 use descrl_sim::env::CartPoleEnv;
 use descrl_sim::obs::ObsSpec;
 use descrl_sim::task::TaskKind;
-use descrl_transport::SegmentSpec;
 
 pub use agent::Agent;
 pub use config::RunConfig;
@@ -57,7 +57,7 @@ pub fn segment_spec(config: &RunConfig, agent: &Agent) -> SegmentSpec {
         labels: agent
             .ad_dims()
             .filter(|_| config.ppo.ce_coef > 0.0)
-            .map(|(vocab, len)| descrl_transport::LabelSpec {
+            .map(|(vocab, len)| descrl_proto::spec::LabelSpec {
                 max_tokens: len as u32,
                 vocab_size: vocab as u32,
                 soft_top_k: (config.descrl.soft_top_k > 0).then_some(config.descrl.soft_top_k),

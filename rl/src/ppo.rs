@@ -11,9 +11,9 @@ use std::collections::BTreeMap;
 
 use descrl_model::aux_heads::AuxTask;
 use descrl_model::obs::{names, ObsTensors};
+use descrl_proto::tensor::{to_f32, to_u8, TensorError};
 use descrl_proto::v1::Segment;
 use descrl_sim::rng::{mix_seed, SimRng};
-use descrl_transport::tensor::{to_f32, to_u8, TensorError};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -21,7 +21,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::adam::{clip_grad_norm, zero_grad, Adam};
 use crate::agent::{Agent, AgentError};
-use crate::config::RunConfig;
+use crate::config::{RunConfig, Schedule};
 
 /// Why an update could not run.
 #[derive(Debug, thiserror::Error)]
@@ -137,14 +137,14 @@ fn approx_kl(log_r: &Tensor) -> f64 {
 fn wire_to_tch(t: &descrl_proto::v1::Tensor, field: &str, device: Device) -> Result<Tensor> {
     use descrl_sim::obs::DType;
     let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
-    let dtype = descrl_transport::tensor::dtype_from_proto(t.dtype)
+    let dtype = descrl_proto::tensor::dtype_from_proto(t.dtype)
         .ok_or_else(|| PpoError::Batch(format!("{field}: unknown dtype {}", t.dtype)))?;
     let kind = match dtype {
         DType::U8 => Kind::Uint8,
         DType::F32 => Kind::Float,
         DType::I64 => Kind::Int64,
     };
-    descrl_transport::tensor::check_byte_length(t, field)?;
+    descrl_proto::tensor::check_byte_length(t, field)?;
     Ok(Tensor::from_data_size(&t.bytes, &shape, kind).to_device(device))
 }
 
@@ -542,26 +542,26 @@ impl AuxTargets {
                 }
                 AuxTask::Progress => {
                     // 1 at the goal, 0 at the task's longest start distance or beyond.
-                    let d = field("geodesic_distance", task.name())?.view([t, b]);
+                    let d = field(names::GEODESIC_DISTANCE, task.name())?.view([t, b]);
                     let far = f64::from(config.env.task_config.max_geodesic_m.max(1e-3));
                     ((d / far).clamp(0.0, 1.0).neg() + 1.0, every.shallow_clone())
                 }
                 AuxTask::GoalLocation => (
-                    field("point_goal", task.name())?.shallow_clone(),
+                    field(names::POINT_GOAL, task.name())?.shallow_clone(),
                     every.shallow_clone(),
                 ),
                 AuxTask::GoalCategory => (
-                    field("goal_category", task.name())?.view([t, b]),
+                    field(names::GOAL_CATEGORY, task.name())?.view([t, b]),
                     every.shallow_clone(),
                 ),
             };
             heads.insert(task, entry);
         }
         let goal = if want_goal {
-            let silent = field("is_silent", "the goal descriptor")?.view([t, b]);
+            let silent = field(names::IS_SILENT, "the goal descriptor")?.view([t, b]);
             Some((
-                field("point_goal", "the goal descriptor")?.shallow_clone(),
-                field("goal_category", "the goal descriptor")?.view([t, b]),
+                field(names::POINT_GOAL, "the goal descriptor")?.shallow_clone(),
+                field(names::GOAL_CATEGORY, "the goal descriptor")?.view([t, b]),
                 silent.eq(0),
             ))
         } else {
@@ -606,26 +606,23 @@ impl Trainer {
         (self.counters.env_steps as f64 / self.config.run.total_env_steps.max(1) as f64).min(1.0)
     }
 
-    /// The learning rate of the next update.
+    /// The learning rate of the next update (`ppo.lr_schedule`: linear goes to 0).
     pub fn lr(&self) -> f64 {
         let p = &self.config.ppo;
-        match p.lr_schedule.as_str() {
-            "linear" => p.lr * (1.0 - self.progress()),
-            _ => p.lr,
+        match p.lr_schedule {
+            Schedule::Constant => p.lr,
+            Schedule::Linear => p.lr * (1.0 - self.progress()),
         }
     }
 
     /// The entropy bonus's weight in the next update.
     pub fn entropy_coef(&self) -> f64 {
         let p = &self.config.ppo;
-        match p.entropy_schedule.as_str() {
-            "linear" => {
-                f64::from(p.entropy_coef)
-                    + (f64::from(p.entropy_coef_final) - f64::from(p.entropy_coef))
-                        * self.progress()
-            }
-            _ => f64::from(p.entropy_coef),
-        }
+        p.entropy_schedule.at(
+            f64::from(p.entropy_coef),
+            f64::from(p.entropy_coef_final),
+            self.progress(),
+        )
     }
 
     /// The forward pass over some of the batch's units (env sequences for a recurrent
@@ -994,8 +991,8 @@ mod tests {
 mod update_tests {
     use super::*;
     use crate::{obs_spec, RunConfig};
+    use descrl_proto::tensor::{from_f32, from_i64, from_u8};
     use descrl_proto::v1::{NamedTensor, Segment};
-    use descrl_transport::tensor::{from_f32, from_i64, from_u8};
 
     const BANDIT_T: usize = 64;
     const BANDIT_N: usize = 2;
@@ -1004,7 +1001,7 @@ mod update_tests {
     fn bandit_trainer(decoupled: bool) -> Trainer {
         let mut config = RunConfig::default();
         config.ppo.lr = 3e-3;
-        config.ppo.lr_schedule = "constant".into();
+        config.ppo.lr_schedule = Schedule::Constant;
         config.ppo.entropy_coef = 0.0;
         config.ppo.decoupled = decoupled;
         config.actor.segment_steps = BANDIT_T as u32;
@@ -1019,7 +1016,7 @@ mod update_tests {
         tr.config.run.total_env_steps = 1000;
         tr.config.ppo.entropy_coef = 0.02;
         assert_eq!(tr.entropy_coef(), f64::from(0.02f32));
-        tr.config.ppo.entropy_schedule = "linear".into();
+        tr.config.ppo.entropy_schedule = Schedule::Linear;
         tr.config.ppo.entropy_coef_final = 0.004;
         let at = |tr: &mut Trainer, steps: u64| {
             tr.counters.env_steps = steps;

@@ -1,4 +1,4 @@
-//! The step-1 (PT) dataset on disk (paper §3.3, "Step 1"; DESIGN §2): oracle episodes
+//! The step-1 (PT) dataset on disk (paper §3.3, "Step 1"; docs/ARCHITECTURE.md §2): oracle episodes
 //! from random starts to random goals, and for every labelled step the agent's
 //! observation with the ADGenerator's description of its window.
 //!

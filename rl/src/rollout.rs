@@ -9,11 +9,11 @@
 //! for envs whose episode ended on the step before.
 
 use descrl_model::obs::ObsTensors;
+use descrl_proto::tensor::{from_bool, from_f32, from_i64, from_u8, TensorError};
 use descrl_proto::v1::{EpisodeSummary, NamedTensor, Segment};
 use descrl_sim::obs::{Buffer, ObsBatch, ObsSpec};
 use descrl_sim::rng::SimRng;
 use descrl_sim::vec_env::VecEnv;
-use descrl_transport::tensor::{from_bool, from_f32, from_i64, from_u8, TensorError};
 use rand::{Rng, SeedableRng};
 use tch::{Device, Kind, Tensor};
 

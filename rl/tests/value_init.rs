@@ -40,7 +40,7 @@ fn values_on_rollout(config: &RunConfig, agent: &Agent) -> (f64, f64) {
     .unwrap();
     let mut c = Collector::new(env, 16, 3, agent);
     let seg = c.collect(agent, 1, 1).unwrap();
-    let v = descrl_transport::tensor::to_f32(seg.values.as_ref().unwrap(), "values").unwrap();
+    let v = descrl_proto::tensor::to_f32(seg.values.as_ref().unwrap(), "values").unwrap();
     let mean = v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64;
     let max = v.iter().map(|x| f64::from(x.abs())).fold(0.0, f64::max);
     (mean, max)

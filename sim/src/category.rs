@@ -1,7 +1,7 @@
 //! Object categories and room types.
 //!
 //! The 21 object categories are SoundSpaces' semantic audio-visual navigation set
-//! (DESIGN §2), in its order; a category's semantic id is its index + 1 (0 is
+//! (docs/ARCHITECTURE.md §2), in its order; a category's semantic id is its index + 1 (0 is
 //! background). Room types are the seven of the embedded houses. Both parse from
 //! their snake_case names with a clear error for an unknown one.
 

@@ -15,7 +15,7 @@ use crate::category::{Category, NUM_CATEGORIES};
 use crate::episode::Episode;
 use crate::graph::{Action, AgentState, NUM_ACTIONS};
 use crate::metrics::{self, EpisodeMetrics};
-use crate::obs::{DType, FieldSpec, ObsChunk, ObsSpec};
+use crate::obs::{names, DType, FieldSpec, ObsChunk, ObsSpec};
 use crate::oracle;
 use crate::render::ViewMut;
 use crate::scene::{GoalDistances, Scene};
@@ -51,14 +51,14 @@ pub fn nav_spec(task: TaskKind, obs: &ObsConfig, config: &TaskConfig) -> ObsSpec
     let mut fields = obs.sensors.fields(task);
     fields.extend([
         FieldSpec::new(
-            "pose",
+            names::POSE,
             &[4],
             DType::F32,
             false,
             "x (right, m), y (forward, m), heading (rad), t (steps), relative to the start (SMT)",
         ),
         FieldSpec::new(
-            "prev_action",
+            names::PREV_ACTION,
             &[1],
             DType::I64,
             false,
@@ -67,7 +67,7 @@ pub fn nav_spec(task: TaskKind, obs: &ObsConfig, config: &TaskConfig) -> ObsSpec
     ]);
     if task == TaskKind::ObjNav {
         fields.push(FieldSpec::new(
-            "category",
+            names::CATEGORY,
             &[NUM_CATEGORIES],
             DType::F32,
             false,
@@ -76,7 +76,7 @@ pub fn nav_spec(task: TaskKind, obs: &ObsConfig, config: &TaskConfig) -> ObsSpec
     }
     if task == TaskKind::Vln {
         fields.push(FieldSpec::new(
-            "instruction",
+            names::INSTRUCTION,
             &[config.instruction_len],
             DType::I64,
             false,
@@ -86,35 +86,35 @@ pub fn nav_spec(task: TaskKind, obs: &ObsConfig, config: &TaskConfig) -> ObsSpec
     if obs.privileged {
         fields.extend([
             FieldSpec::new(
-                "point_goal",
+                names::POINT_GOAL,
                 &[2],
                 DType::F32,
                 true,
                 "goal location in the agent frame: x right, y forward, metres",
             ),
             FieldSpec::new(
-                "goal_category",
+                names::GOAL_CATEGORY,
                 &[1],
                 DType::I64,
                 true,
                 "goal category index 0..21, or -1 (VLN)",
             ),
             FieldSpec::new(
-                "geodesic_distance",
+                names::GEODESIC_DISTANCE,
                 &[1],
                 DType::F32,
                 true,
                 "geodesic distance to the nearest goal node, metres",
             ),
             FieldSpec::new(
-                "oracle_action",
+                names::ORACLE_ACTION,
                 &[1],
                 DType::I64,
                 true,
                 "the shortest-path oracle's action",
             ),
             FieldSpec::new(
-                "is_silent",
+                names::IS_SILENT,
                 &[1],
                 DType::U8,
                 true,
@@ -146,19 +146,19 @@ pub(crate) struct NavLayout {
 impl NavLayout {
     pub(crate) fn of(spec: &ObsSpec) -> NavLayout {
         NavLayout {
-            rgb: spec.index("rgb"),
-            depth: spec.index("depth"),
-            semantic: spec.index("semantic"),
-            spectrogram: spec.index("spectrogram"),
-            pose: spec.index("pose"),
-            prev_action: spec.index("prev_action"),
-            category: spec.index("category"),
-            instruction: spec.index("instruction"),
-            point_goal: spec.index("point_goal"),
-            goal_category: spec.index("goal_category"),
-            geodesic: spec.index("geodesic_distance"),
-            oracle_action: spec.index("oracle_action"),
-            is_silent: spec.index("is_silent"),
+            rgb: spec.index(names::RGB),
+            depth: spec.index(names::DEPTH),
+            semantic: spec.index(names::SEMANTIC),
+            spectrogram: spec.index(names::SPECTROGRAM),
+            pose: spec.index(names::POSE),
+            prev_action: spec.index(names::PREV_ACTION),
+            category: spec.index(names::CATEGORY),
+            instruction: spec.index(names::INSTRUCTION),
+            point_goal: spec.index(names::POINT_GOAL),
+            goal_category: spec.index(names::GOAL_CATEGORY),
+            geodesic: spec.index(names::GEODESIC_DISTANCE),
+            oracle_action: spec.index(names::ORACLE_ACTION),
+            is_silent: spec.index(names::IS_SILENT),
         }
     }
 }
@@ -521,7 +521,7 @@ impl CartPoleEnv {
     pub fn spec() -> ObsSpec {
         ObsSpec {
             fields: vec![FieldSpec::new(
-                "state",
+                names::STATE,
                 &[4],
                 DType::F32,
                 false,

@@ -1,4 +1,4 @@
-//! Top-down map pictures of a house with a trajectory drawn on it (DESIGN §4.9).
+//! Top-down map pictures of a house with a trajectory drawn on it (docs/ARCHITECTURE.md §4.9).
 //!
 //! [`render_map`] draws a scene as a floor plan a person reads at a glance: rooms in
 //! a pastel colour per room type with their name and id, walls as dark lines on the

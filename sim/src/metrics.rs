@@ -1,4 +1,4 @@
-//! Navigation metrics, exactly as DESIGN §2 defines them, per episode and aggregated.
+//! Navigation metrics, exactly as docs/ARCHITECTURE.md §2 defines them, per episode and aggregated.
 //!
 //! - SR: success rate, the mean of `S`.
 //! - SPL = S·d0/max(d0, L), `d0` the start's geodesic distance to the goal, `L` the

@@ -12,6 +12,26 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Result, SimError};
 
+/// The field names of the simulator's specs: every crate that reads a field by name
+/// uses these.
+pub mod names {
+    pub const RGB: &str = "rgb";
+    pub const DEPTH: &str = "depth";
+    pub const SEMANTIC: &str = "semantic";
+    pub const SPECTROGRAM: &str = "spectrogram";
+    pub const POSE: &str = "pose";
+    pub const PREV_ACTION: &str = "prev_action";
+    pub const CATEGORY: &str = "category";
+    pub const INSTRUCTION: &str = "instruction";
+    pub const POINT_GOAL: &str = "point_goal";
+    pub const GOAL_CATEGORY: &str = "goal_category";
+    pub const GEODESIC_DISTANCE: &str = "geodesic_distance";
+    pub const ORACLE_ACTION: &str = "oracle_action";
+    pub const IS_SILENT: &str = "is_silent";
+    /// CartPole's four state variables.
+    pub const STATE: &str = "state";
+}
+
 /// Element type of a field.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use crate::audio::{AudioCacheStats, AudioCaches, AudioConfig, SceneAudio, SoundSource};
 use crate::episode::Episode;
 use crate::graph::AgentState;
-use crate::obs::{DType, FieldSpec};
+use crate::obs::{names, DType, FieldSpec};
 use crate::render::{CameraConfig, Renderer, ViewCache, ViewMut};
 use crate::scene::Scene;
 use crate::task::TaskKind;
@@ -64,10 +64,10 @@ impl SensorConfig {
             .filter(|s| !s.is_empty() && *s != "none")
         {
             match name {
-                "rgb" => config.rgb = true,
-                "depth" => config.depth = true,
-                "semantic" => config.semantic = true,
-                "spectrogram" => config.spectrogram = true,
+                names::RGB => config.rgb = true,
+                names::DEPTH => config.depth = true,
+                names::SEMANTIC => config.semantic = true,
+                names::SPECTROGRAM => config.spectrogram = true,
                 other => {
                     return Err(SimError::UnknownName {
                         kind: "sensor",
@@ -83,10 +83,10 @@ impl SensorConfig {
     /// The sensors switched on, by name.
     pub fn names(&self) -> Vec<&'static str> {
         [
-            (self.rgb, "rgb"),
-            (self.depth, "depth"),
-            (self.semantic, "semantic"),
-            (self.spectrogram, "spectrogram"),
+            (self.rgb, names::RGB),
+            (self.depth, names::DEPTH),
+            (self.semantic, names::SEMANTIC),
+            (self.spectrogram, names::SPECTROGRAM),
         ]
         .into_iter()
         .filter_map(|(on, name)| on.then_some(name))
@@ -114,7 +114,7 @@ impl SensorConfig {
         let mut fields = Vec::new();
         if self.rgb {
             fields.push(FieldSpec::new(
-                "rgb",
+                names::RGB,
                 &[r, r, 3],
                 DType::U8,
                 false,
@@ -123,7 +123,7 @@ impl SensorConfig {
         }
         if self.depth {
             fields.push(FieldSpec::new(
-                "depth",
+                names::DEPTH,
                 &[r, r, 1],
                 DType::F32,
                 false,
@@ -132,7 +132,7 @@ impl SensorConfig {
         }
         if self.semantic {
             fields.push(FieldSpec::new(
-                "semantic",
+                names::SEMANTIC,
                 &[r, r],
                 DType::U8,
                 true,
@@ -141,7 +141,7 @@ impl SensorConfig {
         }
         if self.spectrogram && task.is_audio() {
             fields.push(FieldSpec::new(
-                "spectrogram",
+                names::SPECTROGRAM,
                 &[2, 65, 26],
                 DType::F32,
                 false,

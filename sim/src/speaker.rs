@@ -1,4 +1,4 @@
-//! The speaker dataset for phase 1 (DESIGN §4.6), and the instruction vocabulary.
+//! The speaker dataset for phase 1 (docs/ARCHITECTURE.md §4.6), and the instruction vocabulary.
 //!
 //! A sample is a shortest-path episode (random start state, a goal node that is a
 //! view point of a random object or a random node, the oracle's path between them)

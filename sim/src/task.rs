@@ -1,5 +1,5 @@
 //! The tasks: what the goal is, how reward is paid, when an episode ends, what counts
-//! as success (DESIGN §2).
+//! as success (docs/ARCHITECTURE.md §2).
 //!
 //! | task | goal | reward | success |
 //! |---|---|---|---|

@@ -1,4 +1,4 @@
-//! The DescRL teacher (DESIGN §1, §3): labels observation windows with action
+//! The DescRL teacher (docs/ARCHITECTURE.md §1, §3): labels observation windows with action
 //! descriptions for the ADPredictor's auxiliary loss (paper §3.3, `L_RL + λ·L_CE`).
 //!
 //! - [`generator`]: the ADGenerator's phase-1 training on the simulator's speaker

@@ -305,11 +305,7 @@ fn build_dataset(a: &DatasetArgs) -> anyhow::Result<()> {
     use descrl_teacher::pretrain_data::{build, BuildOptions};
     let config = descrl_rl::RunConfig::load(&a.config, &a.overrides)
         .with_context(|| format!("config {}", a.config.display()))?;
-    let split = match a.split.as_str() {
-        "val" => descrl_sim::split::Split::Val,
-        "test" => descrl_sim::split::Split::Test,
-        _ => descrl_sim::split::Split::Train,
-    };
+    let split = descrl_sim::split::Split::from_name(&a.split)?;
     let device = device(&a.device)?;
     tch::set_num_threads(a.threads.max(1));
     let options = BuildOptions {

@@ -21,7 +21,7 @@ use descrl_proto::v1::WindowMode;
 use descrl_rl::config::Variant;
 use descrl_rl::pretrain_set::{self, BuildSpec, Manifest, Shard, ShardInfo};
 use descrl_rl::RunConfig;
-use descrl_sim::obs::{Buffer, DType, FieldSpec};
+use descrl_sim::obs::{names, Buffer, DType, FieldSpec};
 use descrl_sim::rng::{mix_seed, SimRng};
 use descrl_sim::split::Split;
 use descrl_sim::vec_env::VecEnv;
@@ -158,7 +158,7 @@ fn layout(config: &RunConfig) -> anyhow::Result<Layout> {
                 )
             })
     };
-    let rgb = find("rgb", DType::U8)?;
+    let rgb = find(names::RGB, DType::U8)?;
     let resolution = spec.fields[rgb].shape[0];
     Ok(Layout {
         stored: spec
@@ -169,8 +169,8 @@ fn layout(config: &RunConfig) -> anyhow::Result<Layout> {
             .map(|(i, f)| (i, f.clone()))
             .collect(),
         rgb,
-        depth: find("depth", DType::F32)?,
-        semantic: find("semantic", DType::U8)?,
+        depth: find(names::DEPTH, DType::F32)?,
+        semantic: find(names::SEMANTIC, DType::U8)?,
         resolution,
     })
 }

@@ -10,7 +10,7 @@
 //! ```
 //!
 //! and stacks the ears channels-last (65 × 26 × 2). Here the output is channels-first,
-//! 2 × 65 × 26 (DESIGN §2: observations are channels-first), index
+//! 2 × 65 × 26 (docs/ARCHITECTURE.md §2: observations are channels-first), index
 //! `ear·65·26 + freq·26 + time`, ear 0 = left.
 //!
 //! The details that make it exact:

@@ -1,5 +1,5 @@
 //! The phase-1 data: the simulator's speaker dataset (oracle paths with R2R-style
-//! instructions, DESIGN §4.6) with each state's frame rendered — RGB, depth and the
+//! instructions, docs/ARCHITECTURE.md §4.6) with each state's frame rendered — RGB, depth and the
 //! semantic image — and the action taken after it, as the ADGenerator reads them.
 //!
 //! Samples keep only states, actions and tokens; frames are rendered (as the

@@ -1,4 +1,4 @@
-//! `descrl-teacher serve`: the `Teacher` gRPC service (DESIGN §1), and the same
+//! `descrl-teacher serve`: the `Teacher` gRPC service (docs/ARCHITECTURE.md §1), and the same
 //! `Label` exchange over iceoryx2 for actors on its host ([`shm`]). Windows from any
 //! number of actors are checked ([`window`]), batched onto one backend ([`batcher`]:
 //! max batch, max delay, bounded queue, a cache keyed by window content) and answered

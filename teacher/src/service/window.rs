@@ -6,6 +6,7 @@
 
 use descrl_model::ad_generator::FrameWindow;
 use descrl_proto::v1::{Dtype, NamedTensor, ObservationWindow, Tensor as PbTensor, WindowMode};
+use descrl_sim::obs::names;
 use descrl_transport::tensor;
 use tch::{Device, Tensor};
 
@@ -148,7 +149,7 @@ fn check(
 
 /// Checks `w` against `spec` and unpacks it.
 pub fn decode(w: &ObservationWindow, spec: WindowSpec) -> Result<Window, String> {
-    let rgb = field(&w.frames, "rgb")?;
+    let rgb = field(&w.frames, names::RGB)?;
     let n = rgb.shape.first().copied().unwrap_or(0) as usize;
     if n == 0 || n > spec.max_frames {
         return Err(format!(
@@ -165,7 +166,7 @@ pub fn decode(w: &ObservationWindow, spec: WindowSpec) -> Result<Window, String>
         &[vec![w_, r, r, 3]],
         &format!("u8 [{n}, {res}, {res}, 3]"),
     )?;
-    let depth = field(&w.frames, "depth")?;
+    let depth = field(&w.frames, names::DEPTH)?;
     check(
         depth,
         "window.frames.depth",
@@ -173,7 +174,7 @@ pub fn decode(w: &ObservationWindow, spec: WindowSpec) -> Result<Window, String>
         &[vec![w_, r, r, 1], vec![w_, r, r]],
         &format!("f32 [{n}, {res}, {res}, 1] (as many frames as rgb)"),
     )?;
-    let semantic = field(&w.frames, "semantic")?;
+    let semantic = field(&w.frames, names::SEMANTIC)?;
     check(
         semantic,
         "window.frames.semantic",

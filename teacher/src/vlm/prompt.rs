@@ -4,7 +4,7 @@
 //!
 //! The prompts ask for one R2R-style sentence and give one in the speaker dataset's
 //! wording, so that the answer's words fall in the project vocabulary (which is that
-//! dataset's, DESIGN §4.6). The paper's own prompts are in its supplementary material,
+//! dataset's, docs/ARCHITECTURE.md §4.6). The paper's own prompts are in its supplementary material,
 //! which is not at hand; these follow its description.
 
 use std::fmt::Write;

@@ -62,7 +62,7 @@ pub struct ObjectInView {
 }
 
 /// What is true of one frame, for the `scene-text` input mode: the privileged facts a
-/// simulator knows (the speaker dataset's kind of facts, DESIGN §4.6).
+/// simulator knows (the speaker dataset's kind of facts, docs/ARCHITECTURE.md §4.6).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SceneFacts {
     /// The room the agent is in, if known.

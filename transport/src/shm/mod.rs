@@ -150,6 +150,15 @@ pub fn check_shm_space(dir: &str, need: u64) -> Result<(), TransportError> {
     Ok(())
 }
 
+/// Sets iceoryx2's own log level to errors only, once, before its first call.
+/// iceoryx2 warns on stderr that it runs without a config file, and that is the
+/// intended set-up; `IOX2_LOG_LEVEL` still overrides. Every entry point of this
+/// module that reaches iceoryx2 calls it first.
+fn quiet_iceoryx2() {
+    static QUIET: std::sync::Once = std::sync::Once::new();
+    QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
+}
+
 /// Creates this process's iceoryx2 node and removes what dead nodes left behind.
 pub fn open_node(name: &str) -> Result<Node<ipc::Service>, TransportError> {
     open_node_of(name)
@@ -158,10 +167,7 @@ pub fn open_node(name: &str) -> Result<Node<ipc::Service>, TransportError> {
 /// [`open_node`] for a chosen service variant: `ipc_threadsafe` where samples are
 /// dropped on another thread than the one that received them.
 pub(crate) fn open_node_of<S: Service>(name: &str) -> Result<Node<S>, TransportError> {
-    // iceoryx2 warns on stderr that it runs without a config file; that is the
-    // intended set-up. `IOX2_LOG_LEVEL` still overrides.
-    static QUIET: std::sync::Once = std::sync::Once::new();
-    QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
+    quiet_iceoryx2();
     let node_name = NodeName::new(name).map_err(|e| shm_err(format!("node name `{name}`"), e))?;
     let node = NodeBuilder::new()
         .name(&node_name)
@@ -184,6 +190,7 @@ pub(crate) fn open_node_of<S: Service>(name: &str) -> Result<Node<S>, TransportE
 pub fn cleanup_dead_nodes() -> Result<(u64, u64), TransportError> {
     let mut cleaned = 0;
     let mut failed = 0;
+    quiet_iceoryx2();
     Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::<ipc::Service>::Dead(view) = state {
             match view.try_remove_stale_resources() {
@@ -201,6 +208,7 @@ pub fn cleanup_dead_nodes() -> Result<(u64, u64), TransportError> {
 pub fn dead_nodes() -> Result<Vec<String>, TransportError> {
     use iceoryx2::node::NodeView;
     let mut names = Vec::new();
+    quiet_iceoryx2();
     Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::<ipc::Service>::Dead(view) = &state {
             let name = view

@@ -4,11 +4,11 @@
 //! A [`Tensor`] is `{dtype, shape, bytes}` with the elements little-endian and
 //! row-major. This module only converts; it trusts nothing it decodes beyond what it
 //! checks itself (dtype and byte length). Checking a received tensor against what a
-//! spec expects (shape, finite values) is [`crate::validate`]'s job.
+//! spec expects (shape, finite values) is `descrl_transport::validate`'s job.
 
+use crate::v1::{Dtype, NamedTensor, Tensor};
 use bytes::Bytes;
-use descrl_proto::v1::{Dtype, NamedTensor, Tensor};
-use descrl_sim::obs::{Buffer, DType, ObsBatch};
+use descrl_sim::obs::{names, Buffer, DType, ObsBatch};
 
 /// Why a tensor could not be built or read.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -327,18 +327,18 @@ pub fn observation_window(
     depth: &[f32],
     semantic: &[u8],
     actions: &[i64],
-    mode: descrl_proto::v1::WindowMode,
-) -> Result<descrl_proto::v1::ObservationWindow, TensorError> {
+    mode: crate::v1::WindowMode,
+) -> Result<crate::v1::ObservationWindow, TensorError> {
     let (n, r) = (actions.len(), resolution);
     let named = |name: &str, t| NamedTensor {
         name: name.into(),
         tensor: Some(t),
     };
-    Ok(descrl_proto::v1::ObservationWindow {
+    Ok(crate::v1::ObservationWindow {
         frames: vec![
-            named("rgb", from_u8(&[n, r, r, 3], rgb)?),
-            named("depth", from_f32(&[n, r, r, 1], depth)?),
-            named("semantic", from_u8(&[n, r, r], semantic)?),
+            named(names::RGB, from_u8(&[n, r, r, 3], rgb)?),
+            named(names::DEPTH, from_f32(&[n, r, r, 1], depth)?),
+            named(names::SEMANTIC, from_u8(&[n, r, r], semantic)?),
         ],
         actions: Some(from_i64(&[n], actions)?),
         mode: mode as i32,

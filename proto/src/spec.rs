@@ -2,9 +2,9 @@
 //! spec's conversion to and from its wire form.
 //!
 //! The learner builds one `SegmentSpec` from its run config at start-up and checks
-//! every segment against it ([`crate::validate`]), whichever transport it came over.
+//! every segment against it (`descrl_transport::validate`), whichever transport it came over.
 
-use descrl_proto::v1;
+use crate::v1;
 use descrl_sim::obs::{FieldSpec, ObsSpec};
 
 use crate::tensor::{dtype_from_proto, dtype_name, dtype_to_proto};
