@@ -607,6 +607,9 @@ impl Trainer {
     }
 
     /// The learning rate of the next update (`ppo.lr_schedule`: linear goes to 0).
+    /// Not `Schedule::at(lr, 0, x)`: `lr * (1 - x)` rounds differently from
+    /// `lr + (0 - lr) * x`, and every run with a linear rate (CartPole's) would change
+    /// weights (`scripts/same-weights.sh` shows it).
     pub fn lr(&self) -> f64 {
         let p = &self.config.ppo;
         match p.lr_schedule {
