@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Behaviour check for a reshaping: two learner binaries (before and after a change)
 # train the same seed synchronously (`descrl-learner sync`) and must end with the same
-# weights, bit for bit: 20 CartPole updates and 5 SAVNav-tiny updates (the SMT network
-# of configs/savnav-tiny.toml). Prints one line per config and exits non-zero on any
-# difference.
+# weights, bit for bit: 20 CartPole updates (the MLP, minibatches of single steps), 5
+# SAVNav-tiny updates of configs/savnav-tiny.toml's GRU (minibatches of env sequences),
+# and 5 of the SMT over 16 steps with SAVi's goal descriptor and two auxiliary heads
+# (their losses, the cached memory as start state). Prints one line per check and exits
+# non-zero on any difference. The λ·CE path needs a teacher, which `sync` does not run.
 #
 #   scripts/same-weights.sh OLD_LEARNER NEW_LEARNER
 #
@@ -26,28 +28,34 @@ scratch="$(mktemp -d)"
 trap 'rm -rf "$scratch"' EXIT
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
-# config, updates, env steps per update
+# config, updates, env steps per update, overrides
+smt=(--set 'model.preset_overrides.memory.kind="smt"' --set model.preset_overrides.memory.memory_size=16
+  --set model.preset_overrides.goal_descriptor.enabled=true
+  --set 'model.preset_overrides.aux.tasks=["next_action","progress"]')
 checks=(
-  "configs/cartpole.toml 20 512"
-  "configs/savnav-tiny.toml 5 1024"
+  "configs/cartpole.toml 20 512 plain"
+  "configs/savnav-tiny.toml 5 1024 plain"
+  "configs/savnav-tiny.toml 5 1024 smt"
 )
 status=0
 for c in "${checks[@]}"; do
-  read -r config updates per <<<"$c"
+  read -r config updates per extra <<<"$c"
   steps=$((updates * per))
+  sets=()
+  [[ "$extra" == smt ]] && sets=("${smt[@]}")
   hashes=()
   for b in "$old" "$new"; do
-    dir="$scratch/$(basename "$config" .toml)-$([[ "$b" == "$old" ]] && echo old || echo new)"
+    dir="$scratch/$(basename "$config" .toml)-$extra-$([[ "$b" == "$old" ]] && echo old || echo new)"
     "$b" sync --config "$config" --run-dir "$dir" --seed 7 --total-env-steps "$steps" \
-      --set eval.every=0 --set eval.episodes=1 --progress-every-s 3600 \
+      --set eval.every=0 --set eval.episodes=1 --progress-every-s 3600 "${sets[@]}" \
       > "$dir.log" 2>&1 || { echo "$b on $config failed:"; tail -5 "$dir.log"; exit 1; }
     last="$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)"
     hashes+=("$(sha256sum "$last/model.safetensors" | cut -c1-16) $(basename "$last")")
   done
   if [[ "${hashes[0]}" == "${hashes[1]}" ]]; then
-    echo "same    $config: $updates updates, weights ${hashes[0]}"
+    echo "same    $config ($extra): $updates updates, weights ${hashes[0]}"
   else
-    echo "DIFFER  $config: old ${hashes[0]}, new ${hashes[1]}"
+    echo "DIFFER  $config ($extra): old ${hashes[0]}, new ${hashes[1]}"
     status=1
   fi
 done

@@ -193,6 +193,41 @@ pub struct Labeler {
     last_step: Option<Instant>,
 }
 
+/// Soft targets as (K', ids `[n·K']`, probabilities `[n·K']`).
+type SoftRows = (usize, Vec<i64>, Vec<f32>);
+
+/// A teacher's soft targets `[n, K']` (K' ≤ K) as (K', ids, probabilities); None
+/// when absent or malformed (the hard targets then count one-hot), Err when an id lies
+/// outside the ADPredictor's vocabulary (the label fails).
+fn parse_soft(
+    soft: Option<descrl_proto::v1::SoftTargets>,
+    n_tokens: usize,
+    vocab: i64,
+) -> Result<Option<SoftRows>, &'static str> {
+    let Some(st) = soft else {
+        return Ok(None);
+    };
+    let ids = st
+        .ids
+        .as_ref()
+        .and_then(|t| to_i64(t, "soft_targets.ids").ok());
+    let probs = st
+        .probs
+        .as_ref()
+        .and_then(|t| to_f32(t, "soft_targets.probs").ok());
+    match (ids, probs) {
+        (Some(i), Some(p))
+            if !i.is_empty() && i.len() == p.len() && i.len() % n_tokens.max(1) == 0 =>
+        {
+            if i.iter().any(|&t| t < 0 || t >= vocab) {
+                return Err("a soft-target id outside the ADPredictor's vocabulary");
+            }
+            Ok(Some((i.len() / n_tokens.max(1), i, p)))
+        }
+        _ => Ok(None),
+    }
+}
+
 impl Labeler {
     /// For an actor stepping `num_envs` envs with observations `spec`, T = `steps`,
     /// an ADPredictor of `max_len` tokens over `vocab` words.
@@ -357,33 +392,12 @@ impl Labeler {
             return;
         }
         let (l, k) = (self.max_len, self.soft_k);
-        // Soft targets [n, K'] (K' ≤ K); ids outside the vocabulary fail the label.
-        let soft = match soft.filter(|_| k > 0) {
-            Some(st) => {
-                let ids = st
-                    .ids
-                    .as_ref()
-                    .and_then(|t| to_i64(t, "soft_targets.ids").ok());
-                let probs = st
-                    .probs
-                    .as_ref()
-                    .and_then(|t| to_f32(t, "soft_targets.probs").ok());
-                match (ids, probs) {
-                    (Some(i), Some(p))
-                        if !i.is_empty()
-                            && i.len() == p.len()
-                            && i.len() % tokens.len().max(1) == 0 =>
-                    {
-                        if i.iter().any(|&t| t < 0 || t >= self.vocab) {
-                            self.fail("a soft-target id outside the ADPredictor's vocabulary");
-                            return;
-                        }
-                        Some((i.len() / tokens.len().max(1), i, p))
-                    }
-                    _ => None,
-                }
+        let soft = match parse_soft(soft.filter(|_| k > 0), tokens.len(), self.vocab) {
+            Ok(soft) => soft,
+            Err(why) => {
+                self.fail(why);
+                return;
             }
-            None => None,
         };
         let Some(slots) = self.slots.get_mut(&seg) else {
             return;

@@ -79,13 +79,7 @@ pub fn load(c: &ConfigSeed) -> Result<(RunConfig, Agent)> {
         .collect();
     let config = RunConfig::load(&repo_root().join(c.file), &overrides)
         .with_context(|| format!("config {}", c.name))?;
-    let spec = descrl_rl::obs_spec(&config);
-    let agent = Agent::new(
-        &config,
-        &spec,
-        descrl_rl::num_actions(&config),
-        tch::Device::Cpu,
-    )?;
+    let agent = Agent::for_run(&config, tch::Device::Cpu)?;
     Ok((config, agent))
 }
 

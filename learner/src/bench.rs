@@ -54,7 +54,7 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(stride >= 1, "--label-stride must be >= 1");
     tch::set_num_threads(config.learner.torch_threads);
     tch::manual_seed(config.run.seed as i64);
-    let mut agent = crate::progress::new_agent(&config)?;
+    let mut agent = crate::run_dir::new_agent(&config)?;
     if let Some(dir) = &config.run.init_from {
         descrl_rl::pretrain::init_from(&mut agent, std::path::Path::new(dir))?;
     }
@@ -109,28 +109,38 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
     if args.json {
         println!("{out}");
     } else {
-        println!(
-            "update of {steps} steps ({labelled} labelled, {:.0} % silent), {} epochs x {} minibatches, {} threads: median {:.3} s ({:.0} samples/s, {:.0} sample passes/s); f32 matmul 1024^3: {peak:.1} GFLOP/s",
-            100.0 * silent.unwrap_or(0.0),
-            config.ppo.epochs,
-            config.ppo.minibatches,
-            config.learner.torch_threads,
-            update_s,
-            steps as f64 / update_s,
-            passes_per_s,
-        );
-        if let (Some(f), Some(g)) = (flops, gflops) {
-            println!(
-                "forward per step: encoders {:.2} MFLOP, memory and heads {:.2}, ADPredictor {:.2} per label; the update: {:.1} GFLOP at {g:.1} GFLOP/s = {:.0} % of the matmul's",
-                f.encoders / 1e6,
-                f.memory_and_heads / 1e6,
-                f.ad_predictor / 1e6,
-                update_flops.unwrap_or(0.0) / 1e9,
-                100.0 * g / peak,
-            );
-        }
+        print_text(&out);
     }
     Ok(())
+}
+
+/// The bench's two text lines, from its JSON object.
+fn print_text(o: &serde_json::Value) {
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    let peak = f(&o["matmul_1024_gflops"]);
+    println!(
+        "update of {} steps ({} labelled, {:.0} % silent), {} epochs x {} minibatches, {} threads: median {:.3} s ({:.0} samples/s, {:.0} sample passes/s); f32 matmul 1024^3: {peak:.1} GFLOP/s",
+        o["batch_steps"],
+        o["labelled_steps"],
+        100.0 * o["silent_share"].as_f64().unwrap_or(0.0),
+        o["epochs"],
+        o["minibatches"],
+        o["threads"],
+        f(&o["update_s_median"]),
+        f(&o["samples_per_s"]),
+        f(&o["sample_passes_per_s"]),
+    );
+    let per_step = &o["forward_mflop_per_step"];
+    if let (false, Some(g)) = (per_step.is_null(), o["update_gflops_per_s"].as_f64()) {
+        println!(
+            "forward per step: encoders {:.2} MFLOP, memory and heads {:.2}, ADPredictor {:.2} per label; the update: {:.1} GFLOP at {g:.1} GFLOP/s = {:.0} % of the matmul's",
+            f(&per_step["encoders"]),
+            f(&per_step["memory_and_heads"]),
+            f(&per_step["ad_predictor_per_label"]),
+            o["update_gflop"].as_f64().unwrap_or(0.0),
+            100.0 * g / peak,
+        );
+    }
 }
 
 /// `learner.segments_per_update` segments of `actor.num_envs × actor.segment_steps`,

@@ -7,18 +7,19 @@
 //! step where the description changed.
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::Context;
 use descrl_model::decoding::DecodeStrategy;
 use descrl_rl::rollout::{act_with_forward, reset_done};
 use descrl_rl::RunConfig;
-use descrl_sim::episode::{EpisodeSet, EpisodeSetSpec};
+use descrl_sim::env::EpisodeReport;
+use descrl_sim::episode::{Episode, EpisodeSet, EpisodeSetSpec};
 use descrl_sim::graph::Action;
 use descrl_sim::map::{render_map, MapOverlay, MapStyle};
 use descrl_sim::rng::SimRng;
-use descrl_sim::scene::ScenePool;
+use descrl_sim::scene::{Scene, ScenePool};
 use descrl_sim::speaker::detokenize;
 use descrl_sim::split::Split;
 use descrl_sim::vec_env::{VecEnv, VecEnvConfig};
@@ -111,6 +112,8 @@ struct Step {
     description: String,
 }
 
+/// Plays `--episodes` val/test episodes with the checkpoint's policy and writes each
+/// with its ADPredictor's descriptions: a line in `episodes.jsonl`, a captioned map.
 pub fn command(args: &DescribeArgs) -> anyhow::Result<()> {
     let strategy = args.strategy()?;
     let split = Split::from_name(&args.split)
@@ -118,50 +121,10 @@ pub fn command(args: &DescribeArgs) -> anyhow::Result<()> {
     if args.episodes == 0 {
         anyhow::bail!("--episodes must be >= 1");
     }
-    let loaded = crate::eval::load_checkpoint(&args.checkpoint)?;
-    let config = RunConfig::from_toml_with(&loaded.state.config, &args.overrides)
-        .with_context(|| format!("the config inside {}", loaded.dir.display()))?;
-    if !config.env.task.is_navigation() {
-        anyhow::bail!("describe plays navigation episodes; this run's task has none");
-    }
-    let mut agent = crate::progress::new_agent(&config)?;
-    agent
-        .load_weights_bytes(loaded.model_bytes())
-        .with_context(|| format!("the weights of {}", loaded.dir.display()))?;
-    if agent.ad_dims().is_none() {
-        anyhow::bail!(
-            "the checkpoint's network has no ADPredictor (model.preset_overrides.ad_predictor.enabled = false): nothing to describe with"
-        );
-    }
+    let (config, agent) = describer(args)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
-    let pool = ScenePool::new(config.house()?)?;
-    let set = Arc::new(EpisodeSet::build(
-        &pool,
-        &config.env.task_config,
-        &EpisodeSetSpec {
-            task: config.env.task,
-            split,
-            sounds: None,
-            num_scenes: config.eval.num_scenes,
-            num_episodes: args.episodes,
-            seed: args.seed,
-        },
-    )?);
-    let mut env = VecEnv::from_set(
-        VecEnvConfig {
-            task: config.env.task,
-            num_envs: 1,
-            threads: 1,
-            seed: args.seed,
-            split,
-            num_scenes: config.eval.num_scenes,
-            auto_reset: true,
-            sounds: None,
-            obs: config.env.obs.clone(),
-        },
-        set,
-    )?;
+    let mut env = episode_env(&config, split, args)?;
     let mut rng = SimRng::seed_from_u64(args.seed);
     tch::manual_seed(args.seed as i64);
     let mut state = agent.initial_state(1);
@@ -198,20 +161,95 @@ pub fn command(args: &DescribeArgs) -> anyhow::Result<()> {
             continue;
         }
         state = state.map(|h| reset_done(&h, &[true]));
-        let mut report = out.reports[0]
+        let report = out.reports[0]
             .clone()
             .context("a finished episode's report")?;
-        report.descriptions = steps
-            .iter()
-            .map(|s| (s.t as u32, s.description.clone()))
-            .collect();
-        let m = &report.metrics;
+        let played_episode = Played {
+            index: played,
+            scene: &scene,
+            episode: &episode,
+            report,
+            steps: &steps,
+        };
+        played_episode.write(&args.out, &mut log)?;
+        steps.clear();
+        played += 1;
+    }
+    println!("episode log: {}", log_path.display());
+    Ok(())
+}
+
+/// The run config inside the checkpoint (with `--set`) and its agent, which must be
+/// a navigation policy with an ADPredictor.
+fn describer(args: &DescribeArgs) -> anyhow::Result<(RunConfig, descrl_rl::Agent)> {
+    let loaded = crate::eval::load_checkpoint(&args.checkpoint)?;
+    let config = RunConfig::from_toml_with(&loaded.state.config, &args.overrides)
+        .with_context(|| format!("the config inside {}", loaded.dir.display()))?;
+    if !config.env.task.is_navigation() {
+        anyhow::bail!("describe plays navigation episodes; this run's task has none");
+    }
+    let mut agent = crate::run_dir::new_agent(&config)?;
+    agent
+        .load_weights_bytes(loaded.model_bytes())
+        .with_context(|| format!("the weights of {}", loaded.dir.display()))?;
+    if agent.ad_dims().is_none() {
+        anyhow::bail!(
+            "the checkpoint's network has no ADPredictor (model.preset_overrides.ad_predictor.enabled = false): nothing to describe with"
+        );
+    }
+    Ok((config, agent))
+}
+
+/// One env over the split's episode set drawn from `--seed`.
+fn episode_env(config: &RunConfig, split: Split, args: &DescribeArgs) -> anyhow::Result<VecEnv> {
+    let pool = ScenePool::new(config.house()?)?;
+    let set = Arc::new(EpisodeSet::build(
+        &pool,
+        &config.env.task_config,
+        &EpisodeSetSpec {
+            task: config.env.task,
+            split,
+            sounds: None,
+            num_scenes: config.eval.num_scenes,
+            num_episodes: args.episodes,
+            seed: args.seed,
+        },
+    )?);
+    Ok(VecEnv::from_set(
+        VecEnvConfig {
+            task: config.env.task,
+            num_envs: 1,
+            threads: 1,
+            seed: args.seed,
+            split,
+            num_scenes: config.eval.num_scenes,
+            auto_reset: true,
+            sounds: None,
+            obs: config.env.obs.clone(),
+        },
+        set,
+    )?)
+}
+
+/// A finished episode with the description of every step.
+struct Played<'a> {
+    index: usize,
+    scene: &'a Scene,
+    episode: &'a Episode,
+    report: EpisodeReport,
+    steps: &'a [Step],
+}
+
+impl Played<'_> {
+    /// The caption: the metrics, then each step where the description changed.
+    fn caption(&self) -> Vec<String> {
+        let m = &self.report.metrics;
         let mut caption = vec![format!(
             "SR {:.0}  SPL {:.2}  SNA {:.2}  DTG {:.1} m  steps {}  -  the ADPredictor at each step where its description changed:",
             m.success, m.spl, m.sna, m.dtg, m.steps
         )];
         let mut last = String::new();
-        for s in &steps {
+        for s in self.steps {
             if s.description != last {
                 caption.push(format!(
                     "t={:<3} {:<12} \"{}\"",
@@ -220,19 +258,33 @@ pub fn command(args: &DescribeArgs) -> anyhow::Result<()> {
                 last = s.description.clone();
             }
         }
+        caption
+    }
+
+    /// The map (`episode-NNN.png` in `out`), the log line, and the lines on stdout.
+    fn write(mut self, out: &Path, log: &mut std::fs::File) -> anyhow::Result<()> {
+        let played = self.index;
+        self.report.descriptions = self
+            .steps
+            .iter()
+            .map(|s| (s.t as u32, s.description.clone()))
+            .collect();
+        let caption = self.caption();
+        let (scene, episode, report) = (self.scene, self.episode, &self.report);
+        let m = &report.metrics;
+        let outcome = if m.success > 0.5 {
+            "success"
+        } else {
+            "failure"
+        };
         let goal = episode
             .goal_category
             .map(|c| c.words())
             .unwrap_or_else(|| "goal".into());
         let overlay = MapOverlay {
             title: format!(
-                "episode {played} - scene {} - find the {goal} - {}",
-                scene.seed,
-                if m.success > 0.5 {
-                    "success"
-                } else {
-                    "failure"
-                }
+                "episode {played} - scene {} - find the {goal} - {outcome}",
+                scene.seed
             ),
             start: Some(episode.start),
             path: report.path.clone(),
@@ -241,8 +293,8 @@ pub fn command(args: &DescribeArgs) -> anyhow::Result<()> {
             distractor_objects: Vec::new(),
             caption,
         };
-        let png = args.out.join(format!("episode-{played:03}.png"));
-        render_map(&scene, &overlay, &MapStyle::default()).write_png(&png)?;
+        let png = out.join(format!("episode-{played:03}.png"));
+        render_map(scene, &overlay, &MapStyle::default()).write_png(&png)?;
         writeln!(
             log,
             "{}",
@@ -251,27 +303,19 @@ pub fn command(args: &DescribeArgs) -> anyhow::Result<()> {
                 "scene": scene.seed,
                 "goal": goal,
                 "report": report,
-                "steps": steps,
+                "steps": self.steps,
                 "map": png.file_name().map(|f| f.to_string_lossy().to_string()),
             })
         )?;
         println!(
-            "episode {played}: {} in {} steps (SPL {:.2}), map {}",
-            if m.success > 0.5 {
-                "success"
-            } else {
-                "failure"
-            },
-            steps.len(),
+            "episode {played}: {outcome} in {} steps (SPL {:.2}), map {}",
+            self.steps.len(),
             m.spl,
             png.display()
         );
         for line in &overlay.caption[1..] {
             println!("  {line}");
         }
-        steps.clear();
-        played += 1;
+        Ok(())
     }
-    println!("episode log: {}", log_path.display());
-    Ok(())
 }

@@ -27,7 +27,7 @@ use descrl_sim::vec_env::{VecEnv, VecEnvConfig};
 use rand::{Rng, SeedableRng};
 use tch::Tensor;
 
-use crate::progress::RunDir;
+use crate::run_dir::RunDir;
 
 /// Who acts in an evaluation.
 #[derive(Clone, Copy)]
@@ -244,7 +244,7 @@ pub fn command(args: &EvalArgs) -> anyhow::Result<()> {
     };
     let (agent, updates, source) = match &loaded {
         Some(l) => {
-            let mut agent = crate::progress::new_agent(&config)?;
+            let mut agent = crate::run_dir::new_agent(&config)?;
             agent
                 .load_weights_bytes(l.model_bytes())
                 .with_context(|| format!("the weights of {}", l.dir.display()))?;

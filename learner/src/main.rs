@@ -12,7 +12,9 @@ mod eval;
 mod metrics_export;
 mod plot;
 mod pretrain;
-mod progress;
+mod report;
+mod run_dir;
+mod schedule;
 mod serve;
 mod sync;
 

@@ -18,6 +18,8 @@ pub fn install(addr: SocketAddr, service: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Every metric the learner exports, with its unit and help text: a table, one
+/// `describe_*` per metric, so it stays one function.
 fn describe() {
     use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
     describe_counter!(
@@ -26,6 +28,11 @@ fn describe() {
         "env steps trained on"
     );
     describe_counter!("descrl_updates_total", Unit::Count, "PPO updates done");
+    describe_counter!(
+        "descrl_updates_skipped_total",
+        Unit::Count,
+        "updates refused (reason=untrainable_batch: nothing changed) or ended before a step (reason=non_finite_gradient)"
+    );
     describe_counter!(
         "descrl_episodes_total",
         Unit::Count,

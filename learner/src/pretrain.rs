@@ -75,7 +75,7 @@ pub fn command(a: &PretrainArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.unwrap_or(config.learner.torch_threads).max(1));
     let seed = a.seed.unwrap_or(config.run.seed);
     tch::manual_seed(seed as i64);
-    let mut agent = crate::progress::new_agent(&config)?;
+    let mut agent = crate::run_dir::new_agent(&config)?;
     let train = Dataset::open(&a.train).context("--train")?;
     let val = Dataset::open(&a.val).context("--val")?;
     eprintln!(

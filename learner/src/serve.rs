@@ -7,25 +7,30 @@
 //! versions behind, updates, and publishes the new weights on both transports.
 
 use std::net::SocketAddr;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use descrl_proto::v1::ConfigFormat;
+use descrl_proto::v1::{ConfigFormat, Segment};
+use descrl_rl::ppo::PpoError;
 use descrl_rl::segment_spec;
 use descrl_transport::grpc::{self, GrpcLimits, LearnerService, WeightBroadcast};
+use descrl_transport::ingest::SegmentReceiver;
 use descrl_transport::shm::{self, ShmConfig, ShmIngest, ShmWeightPublisher};
 use descrl_transport::spec::obs_spec_to_proto;
 use descrl_transport::{Ingest, Registry, RunInfo, SegmentGate, Via, WeightPublisher, Weights};
 use serde_json::json;
 
-use crate::progress::{self, Start};
+use crate::report::{self, Progress};
+use crate::run_dir::{self, Start};
+use crate::schedule;
 use crate::RunArgs;
 
 /// Format tag of weight blobs (safetensors, every variable by name).
 pub const WEIGHTS_FORMAT: &str = "safetensors";
 
+/// Serves actors and trains until `run.total_env_steps`, the wall budget, or a signal.
 pub fn train(
     args: &RunArgs,
     grpc_addr: SocketAddr,
@@ -44,79 +49,20 @@ pub fn train(
         mut trainer,
         stop,
         deadline,
-    } = progress::start(args, &config, "learner")?;
-
-    let spec = segment_spec(&config, &trainer.agent);
-    let prefix = shm_prefix.unwrap_or_else(|| format!("descrl/{}", std::process::id()));
-    let info = RunInfo {
-        run_config: config.to_toml(),
-        config_format: ConfigFormat::Toml,
-        obs_spec: obs_spec_to_proto(&spec.observations),
-        segment_steps: spec.steps,
-        max_envs: spec.max_envs,
-        default_envs: config.actor.num_envs as u32,
-        shm_prefix: if use_shm {
-            prefix.clone()
-        } else {
-            String::new()
-        },
-        max_policy_lag: Some(config.learner.max_policy_lag),
-    };
-    let registry = Arc::new(Registry::new(info));
-    registry.set_policy_version(trainer.counters.policy_version);
-    let gate: Arc<dyn SegmentGate> = registry.clone();
-    let (ingest, receiver) = Ingest::new(spec, Some(gate), config.learner.queue_capacity);
-
-    let mut broadcast = WeightBroadcast::new();
-    let weights = current_weights(&trainer)?;
-    broadcast.publish(&weights)?;
-    let service = LearnerService::new(
-        registry.clone(),
-        ingest.clone(),
-        broadcast.clone(),
-        GrpcLimits::default(),
-    );
-    let updates = service.updates();
-    updates.store(trainer.counters.updates, Ordering::Relaxed);
-    let (bound, stop_grpc) = runtime
-        .block_on(grpc::spawn(service, grpc_addr))
-        .with_context(|| format!("cannot listen on {grpc_addr} (--grpc-addr)"))?;
-
-    let mut shm_parts: Option<(ShmIngest, ShmWeightPublisher)> = None;
-    if use_shm {
-        let (dead, cleaned) = shm::cleanup_dead_nodes()?;
-        if dead > 0 {
-            tracing::warn!(
-                dead,
-                cleaned,
-                "removed iceoryx2 resources of crashed processes"
-            );
-        }
-        let cfg = ShmConfig::new(prefix.clone());
-        let shm_ingest = ShmIngest::spawn(cfg.clone(), ingest.clone())
-            .context("shared-memory ingest (use --no-shm to serve gRPC actors only)")?;
-        let mut publisher = ShmWeightPublisher::new(cfg)?;
-        publisher.publish(&weights)?;
-        shm_parts = Some((shm_ingest, publisher));
-    }
-    drop(ingest);
+    } = run_dir::start(args, &config, "learner")?;
+    let mut server = Server::start(&runtime, &trainer, grpc_addr, shm_prefix, use_shm)?;
     eprintln!(
-        "descrl-learner: serving gRPC on {bound}{}; run directory {}",
-        if use_shm {
-            format!(", shared memory prefix `{prefix}`")
-        } else {
-            String::new()
-        },
+        "descrl-learner: serving gRPC on {}{}; run directory {}",
+        server.bound,
+        server
+            .shm_prefix
+            .as_ref()
+            .map(|p| format!(", shared memory prefix `{p}`"))
+            .unwrap_or_default(),
         run_dir.root.display()
     );
-
-    let (evaluator, mut progress) = progress::reporting(args, &config, &run_dir, &trainer)?;
-    let need = config.learner.segments_per_update;
-    let max_lag = config.learner.max_policy_lag;
-    let mut batch = Vec::with_capacity(need);
-    let (mut wait_s, mut learn_s) = (0.0, 0.0);
-    let mut dropped_stale = 0u64;
-    let mut last_dead_check = Instant::now();
+    let (mut schedule, mut progress) = schedule::reporting(args, &config, &run_dir, &trainer)?;
+    let mut batch = Vec::with_capacity(config.learner.segments_per_update);
     let mut interrupted = false;
     while trainer.counters.env_steps < config.run.total_env_steps && !deadline.passed() {
         if stop.load(Ordering::Relaxed) {
@@ -124,14 +70,155 @@ pub fn train(
             break;
         }
         let t = Instant::now();
+        server.next_batch(&mut batch, &trainer, &mut progress, &stop);
+        server.times.wait_s += t.elapsed().as_secs_f64();
+        if batch.len() < config.learner.segments_per_update {
+            continue;
+        }
+        let t = Instant::now();
+        let stats = match trainer.update(&batch) {
+            Ok(stats) => stats,
+            Err(PpoError::Untrainable(why)) => {
+                report::refused_batch(&why, batch.len());
+                batch.clear();
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        batch.clear();
+        server.publish(&trainer)?;
+        let dt = t.elapsed().as_secs_f64();
+        server.times.learn_s += dt;
+        metrics::histogram!("descrl_update_seconds").record(dt);
+        progress.update(&trainer, &stats, server.update_line())?;
+        schedule.after_update(&trainer, &run_dir, &mut progress)?;
+    }
+    if !batch.is_empty() {
+        metrics::counter!("descrl_segments_dropped_total", "reason" => "shutdown")
+            .increment(batch.len() as u64);
+    }
+    schedule.at_end(&trainer, &run_dir, &mut progress)?;
+    let summary = progress.summary(
+        &trainer,
+        &run_dir,
+        server.summary(interrupted, deadline.passed() && !interrupted),
+    )?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    server.shutdown(runtime);
+    eprintln!("descrl-learner: run directory {}", run_dir.root.display());
+    Ok(())
+}
+
+/// Seconds spent waiting for segments and updating, and segments dropped stale.
+#[derive(Default)]
+struct Times {
+    wait_s: f64,
+    learn_s: f64,
+    dropped_stale: u64,
+}
+
+/// The learner's serving side: the registry of actors, the receiving end of the one
+/// checked queue both transports feed, the weight broadcasts, and what to stop.
+struct Server {
+    registry: Arc<Registry>,
+    receiver: SegmentReceiver,
+    broadcast: WeightBroadcast,
+    /// The shared-memory ingest thread and weight publisher (with shared memory).
+    shm: Option<(ShmIngest, ShmWeightPublisher)>,
+    shm_prefix: Option<String>,
+    /// The update count the gRPC service reports.
+    updates: Arc<AtomicU64>,
+    bound: SocketAddr,
+    stop_grpc: tokio::sync::oneshot::Sender<()>,
+    max_lag: u64,
+    last_dead_check: Instant,
+    times: Times,
+}
+
+impl Server {
+    /// Registers the run, publishes the first weights, and starts the gRPC service
+    /// and (with `use_shm`) the shared-memory ingest.
+    fn start(
+        runtime: &tokio::runtime::Runtime,
+        trainer: &descrl_rl::Trainer,
+        grpc_addr: SocketAddr,
+        shm_prefix: Option<String>,
+        use_shm: bool,
+    ) -> anyhow::Result<Server> {
+        let config = &trainer.config;
+        let spec = segment_spec(config, &trainer.agent);
+        let prefix = shm_prefix.unwrap_or_else(|| format!("descrl/{}", std::process::id()));
+        let info = RunInfo {
+            run_config: config.to_toml(),
+            config_format: ConfigFormat::Toml,
+            obs_spec: obs_spec_to_proto(&spec.observations),
+            segment_steps: spec.steps,
+            max_envs: spec.max_envs,
+            default_envs: config.actor.num_envs as u32,
+            shm_prefix: if use_shm {
+                prefix.clone()
+            } else {
+                String::new()
+            },
+            max_policy_lag: Some(config.learner.max_policy_lag),
+        };
+        let registry = Arc::new(Registry::new(info));
+        registry.set_policy_version(trainer.counters.policy_version);
+        let gate: Arc<dyn SegmentGate> = registry.clone();
+        let (ingest, receiver) = Ingest::new(spec, Some(gate), config.learner.queue_capacity);
+
+        let mut broadcast = WeightBroadcast::new();
+        let weights = current_weights(trainer)?;
+        broadcast.publish(&weights)?;
+        let service = LearnerService::new(
+            registry.clone(),
+            ingest.clone(),
+            broadcast.clone(),
+            GrpcLimits::default(),
+        );
+        let updates = service.updates();
+        updates.store(trainer.counters.updates, Ordering::Relaxed);
+        let (bound, stop_grpc) = runtime
+            .block_on(grpc::spawn(service, grpc_addr))
+            .with_context(|| format!("cannot listen on {grpc_addr} (--grpc-addr)"))?;
+        let shm = if use_shm {
+            Some(start_shm(&prefix, &ingest, &weights)?)
+        } else {
+            None
+        };
+        Ok(Server {
+            registry,
+            receiver,
+            broadcast,
+            shm,
+            shm_prefix: use_shm.then_some(prefix),
+            updates,
+            bound,
+            stop_grpc,
+            max_lag: config.learner.max_policy_lag,
+            last_dead_check: Instant::now(),
+            times: Times::default(),
+        })
+    }
+
+    /// Fills `batch` up to `learner.segments_per_update` segments from the queue (or
+    /// until `stop`), dropping those more than `max_policy_lag` versions behind.
+    fn next_batch(
+        &mut self,
+        batch: &mut Vec<Segment>,
+        trainer: &descrl_rl::Trainer,
+        progress: &mut Progress,
+        stop: &AtomicBool,
+    ) {
+        let need = trainer.config.learner.segments_per_update;
         while batch.len() < need && !stop.load(Ordering::Relaxed) {
-            metrics::gauge!("descrl_ingest_queue_depth").set(receiver.len() as f64);
-            metrics::gauge!("descrl_registered_actors").set(registry.len() as f64);
-            if use_shm && last_dead_check.elapsed() > Duration::from_secs(2) {
-                last_dead_check = Instant::now();
+            metrics::gauge!("descrl_ingest_queue_depth").set(self.receiver.len() as f64);
+            metrics::gauge!("descrl_registered_actors").set(self.registry.len() as f64);
+            if self.shm.is_some() && self.last_dead_check.elapsed() > Duration::from_secs(2) {
+                self.last_dead_check = Instant::now();
                 check_dead_nodes();
             }
-            let Some(rec) = receiver.recv_timeout(Duration::from_millis(200)) else {
+            let Some(rec) = self.receiver.recv_timeout(Duration::from_millis(200)) else {
                 continue;
             };
             let via = match rec.via {
@@ -139,13 +226,10 @@ pub fn train(
                 Via::Shm => "shm",
             };
             metrics::counter!("descrl_segments_received_total", "via" => via).increment(1);
-            let lag = trainer.counters.policy_version
-                - rec
-                    .segment
-                    .policy_version
-                    .min(trainer.counters.policy_version);
-            if lag > max_lag {
-                dropped_stale += 1;
+            let now = trainer.counters.policy_version;
+            let lag = now - rec.segment.policy_version.min(now);
+            if lag > self.max_lag {
+                self.times.dropped_stale += 1;
                 metrics::counter!("descrl_segments_dropped_total", "reason" => "stale_in_queue")
                     .increment(1);
                 tracing::debug!(
@@ -159,74 +243,89 @@ pub fn train(
             progress.episodes(&rec.segment.episodes);
             batch.push(rec.segment);
         }
-        wait_s += t.elapsed().as_secs_f64();
-        if batch.len() < need {
-            continue;
-        }
-        let t = Instant::now();
-        let stats = trainer.update(&batch)?;
-        batch.clear();
-        let weights = current_weights(&trainer)?;
-        broadcast.publish(&weights)?;
-        if let Some((_, publisher)) = shm_parts.as_mut() {
+    }
+
+    /// The new weights on both transports, and the version and update count the
+    /// services report.
+    fn publish(&mut self, trainer: &descrl_rl::Trainer) -> anyhow::Result<()> {
+        let weights = current_weights(trainer)?;
+        self.broadcast.publish(&weights)?;
+        if let Some((_, publisher)) = self.shm.as_mut() {
             publisher.publish(&weights)?;
         }
-        registry.set_policy_version(trainer.counters.policy_version);
-        updates.store(trainer.counters.updates, Ordering::Relaxed);
-        let dt = t.elapsed().as_secs_f64();
-        learn_s += dt;
-        metrics::histogram!("descrl_update_seconds").record(dt);
-        let ingest = receiver.stats();
-        progress.update(
-            &trainer,
-            &stats,
-            json!({
-                "wait_s": wait_s,
-                "learn_s": learn_s,
-                "dropped_stale_in_queue": dropped_stale,
-                "rejected_stale": ingest.stale.load(Ordering::Relaxed),
-                "rejected_invalid": ingest.invalid.load(Ordering::Relaxed),
-                "actors": registry.len(),
-            }),
-        )?;
-        progress::after_update(&trainer, &run_dir, &mut progress, &evaluator, false)?;
+        self.registry
+            .set_policy_version(trainer.counters.policy_version);
+        self.updates
+            .store(trainer.counters.updates, Ordering::Relaxed);
+        Ok(())
     }
-    if !batch.is_empty() {
-        metrics::counter!("descrl_segments_dropped_total", "reason" => "shutdown")
-            .increment(batch.len() as u64);
+
+    /// The serving figures of an update's `metrics.jsonl` line.
+    fn update_line(&self) -> serde_json::Value {
+        let ingest = self.receiver.stats();
+        json!({
+            "wait_s": self.times.wait_s,
+            "learn_s": self.times.learn_s,
+            "dropped_stale_in_queue": self.times.dropped_stale,
+            "rejected_stale": ingest.stale.load(Ordering::Relaxed),
+            "rejected_invalid": ingest.invalid.load(Ordering::Relaxed),
+            "actors": self.registry.len(),
+        })
     }
-    progress::after_update(&trainer, &run_dir, &mut progress, &evaluator, true)?;
-    let ingest = receiver.stats();
-    let summary = progress.summary(
-        &trainer,
-        &run_dir,
+
+    /// The serving figures of `summary.json`.
+    fn summary(&self, interrupted: bool, wall_budget_reached: bool) -> serde_json::Value {
+        let ingest = self.receiver.stats();
         json!({
             "mode": "distributed",
             "interrupted": interrupted,
-            "wall_budget_reached": deadline.passed() && !interrupted,
-            "wait_s": wait_s,
-            "learn_s": learn_s,
+            "wall_budget_reached": wall_budget_reached,
+            "wait_s": self.times.wait_s,
+            "learn_s": self.times.learn_s,
             "segments_accepted": ingest.accepted.load(Ordering::Relaxed),
             "segments_rejected_invalid": ingest.invalid.load(Ordering::Relaxed),
             "segments_rejected_stale": ingest.stale.load(Ordering::Relaxed),
-            "segments_dropped_stale_in_queue": dropped_stale,
+            "segments_dropped_stale_in_queue": self.times.dropped_stale,
             "max_rss_bytes": max_rss_bytes(),
-        }),
-    )?;
-    println!("{}", serde_json::to_string_pretty(&summary)?);
-    // Close the queue first: transports blocked on a full queue get "closed" and
-    // their threads and tasks can end.
-    drop(receiver);
-    let _ = stop_grpc.send(());
-    if let Some((ingest, publisher)) = shm_parts {
-        drop(publisher);
-        if let Err(e) = ingest.stop() {
-            tracing::warn!(error = %e, "shared-memory ingest stopped with an error");
-        }
+        })
     }
-    runtime.shutdown_timeout(Duration::from_secs(2));
-    eprintln!("descrl-learner: run directory {}", run_dir.root.display());
-    Ok(())
+
+    /// Closes the queue first (transports blocked on a full queue get "closed" and
+    /// their threads and tasks can end), then the gRPC server and shared memory.
+    fn shutdown(self, runtime: tokio::runtime::Runtime) {
+        drop(self.receiver);
+        let _ = self.stop_grpc.send(());
+        if let Some((ingest, publisher)) = self.shm {
+            drop(publisher);
+            if let Err(e) = ingest.stop() {
+                tracing::warn!(error = %e, "shared-memory ingest stopped with an error");
+            }
+        }
+        runtime.shutdown_timeout(Duration::from_secs(2));
+    }
+}
+
+/// Cleans what crashed processes left in shared memory, then starts the ingest thread
+/// and the weight publisher with the first weights.
+fn start_shm(
+    prefix: &str,
+    ingest: &Ingest,
+    weights: &Weights,
+) -> anyhow::Result<(ShmIngest, ShmWeightPublisher)> {
+    let (dead, cleaned) = shm::cleanup_dead_nodes()?;
+    if dead > 0 {
+        tracing::warn!(
+            dead,
+            cleaned,
+            "removed iceoryx2 resources of crashed processes"
+        );
+    }
+    let cfg = ShmConfig::new(prefix.to_string());
+    let shm_ingest = ShmIngest::spawn(cfg.clone(), ingest.clone())
+        .context("shared-memory ingest (use --no-shm to serve gRPC actors only)")?;
+    let mut publisher = ShmWeightPublisher::new(cfg)?;
+    publisher.publish(weights)?;
+    Ok((shm_ingest, publisher))
 }
 
 fn current_weights(trainer: &descrl_rl::Trainer) -> anyhow::Result<Weights> {

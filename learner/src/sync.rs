@@ -6,12 +6,14 @@
 use std::sync::atomic::Ordering;
 use std::time::Instant;
 
+use descrl_rl::ppo::PpoError;
 use descrl_rl::rollout::Collector;
 use descrl_sim::house::HouseConfig;
 use descrl_sim::vec_env::VecEnv;
 use serde_json::json;
 
-use crate::progress::{self, Start};
+use crate::run_dir::{self, Start};
+use crate::schedule;
 use crate::RunArgs;
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -21,9 +23,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         mut trainer,
         stop,
         deadline,
-    } = progress::start(args, &config, "learner-sync")?;
+    } = run_dir::start(args, &config, "learner-sync")?;
     let mut collectors = collectors(&config, &trainer.agent)?;
-    let (evaluator, mut progress) = progress::reporting(args, &config, &run_dir, &trainer)?;
+    let (mut schedule, mut progress) = schedule::reporting(args, &config, &run_dir, &trainer)?;
     let (mut act_s, mut learn_s) = (0.0, 0.0);
     while trainer.counters.env_steps < config.run.total_env_steps
         && !stop.load(Ordering::Relaxed)
@@ -41,7 +43,14 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             progress.lag(0);
         }
         let t = Instant::now();
-        let stats = trainer.update(&segments)?;
+        let stats = match trainer.update(&segments) {
+            Ok(stats) => stats,
+            Err(PpoError::Untrainable(why)) => {
+                crate::report::refused_batch(&why, segments.len());
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
         let dt = t.elapsed().as_secs_f64();
         learn_s += dt;
         metrics::histogram!("descrl_update_seconds").record(dt);
@@ -50,9 +59,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             &stats,
             json!({"act_s": act_s, "learn_s": learn_s}),
         )?;
-        progress::after_update(&trainer, &run_dir, &mut progress, &evaluator, false)?;
+        schedule.after_update(&trainer, &run_dir, &mut progress)?;
     }
-    progress::after_update(&trainer, &run_dir, &mut progress, &evaluator, true)?;
+    schedule.at_end(&trainer, &run_dir, &mut progress)?;
     let summary = progress.summary(
         &trainer,
         &run_dir,

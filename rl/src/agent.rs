@@ -85,6 +85,16 @@ pub struct Forward {
 }
 
 impl Agent {
+    /// The run's network for the observations and actions of its task, on `device`.
+    pub fn for_run(config: &RunConfig, device: Device) -> Result<Agent> {
+        Agent::new(
+            config,
+            &crate::obs_spec(config),
+            crate::num_actions(config),
+            device,
+        )
+    }
+
     /// Builds the run's network for observations `spec` on `device`, seeded.
     pub fn new(
         config: &RunConfig,
@@ -245,59 +255,7 @@ impl Agent {
                 })
             }
             Net::Nav(p) => {
-                let out = match p.config.memory.kind {
-                    MemoryKind::Gru => {
-                        let h0 = h0.ok_or_else(|| AgentError::Config {
-                            field: "initial_state".into(),
-                            reason: "the GRU policy needs a start state".into(),
-                        })?;
-                        let (t, b) = leading_dims(obs)?;
-                        let ones = Tensor::ones([t, b], (Kind::Float, self.device()));
-                        let nd = not_done.unwrap_or(&ones);
-                        p.forward(
-                            &PolicyInput::Sequence {
-                                obs,
-                                h0,
-                                not_done: nd,
-                            },
-                            train,
-                        )?
-                    }
-                    MemoryKind::Smt if p.config.memory.memory_size > 1 => {
-                        let state = h0.ok_or_else(|| AgentError::Config {
-                            field: "initial_state".into(),
-                            reason: format!(
-                                "the SMT with memory {} needs the cached memory ({SMT_STATE})",
-                                p.config.memory.memory_size
-                            ),
-                        })?;
-                        smt_over_segment(p, obs, state, not_done, train)?
-                    }
-                    MemoryKind::Smt => {
-                        let flat = obs.flatten_leading(2);
-                        let window = ObsTensors {
-                            fields: flat
-                                .fields
-                                .iter()
-                                .map(|(k, v)| (k.clone(), v.unsqueeze(1)))
-                                .collect::<BTreeMap<_, _>>(),
-                        };
-                        let n = window
-                            .fields
-                            .values()
-                            .next()
-                            .map(|t| t.size()[0])
-                            .unwrap_or(0);
-                        let mask = Tensor::ones([n, 1], (Kind::Bool, self.device()));
-                        p.forward(
-                            &PolicyInput::Window {
-                                obs: &window,
-                                mask: &mask,
-                            },
-                            train,
-                        )?
-                    }
-                };
+                let out = self.nav_forward(p, obs, h0, not_done, train)?;
                 Ok(Forward {
                     logits: out.logits.shallow_clone(),
                     values: out.value.shallow_clone(),
@@ -306,6 +264,71 @@ impl Agent {
                 })
             }
         }
+    }
+
+    /// The navigation policy over `[T, B, ...]`: the GRU from `h0`, the SMT over the
+    /// segment from its cached memory, or (memory 1) the SMT on each step alone.
+    fn nav_forward(
+        &self,
+        p: &Policy,
+        obs: &ObsTensors,
+        h0: Option<&Tensor>,
+        not_done: Option<&Tensor>,
+        train: bool,
+    ) -> Result<PolicyOutput> {
+        Ok(match p.config.memory.kind {
+            MemoryKind::Gru => {
+                let h0 = h0.ok_or_else(|| AgentError::Config {
+                    field: "initial_state".into(),
+                    reason: "the GRU policy needs a start state".into(),
+                })?;
+                let (t, b) = leading_dims(obs)?;
+                let ones = Tensor::ones([t, b], (Kind::Float, self.device()));
+                let nd = not_done.unwrap_or(&ones);
+                p.forward(
+                    &PolicyInput::Sequence {
+                        obs,
+                        h0,
+                        not_done: nd,
+                    },
+                    train,
+                )?
+            }
+            MemoryKind::Smt if p.config.memory.memory_size > 1 => {
+                let state = h0.ok_or_else(|| AgentError::Config {
+                    field: "initial_state".into(),
+                    reason: format!(
+                        "the SMT with memory {} needs the cached memory ({SMT_STATE})",
+                        p.config.memory.memory_size
+                    ),
+                })?;
+                smt_over_segment(p, obs, state, not_done, train)?
+            }
+            MemoryKind::Smt => {
+                let flat = obs.flatten_leading(2);
+                let window = ObsTensors {
+                    fields: flat
+                        .fields
+                        .iter()
+                        .map(|(k, v)| (k.clone(), v.unsqueeze(1)))
+                        .collect::<BTreeMap<_, _>>(),
+                };
+                let n = window
+                    .fields
+                    .values()
+                    .next()
+                    .map(|t| t.size()[0])
+                    .unwrap_or(0);
+                let mask = Tensor::ones([n, 1], (Kind::Bool, self.device()));
+                p.forward(
+                    &PolicyInput::Window {
+                        obs: &window,
+                        mask: &mask,
+                    },
+                    train,
+                )?
+            }
+        })
     }
 
     /// The ADPredictor's CE against `targets [n, L]` (PAD-padded word ids, EOS
@@ -690,32 +713,15 @@ mod tests {
     }
 
     fn stage2_config(memory: i64) -> RunConfig {
-        let toml = format!(
+        crate::test_configs::savnav_tiny(&format!(
             r#"
-[env]
-task = "savnav"
-house = "tiny"
-num_scenes = 2
-[env.obs]
-privileged = true
-[env.obs.sensors]
-rgb = false
-depth = true
-spectrogram = true
-[env.obs.sensors.camera]
-resolution = 32
 [env.task_config]
 max_steps = 7
-[model]
-kind = "policy"
-preset = "tiny"
 [model.preset_overrides]
 freeze_encoders = true
 [model.preset_overrides.memory]
 kind = "smt"
 memory_size = {memory}
-[model.preset_overrides.visual]
-use_rgb = false
 [model.preset_overrides.goal_descriptor]
 enabled = true
 [model.preset_overrides.ad_predictor]
@@ -723,11 +729,8 @@ enabled = true
 [actor]
 num_envs = 3
 segment_steps = 12
-[eval]
-every = 0
 "#
-        );
-        RunConfig::from_toml(&toml).unwrap()
+        ))
     }
 
     /// SAVi stage 2: what the actor computes one step at a time, carrying the cached

@@ -550,6 +550,19 @@ impl RunConfig {
 
     /// Checks every value; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_ppo()?;
+        self.validate_actor_learner()?;
+        if self.run.total_env_steps == 0 {
+            return Err(bad("run.total_env_steps", 0, "must be >= 1"));
+        }
+        self.validate_model()?;
+        self.validate_env()?;
+        self.validate_descrl()?;
+        self.validate_aux()?;
+        self.validate_eval()
+    }
+
+    fn validate_ppo(&self) -> Result<(), ConfigError> {
         let p = &self.ppo;
         let unit = |field: &str, v: f32| {
             if (0.0..=1.0).contains(&v) {
@@ -589,17 +602,6 @@ impl RunConfig {
                 "must be >= 0 (0: off)",
             ));
         }
-        let l = &self.learner;
-        if !(0.0..=1.0).contains(&l.collapse_stop_prob) {
-            return Err(bad(
-                "learner.collapse_stop_prob",
-                l.collapse_stop_prob,
-                "must lie in [0, 1] (0: off)",
-            ));
-        }
-        if l.collapse_updates == 0 {
-            return Err(bad("learner.collapse_updates", 0, "must be >= 1"));
-        }
         if !(p.target_kl.is_finite() && p.target_kl >= 0.0) {
             return Err(bad("ppo.target_kl", p.target_kl, "must be >= 0 (0: off)"));
         }
@@ -615,6 +617,13 @@ impl RunConfig {
         if p.minibatches == 0 {
             return Err(bad("ppo.minibatches", 0, "must be >= 1"));
         }
+        Ok(())
+    }
+
+    /// The actors' and the learner's sizes, and the batch they make against
+    /// `ppo.minibatches`.
+    fn validate_actor_learner(&self) -> Result<(), ConfigError> {
+        let p = &self.ppo;
         let a = &self.actor;
         if a.num_envs == 0 || a.num_envs > self.learner.max_envs as usize {
             return Err(bad(
@@ -660,9 +669,21 @@ impl RunConfig {
                 &format!("must be <= the batch of {batch} steps"),
             ));
         }
-        if self.run.total_env_steps == 0 {
-            return Err(bad("run.total_env_steps", 0, "must be >= 1"));
+        if !(0.0..=1.0).contains(&l.collapse_stop_prob) {
+            return Err(bad(
+                "learner.collapse_stop_prob",
+                l.collapse_stop_prob,
+                "must lie in [0, 1] (0: off)",
+            ));
         }
+        if l.collapse_updates == 0 {
+            return Err(bad("learner.collapse_updates", 0, "must be >= 1"));
+        }
+        Ok(())
+    }
+
+    /// The network's kind against the task, the policy's own checks, the device.
+    fn validate_model(&self) -> Result<(), ConfigError> {
         match self.model.kind {
             ModelKind::Mlp => {
                 if self.model.hidden.is_empty() || self.model.hidden.iter().any(|&h| h < 1) {
@@ -696,6 +717,11 @@ impl RunConfig {
                     "allowed are cpu, cuda, cuda:N",
                 )
             })?;
+        Ok(())
+    }
+
+    /// The house, the task's values, the sensors, the scene count.
+    fn validate_env(&self) -> Result<(), ConfigError> {
         self.house()?;
         self.env
             .task_config
@@ -713,8 +739,10 @@ impl RunConfig {
         if self.env.num_scenes == 0 {
             return Err(bad("env.num_scenes", 0, "must be >= 1"));
         }
-        self.validate_descrl()?;
-        self.validate_aux()?;
+        Ok(())
+    }
+
+    fn validate_eval(&self) -> Result<(), ConfigError> {
         if self.eval.every > 0 {
             if self.eval.episodes == 0 {
                 return Err(bad("eval.episodes", 0, "must be >= 1 when eval.every > 0"));

@@ -64,3 +64,39 @@ pub fn segment_spec(config: &RunConfig, agent: &Agent) -> SegmentSpec {
             }),
     }
 }
+
+/// Run configs the crate's tests share.
+#[cfg(test)]
+pub(crate) mod test_configs {
+    use crate::RunConfig;
+
+    /// SAVNav on 2 tiny scenes with depth and the spectrogram at 32 px and the
+    /// privileged fields, the tiny navigation policy without RGB, no evaluation;
+    /// `extra` adds the tables a test needs (none of those named here).
+    pub fn savnav_tiny(extra: &str) -> RunConfig {
+        let toml = format!(
+            r#"
+[env]
+task = "savnav"
+house = "tiny"
+num_scenes = 2
+[env.obs]
+privileged = true
+[env.obs.sensors]
+rgb = false
+depth = true
+spectrogram = true
+[env.obs.sensors.camera]
+resolution = 32
+[model]
+kind = "policy"
+preset = "tiny"
+[model.preset_overrides.visual]
+use_rgb = false
+[eval]
+every = 0
+{extra}"#
+        );
+        RunConfig::from_toml(&toml).unwrap()
+    }
+}

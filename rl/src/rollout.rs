@@ -13,7 +13,7 @@ use descrl_proto::tensor::{from_bool, from_f32, from_i64, from_u8, TensorError};
 use descrl_proto::v1::{EpisodeSummary, NamedTensor, Segment};
 use descrl_sim::obs::{Buffer, ObsBatch, ObsSpec};
 use descrl_sim::rng::SimRng;
-use descrl_sim::vec_env::VecEnv;
+use descrl_sim::vec_env::{StepBatch, VecEnv};
 use rand::{Rng, SeedableRng};
 use tch::{Device, Kind, Tensor};
 
@@ -262,36 +262,10 @@ impl Collector {
         mut hook: Option<&mut dyn StepHook>,
     ) -> Result<Segment> {
         let t_len = self.steps as usize;
-        let n = self.env.num_envs();
-        let initial_state = match (&self.state, agent.state_spec().first()) {
-            (Some(h), Some(field)) => {
-                // [L, N, H] -> env-major [N, L, H].
-                let s = h.permute([1, 0, 2]).contiguous().to_device(Device::Cpu);
-                let shape: Vec<usize> = s.size().iter().map(|&d| d as usize).collect();
-                let data: Vec<f32> = Vec::try_from(s.view([-1]))?;
-                vec![NamedTensor {
-                    name: field.name.clone(),
-                    tensor: Some(from_f32(&shape, &data)?),
-                }]
-            }
-            _ => Vec::new(),
-        };
-        let mut columns: Vec<Column> = self
-            .env
-            .obs()
-            .buffers
-            .iter()
-            .map(|b| Column::for_buffer(b, Column::buffer_len(b) * t_len))
-            .collect();
-        let mut actions = Vec::with_capacity(t_len * n);
-        let mut log_probs = Vec::with_capacity(t_len * n);
-        let mut values = Vec::with_capacity(t_len * n);
-        let mut rewards = Vec::with_capacity(t_len * n);
-        let mut terminated = Vec::with_capacity(t_len * n);
-        let mut truncated = Vec::with_capacity(t_len * n);
-        let mut episodes = Vec::new();
+        let initial_state = self.start_state(agent)?;
+        let mut traj = Trajectory::new(&self.env.obs().buffers, t_len, self.env.num_envs());
         for step in 0..t_len {
-            for (c, b) in columns.iter_mut().zip(&self.env.obs().buffers) {
+            for (c, b) in traj.columns.iter_mut().zip(&self.env.obs().buffers) {
                 c.push(b);
             }
             let acted = act(
@@ -306,41 +280,25 @@ impl Collector {
                     .map_err(RolloutError::Hook)?;
             }
             let out = self.env.step(&acted.actions)?;
-            let mut done = vec![false; n];
-            for (i, d) in done.iter_mut().enumerate() {
-                self.ep_return[i] += out.rewards[i];
-                self.ep_len[i] += 1;
-                *d = out.terminated[i] || out.truncated[i];
-                if *d {
-                    let m = out.reports[i].as_ref().map(|r| r.metrics);
-                    episodes.push(EpisodeSummary {
-                        env_index: i as u32,
-                        step: step as u32,
-                        episode_return: self.ep_return[i],
-                        length: self.ep_len[i],
-                        success: m.as_ref().map_or(0.0, |m| m.success),
-                        spl: m.as_ref().map_or(0.0, |m| m.spl),
-                        sna: m.as_ref().map_or(0.0, |m| m.sna),
-                        dtg: m.as_ref().map_or(0.0, |m| m.dtg),
-                        sws: m.as_ref().map_or(0.0, |m| m.sws),
-                        truncated: out.truncated[i],
-                    });
-                    self.ep_return[i] = 0.0;
-                    self.ep_len[i] = 0;
-                }
-            }
-            rewards.extend_from_slice(&out.rewards);
-            terminated.extend_from_slice(&out.terminated);
-            truncated.extend_from_slice(&out.truncated);
-            actions.extend_from_slice(&acted.actions);
-            log_probs.extend_from_slice(&acted.log_probs);
-            values.extend_from_slice(&acted.values);
+            let done = track_episodes(
+                out,
+                step,
+                &mut self.ep_return,
+                &mut self.ep_len,
+                &mut traj.episodes,
+            );
+            traj.rewards.extend_from_slice(&out.rewards);
+            traj.terminated.extend_from_slice(&out.terminated);
+            traj.truncated.extend_from_slice(&out.truncated);
+            traj.actions.extend_from_slice(&acted.actions);
+            traj.log_probs.extend_from_slice(&acted.log_probs);
+            traj.values.extend_from_slice(&acted.values);
             self.state = acted.hidden.map(|h| reset_done(&h, &done));
             if let Some(h) = hook.as_mut() {
                 h.after_step(&done);
             }
         }
-        self.env_steps += (t_len * n) as u64;
+        self.env_steps += (t_len * self.env.num_envs()) as u64;
         let boot = act(
             agent,
             self.env.obs(),
@@ -348,8 +306,129 @@ impl Collector {
             false,
             &mut self.rng,
         )?;
-        let mut observations = Vec::with_capacity(columns.len());
-        for (field, col) in self.spec.fields.iter().zip(&columns) {
+        let segment = traj.into_segment(
+            &self.spec,
+            SegmentHeader {
+                actor_id,
+                segment_id: self.next_segment_id,
+                policy_version,
+                steps: self.steps,
+                num_envs: self.env.num_envs(),
+            },
+            initial_state,
+            &boot.values,
+        )?;
+        self.next_segment_id += 1;
+        Ok(segment)
+    }
+
+    /// The recurrent state as it stands before the segment's first step, env-major
+    /// `[N, L, H]` under the agent's state field name; empty for a stateless policy.
+    fn start_state(&self, agent: &Agent) -> Result<Vec<NamedTensor>> {
+        Ok(match (&self.state, agent.state_spec().first()) {
+            (Some(h), Some(field)) => {
+                // [L, N, H] -> env-major [N, L, H].
+                let s = h.permute([1, 0, 2]).contiguous().to_device(Device::Cpu);
+                let shape: Vec<usize> = s.size().iter().map(|&d| d as usize).collect();
+                let data: Vec<f32> = Vec::try_from(s.view([-1]))?;
+                vec![NamedTensor {
+                    name: field.name.clone(),
+                    tensor: Some(from_f32(&shape, &data)?),
+                }]
+            }
+            _ => Vec::new(),
+        })
+    }
+}
+
+/// Adds one step's rewards to the running episodes and, for each env whose episode
+/// ended on it, files its summary and starts the count again. Returns which envs
+/// ended an episode (terminated or truncated).
+fn track_episodes(
+    out: &StepBatch,
+    step: usize,
+    ep_return: &mut [f32],
+    ep_len: &mut [u32],
+    episodes: &mut Vec<EpisodeSummary>,
+) -> Vec<bool> {
+    let mut done = vec![false; ep_return.len()];
+    for (i, d) in done.iter_mut().enumerate() {
+        ep_return[i] += out.rewards[i];
+        ep_len[i] += 1;
+        *d = out.terminated[i] || out.truncated[i];
+        if *d {
+            let m = out.reports[i].as_ref().map(|r| r.metrics);
+            episodes.push(EpisodeSummary {
+                env_index: i as u32,
+                step: step as u32,
+                episode_return: ep_return[i],
+                length: ep_len[i],
+                success: m.as_ref().map_or(0.0, |m| m.success),
+                spl: m.as_ref().map_or(0.0, |m| m.spl),
+                sna: m.as_ref().map_or(0.0, |m| m.sna),
+                dtg: m.as_ref().map_or(0.0, |m| m.dtg),
+                sws: m.as_ref().map_or(0.0, |m| m.sws),
+                truncated: out.truncated[i],
+            });
+            ep_return[i] = 0.0;
+            ep_len[i] = 0;
+        }
+    }
+    done
+}
+
+/// Who sent a segment and what it covers.
+struct SegmentHeader {
+    actor_id: u64,
+    segment_id: u64,
+    policy_version: u64,
+    steps: u32,
+    num_envs: usize,
+}
+
+/// What a segment's T steps gathered, row-major `[T, N]`, before it is packed.
+struct Trajectory {
+    columns: Vec<Column>,
+    actions: Vec<i64>,
+    log_probs: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    episodes: Vec<EpisodeSummary>,
+}
+
+impl Trajectory {
+    /// Room for T steps of N envs whose observations are shaped like `buffers`.
+    fn new(buffers: &[Buffer], t_len: usize, n: usize) -> Trajectory {
+        let steps = t_len * n;
+        Trajectory {
+            columns: buffers
+                .iter()
+                .map(|b| Column::for_buffer(b, Column::buffer_len(b) * t_len))
+                .collect(),
+            actions: Vec::with_capacity(steps),
+            log_probs: Vec::with_capacity(steps),
+            values: Vec::with_capacity(steps),
+            rewards: Vec::with_capacity(steps),
+            terminated: Vec::with_capacity(steps),
+            truncated: Vec::with_capacity(steps),
+            episodes: Vec::new(),
+        }
+    }
+
+    /// The wire segment: observations shaped `[T, N, ...]` by `spec`, and V(s_T) per
+    /// env as the bootstrap.
+    fn into_segment(
+        self,
+        spec: &ObsSpec,
+        head: SegmentHeader,
+        initial_state: Vec<NamedTensor>,
+        bootstrap: &[f32],
+    ) -> Result<Segment> {
+        let (t_len, n) = (head.steps as usize, head.num_envs);
+        let mut observations = Vec::with_capacity(self.columns.len());
+        for (field, col) in spec.fields.iter().zip(&self.columns) {
             let mut shape = vec![t_len, n];
             shape.extend_from_slice(&field.shape);
             observations.push(NamedTensor {
@@ -358,29 +437,27 @@ impl Collector {
             });
         }
         let tn = [t_len, n];
-        let segment = Segment {
-            actor_id,
-            segment_id: self.next_segment_id,
-            policy_version,
-            steps: self.steps,
+        Ok(Segment {
+            actor_id: head.actor_id,
+            segment_id: head.segment_id,
+            policy_version: head.policy_version,
+            steps: head.steps,
             num_envs: n as u32,
             observations,
             embeddings: Vec::new(),
-            actions: Some(from_i64(&tn, &actions)?),
-            log_probs: Some(from_f32(&tn, &log_probs)?),
-            values: Some(from_f32(&tn, &values)?),
-            rewards: Some(from_f32(&tn, &rewards)?),
-            terminated: Some(from_bool(&tn, &terminated)?),
-            truncated: Some(from_bool(&tn, &truncated)?),
+            actions: Some(from_i64(&tn, &self.actions)?),
+            log_probs: Some(from_f32(&tn, &self.log_probs)?),
+            values: Some(from_f32(&tn, &self.values)?),
+            rewards: Some(from_f32(&tn, &self.rewards)?),
+            terminated: Some(from_bool(&tn, &self.terminated)?),
+            truncated: Some(from_bool(&tn, &self.truncated)?),
             initial_state,
-            bootstrap_value: Some(from_f32(&[n], &boot.values)?),
+            bootstrap_value: Some(from_f32(&[n], bootstrap)?),
             truncation_values: None,
             labels: None,
             created_unix_ms: unix_ms(),
-            episodes,
-        };
-        self.next_segment_id += 1;
-        Ok(segment)
+            episodes: self.episodes,
+        })
     }
 }
 

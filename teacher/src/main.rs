@@ -59,9 +59,8 @@ struct BenchArgs {
     /// Torch intra-op threads.
     #[arg(long, default_value_t = 1)]
     threads: i32,
-    /// One JSON object per line.
-    #[arg(long)]
-    json: bool,
+    #[command(flatten)]
+    output: Output,
 }
 
 #[derive(clap::Args)]
@@ -120,12 +119,8 @@ struct ServeArgs {
     /// Cached answers, at most (0: off).
     #[arg(long, default_value_t = 4096)]
     cache: usize,
-    /// cpu, cuda, cuda:N or auto.
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    /// Torch intra-op threads.
-    #[arg(long, default_value_t = 1)]
-    threads: i32,
+    #[command(flatten)]
+    torch: Torch,
 }
 
 /// The endpoint config of `--backend vlm`, checked.
@@ -164,8 +159,8 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
             .install()
             .with_context(|| format!("cannot serve metrics on {addr}"))?;
     }
-    let device = device(&a.device)?;
-    let threads = a.threads.max(1);
+    let device = a.torch.device()?;
+    let threads = a.torch.threads(1);
     let dir = a.checkpoint.clone();
     let config = batcher::BatcherConfig {
         max_batch: a.max_batch,
@@ -290,15 +285,10 @@ struct DatasetArgs {
     /// Windows labelled per ADGenerator batch.
     #[arg(long, default_value_t = 64)]
     label_batch: usize,
-    /// cpu, cuda, cuda:N or auto.
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    /// Torch intra-op threads.
-    #[arg(long, default_value_t = 2)]
-    threads: i32,
-    /// Print the report as JSON on stdout.
-    #[arg(long)]
-    json: bool,
+    #[command(flatten)]
+    torch: Torch,
+    #[command(flatten)]
+    output: Output,
 }
 
 fn build_dataset(a: &DatasetArgs) -> anyhow::Result<()> {
@@ -306,8 +296,8 @@ fn build_dataset(a: &DatasetArgs) -> anyhow::Result<()> {
     let config = descrl_rl::RunConfig::load(&a.config, &a.overrides)
         .with_context(|| format!("config {}", a.config.display()))?;
     let split = descrl_sim::split::Split::from_name(&a.split)?;
-    let device = device(&a.device)?;
-    tch::set_num_threads(a.threads.max(1));
+    let device = a.torch.device()?;
+    tch::set_num_threads(a.torch.threads(2));
     let options = BuildOptions {
         split,
         samples: a.samples,
@@ -341,7 +331,7 @@ fn build_dataset(a: &DatasetArgs) -> anyhow::Result<()> {
         report.refused_labels,
         report.bytes as f64 / 1e6
     );
-    if a.json {
+    if a.output.json {
         println!("{}", serde_json::to_string(&report)?);
     }
     Ok(())
@@ -375,15 +365,10 @@ struct TrainArgs {
     /// the best held-out BLEU-4).
     #[arg(long, value_enum)]
     keep: Option<train::Keep>,
-    /// cpu, cuda, cuda:N or auto.
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    /// Torch intra-op threads.
-    #[arg(long, default_value_t = 2)]
-    threads: i32,
-    /// Print the final report as JSON on stdout.
-    #[arg(long)]
-    json: bool,
+    #[command(flatten)]
+    torch: Torch,
+    #[command(flatten)]
+    output: Output,
 }
 
 fn train_generator(a: &TrainArgs) -> anyhow::Result<()> {
@@ -415,8 +400,8 @@ fn train_generator(a: &TrainArgs) -> anyhow::Result<()> {
         spec.keep = k;
     }
     spec.eval_every = spec.eval_every.max(1);
-    let device = device(&a.device)?;
-    tch::set_num_threads(a.threads.max(1));
+    let device = a.torch.device()?;
+    tch::set_num_threads(a.torch.threads(2));
     let report = train::train(&spec, device, &a.out, |r| {
         eprintln!(
             "[{:7.1}s] step {:6}  train CE {:.3}  val CE {:.3}  token acc {:.3}  BLEU-4 {:.3}  (p1..p4 {:.2} {:.2} {:.2} {:.2}; {} examples)",
@@ -442,15 +427,44 @@ fn train_generator(a: &TrainArgs) -> anyhow::Result<()> {
         report.step,
         spec.keep
     );
-    if a.json {
+    if a.output.json {
         println!("{}", serde_json::to_string(&report)?);
     }
     Ok(())
 }
 
-/// The `--device` flag as a torch device.
-fn device(flag: &str) -> anyhow::Result<tch::Device> {
-    flag.parse::<DeviceSpec>()?.resolve().context("--device")
+/// Where torch runs: the flags of every subcommand that runs a network on a device.
+#[derive(clap::Args)]
+struct Torch {
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Torch intra-op threads (default: 1 to serve, 2 to train and build datasets).
+    #[arg(long)]
+    threads: Option<i32>,
+}
+
+impl Torch {
+    /// The `--device` flag as a torch device.
+    fn device(&self) -> anyhow::Result<tch::Device> {
+        self.device
+            .parse::<DeviceSpec>()?
+            .resolve()
+            .context("--device")
+    }
+
+    /// `--threads`, or the subcommand's default; at least 1.
+    fn threads(&self, default: i32) -> i32 {
+        self.threads.unwrap_or(default).max(1)
+    }
+}
+
+/// How a report is printed.
+#[derive(clap::Args)]
+struct Output {
+    /// Print the report as JSON on stdout (bench: one object per line).
+    #[arg(long)]
+    json: bool,
 }
 
 fn main() {
@@ -471,7 +485,7 @@ fn main() {
                 soft_top_k: a.soft_top_k,
                 requests: a.requests,
                 threads: a.threads,
-                json: a.json,
+                json: a.output.json,
             })
         }
     };

@@ -35,14 +35,9 @@ pub enum ValidationError {
         expected: Vec<u64>,
         got: Vec<u64>,
     },
-    #[error("{field}: shape {shape:?} of {dtype} needs {expected} bytes, got {got}")]
-    ByteLength {
-        field: String,
-        shape: Vec<u64>,
-        dtype: &'static str,
-        expected: u64,
-        got: u64,
-    },
+    /// The bytes do not fit the shape and dtype: the codec's own error.
+    #[error(transparent)]
+    ByteLength(TensorError),
     #[error("{field}: element {index} is {value}, expected a finite number")]
     NonFinite {
         field: String,
@@ -73,7 +68,7 @@ impl ValidationError {
             ValidationError::Duplicate { .. } => "duplicate",
             ValidationError::Dtype { .. } => "dtype",
             ValidationError::Shape { .. } => "shape",
-            ValidationError::ByteLength { .. } => "byte_length",
+            ValidationError::ByteLength(_) => "byte_length",
             ValidationError::NonFinite { .. } => "non_finite",
             ValidationError::OutOfRange { .. } => "out_of_range",
             ValidationError::Value { .. } => "value",
@@ -84,19 +79,7 @@ impl ValidationError {
 impl From<TensorError> for ValidationError {
     fn from(e: TensorError) -> Self {
         match e {
-            TensorError::ByteLength {
-                field,
-                shape,
-                dtype,
-                expected,
-                got,
-            } => ValidationError::ByteLength {
-                field,
-                shape,
-                dtype,
-                expected,
-                got,
-            },
+            e @ TensorError::ByteLength { .. } => ValidationError::ByteLength(e),
             TensorError::Dtype {
                 field,
                 expected,
