@@ -150,6 +150,8 @@ const LEGEND_ROW: i64 = 28;
 const INK: Rgb = [30, 30, 30];
 const GRID: Rgb = [225, 225, 225];
 
+/// Every panel, axis, curve and legend row, drawn by hand on the raster image: one
+/// long function until the curves move to a plotting library (issue 21, part 6).
 fn draw(args: &PlotArgs, curves: &[Curve], baselines: &[(String, Vec<f64>)]) -> RgbImage {
     let n = args.metrics.len() as i64;
     let width = n * (MARGIN_L + PANEL_W + MARGIN_R);

@@ -35,9 +35,14 @@ pub enum ValidationError {
         expected: Vec<u64>,
         got: Vec<u64>,
     },
-    /// The bytes do not fit the shape and dtype: the codec's own error.
-    #[error(transparent)]
-    ByteLength(TensorError),
+    #[error("{field}: shape {shape:?} of {dtype} needs {expected} bytes, got {got}")]
+    ByteLength {
+        field: String,
+        shape: Vec<u64>,
+        dtype: &'static str,
+        expected: u64,
+        got: u64,
+    },
     #[error("{field}: element {index} is {value}, expected a finite number")]
     NonFinite {
         field: String,
@@ -68,7 +73,7 @@ impl ValidationError {
             ValidationError::Duplicate { .. } => "duplicate",
             ValidationError::Dtype { .. } => "dtype",
             ValidationError::Shape { .. } => "shape",
-            ValidationError::ByteLength(_) => "byte_length",
+            ValidationError::ByteLength { .. } => "byte_length",
             ValidationError::NonFinite { .. } => "non_finite",
             ValidationError::OutOfRange { .. } => "out_of_range",
             ValidationError::Value { .. } => "value",
@@ -79,7 +84,19 @@ impl ValidationError {
 impl From<TensorError> for ValidationError {
     fn from(e: TensorError) -> Self {
         match e {
-            e @ TensorError::ByteLength { .. } => ValidationError::ByteLength(e),
+            TensorError::ByteLength {
+                field,
+                shape,
+                dtype,
+                expected,
+                got,
+            } => ValidationError::ByteLength {
+                field,
+                shape,
+                dtype,
+                expected,
+                got,
+            },
             TensorError::Dtype {
                 field,
                 expected,

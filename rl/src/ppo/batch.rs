@@ -414,6 +414,13 @@ impl Batch {
         Ok(())
     }
 
+    /// Steps with a description target.
+    pub fn labelled_steps(&self) -> u64 {
+        self.labels
+            .as_ref()
+            .map_or(0, |(_, m)| m.sum(Kind::Int64).int64_value(&[]) as u64)
+    }
+
     /// Number of steps in the batch.
     pub fn len(&self) -> i64 {
         self.steps * self.envs

@@ -291,12 +291,7 @@ impl Trainer {
     pub fn update(&mut self, segments: &[Segment]) -> Result<UpdateStats> {
         let p = self.config.ppo.clone();
         let device = self.agent.device();
-        let with_labels = p.ce_coef > 0.0 && self.agent.has_ad_predictor();
-        let batch =
-            Batch::from_segments(segments, GaeParams::from_config(&p), device, with_labels)?;
-        batch
-            .check_trainable(self.agent.num_actions, self.agent.ad_dims().map(|d| d.0))
-            .map_err(PpoError::Untrainable)?;
+        let batch = self.trainable_batch(segments)?;
         let seed = mix_seed(self.config.run.seed, self.counters.updates);
         tch::manual_seed(seed as i64);
         let mut rng = SimRng::seed_from_u64(seed);
@@ -306,10 +301,7 @@ impl Trainer {
             lr,
             entropy_coef: self.entropy_coef(),
             batch_steps: batch.len() as u64,
-            labelled_steps: batch
-                .labels
-                .as_ref()
-                .map_or(0, |(_, m)| m.sum(Kind::Int64).int64_value(&[]) as u64),
+            labelled_steps: batch.labelled_steps(),
             ..Default::default()
         };
         let aux = AuxTargets::from_batch(&batch, &self.agent, &self.config)?;
@@ -375,6 +367,19 @@ impl Trainer {
         self.counters.env_steps += batch.len() as u64;
         self.counters.policy_version += 1;
         Ok(stats)
+    }
+
+    /// The batch of `segments` (labels only where λ·CE trains), checked for what no
+    /// update may train on.
+    fn trainable_batch(&self, segments: &[Segment]) -> Result<Batch> {
+        let p = &self.config.ppo;
+        let with_labels = p.ce_coef > 0.0 && self.agent.has_ad_predictor();
+        let gae = GaeParams::from_config(p);
+        let batch = Batch::from_segments(segments, gae, self.agent.device(), with_labels)?;
+        batch
+            .check_trainable(self.agent.num_actions, self.agent.ad_dims().map(|d| d.0))
+            .map_err(PpoError::Untrainable)?;
+        Ok(batch)
     }
 
     /// The policy before this update's steps: what the KL guard measures from, the
