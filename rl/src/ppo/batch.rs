@@ -289,6 +289,17 @@ fn start_state(seg: &Segment, device: Device) -> Result<Option<Tensor>> {
     Ok(Some(wire_to_tch(st, &field, device)?.permute([1, 0, 2])))
 }
 
+/// Whether every element of `t` is finite.
+pub(super) fn all_finite(t: &Tensor) -> bool {
+    t.isfinite().all().int64_value(&[]) != 0
+}
+
+/// The span (min, max) of the ids in `t` when some lie outside `0..n`.
+fn outside(t: &Tensor, n: i64) -> Option<(i64, i64)> {
+    let (lo, hi) = (t.min().int64_value(&[]), t.max().int64_value(&[]));
+    (lo < 0 || hi >= n).then_some((lo, hi))
+}
+
 impl Batch {
     /// Builds the batch (GAE per env column, on rewards × `reward_scale`) from
     /// validated segments of equal T.
@@ -376,11 +387,7 @@ impl Batch {
         num_actions: i64,
         vocab: Option<i64>,
     ) -> std::result::Result<(), String> {
-        let (lo, hi) = (
-            self.actions.min().int64_value(&[]),
-            self.actions.max().int64_value(&[]),
-        );
-        if lo < 0 || hi >= num_actions {
+        if let Some((lo, hi)) = outside(&self.actions, num_actions) {
             return Err(format!(
                 "actions span {lo}..={hi}; the task has 0..{num_actions}"
             ));
@@ -390,7 +397,7 @@ impl Batch {
             ("returns", &self.returns),
             ("log_probs", &self.old_log_probs),
         ] {
-            if t.isfinite().all().int64_value(&[]) == 0 {
+            if !all_finite(t) {
                 return Err(format!("{name}: not all finite"));
             }
         }
@@ -400,15 +407,13 @@ impl Batch {
             ("label token ids", self.labels.as_ref().map(|l| &l.0)),
             ("soft-target ids", soft.map(|s| &s.0)),
         ] {
-            let Some(ids) = ids else { continue };
-            let (lo, hi) = (ids.min().int64_value(&[]), ids.max().int64_value(&[]));
-            if lo < 0 || hi >= vocab {
+            if let Some((lo, hi)) = ids.and_then(|ids| outside(ids, vocab)) {
                 return Err(format!(
                     "{name} span {lo}..={hi}; the vocabulary has 0..{vocab}"
                 ));
             }
         }
-        if soft.is_some_and(|(_, p)| p.isfinite().all().int64_value(&[]) == 0) {
+        if soft.is_some_and(|(_, p)| !all_finite(p)) {
             return Err("soft-target probabilities: not all finite".into());
         }
         Ok(())

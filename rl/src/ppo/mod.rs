@@ -398,9 +398,7 @@ impl Trainer {
         let starts = self.stop_watch(batch);
         let (policy, values) = self.policy_now(batch, flat, units)?;
         // Non-finite observations show here, before any step.
-        if policy.isfinite().all().int64_value(&[]) == 0
-            || values.isfinite().all().int64_value(&[]) == 0
-        {
+        if !batch::all_finite(&policy) || !batch::all_finite(&values) {
             return Err(PpoError::Untrainable(
                 "the policy's outputs on the batch are not all finite (non-finite observations?)"
                     .into(),
