@@ -332,6 +332,25 @@ impl AdGenerator {
         Ok(Tensor::stack(&out, 1))
     }
 
+    /// The decoder in plain Rust for greedy labelling on the CPU (see
+    /// [`crate::native_decoder`]): the same words and soft targets as
+    /// [`Self::generate_with_soft_targets`] with greedy decoding, without libtorch's
+    /// per-op cost. The weights are copied now.
+    pub fn native_decoder(&self) -> Result<crate::native_decoder::NativeDecoder> {
+        let _guard = tch::no_grad_guard();
+        let words = self.word_proj.forward(&self.words.ws);
+        crate::native_decoder::NativeDecoder::new(
+            &words,
+            &self.word_pos,
+            self.decoder
+                .iter()
+                .map(|l| l.native())
+                .collect::<Result<_>>()?,
+            crate::native_decoder::Linear::of(&self.out)?,
+            self.config.attention.heads as usize,
+        )
+    }
+
     /// A decoding state for the encoded windows `ctx`: each decoder layer's cache
     /// with the windows' keys and values, no words yet.
     fn start_decoding(&self, ctx: &Context) -> GeneratorState<'_> {

@@ -9,7 +9,8 @@
 //! - [`policy`]: everything together, with actor and critic; [`config`] its presets.
 //! - [`ad_predictor`], [`loss`], [`decoding`]: predicting, scoring and generating
 //!   action descriptions.
-//! - [`ad_generator`]: the phase-1 captioning teacher.
+//! - [`ad_generator`]: the phase-1 captioning teacher; [`native_decoder`] its decoder
+//!   in plain Rust for fast greedy labelling on the CPU.
 //! - [`aux_heads`]: the other auxiliary tasks of Table 5.
 //! - [`vocab`], [`checkpoint`]: the word vocabulary and safetensors checkpoints.
 //!
@@ -31,6 +32,7 @@ pub mod flops;
 pub mod goal_descriptor;
 pub mod loss;
 pub mod memory;
+pub mod native_decoder;
 pub mod nn;
 pub mod obs;
 pub mod policy;

@@ -291,14 +291,20 @@ fn shipped_windows() -> (
 }
 
 #[test]
-fn the_fast_labeller_matches_the_reference_and_reuses_shared_frames() {
-    use descrl_teacher::service::adgen::AdgenBackend;
+fn the_fast_labellers_match_the_reference_and_reuse_shared_frames() {
+    use descrl_teacher::service::adgen::{AdgenBackend, Decoder};
     let _torch = torch_lock();
     let (dir, windows) = shipped_windows();
     let mut reference = AdgenBackend::load(&dir, Device::Cpu).expect("load");
-    reference.uncached = true;
+    reference.decoder = Decoder::Reference;
     let want = label_all(&mut reference, &windows);
+    // Both fast decoders: libtorch with its key/value cache, and the plain-Rust one
+    // `serve` runs (the default).
+    let mut libtorch = AdgenBackend::load(&dir, Device::Cpu).expect("load");
+    libtorch.decoder = Decoder::Libtorch;
+    same_answers(&label_all(&mut libtorch, &windows), &want);
     let mut fast = AdgenBackend::load(&dir, Device::Cpu).expect("load");
+    assert_eq!(fast.decoder, Decoder::Native);
     let got = label_all(&mut fast, &windows);
     same_answers(&got, &want);
     // Each distinct frame went through the CNN once; the overlapping windows' shared

@@ -183,8 +183,18 @@ impl FeedForward {
     }
 }
 
+/// The layer norms' epsilon (torch's default).
+const LAYER_NORM_EPS: f64 = 1e-5;
+
 fn layer_norm(p: nn::Path, d: i64) -> nn::LayerNorm {
-    nn::layer_norm(p, vec![d], Default::default())
+    nn::layer_norm(
+        p,
+        vec![d],
+        nn::LayerNormConfig {
+            eps: LAYER_NORM_EPS,
+            ..Default::default()
+        },
+    )
 }
 
 /// Pre-norm transformer encoder layer: self-attention, then feed-forward.
@@ -336,6 +346,32 @@ impl DecoderLayer {
         let x = &x + self.cross_attn.attend(&h, mk, mv, mask, false);
         let h = self.norm3.forward(&x);
         &x + self.ff.forward(&h, 0.0, false)
+    }
+}
+
+impl DecoderLayer {
+    /// This layer's weights, copied, for [`crate::native_decoder`].
+    pub(crate) fn native(&self) -> Result<crate::native_decoder::Layer> {
+        use crate::native_decoder::{Layer, Linear, Norm};
+        let norm = |n: &nn::LayerNorm| Norm::of(n, LAYER_NORM_EPS);
+        let (s, c) = (&self.self_attn, &self.cross_attn);
+        Ok(Layer::new(
+            norm(&self.norm1)?,
+            Linear::of(&s.q)?,
+            Linear::of(&s.k)?,
+            Linear::of(&s.v)?,
+            Linear::of(&s.o)?,
+            norm(&self.norm2)?,
+            [
+                Linear::of(&c.q)?,
+                Linear::of(&c.k)?,
+                Linear::of(&c.v)?,
+                Linear::of(&c.o)?,
+            ],
+            norm(&self.norm3)?,
+            Linear::of(&self.ff.l1)?,
+            Linear::of(&self.ff.l2)?,
+        ))
     }
 }
 

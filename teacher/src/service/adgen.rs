@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use descrl_model::decoding::DecodeStrategy;
 use descrl_model::memory::Context;
+use descrl_model::native_decoder::NativeDecoder;
 use descrl_model::vocab::{EOS, PAD};
 use descrl_proto::v1::{Description, SoftTargets};
 use descrl_sim::speaker;
@@ -38,14 +39,29 @@ pub trait Backend {
 pub struct AdgenBackend {
     generator: LoadedGenerator,
     device: Device,
-    /// The reference `bench` times the fast path against, and the tests compare it
-    /// with: every frame through the CNN, the decoder re-run over the whole prefix at
-    /// every word, the soft targets from a second, teacher-forced pass (what the
-    /// teacher did before).
-    pub uncached: bool,
+    /// How words are decoded (what `bench` compares, batch by batch).
+    pub decoder: Decoder,
+    /// The decoder in plain Rust (CPU only).
+    native: Option<NativeDecoder>,
     /// Seconds the last `label` call spent in each stage.
     pub last_stages: Stages,
     frames: FrameCache,
+}
+
+/// The ways [`AdgenBackend`] can decode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Decoder {
+    /// Greedy words in plain Rust (`descrl_model::native_decoder`), frames from the
+    /// cache: what `serve` runs on the CPU. Sampling (and a GPU) fall back to
+    /// [`Decoder::Libtorch`].
+    Native,
+    /// Through libtorch with a key/value cache, frames from the cache (issue 15's first
+    /// fast path; what runs on a GPU).
+    Libtorch,
+    /// The reference the others are timed and tested against: every frame through the
+    /// CNN, the decoder re-run over the whole prefix at every word, the soft targets
+    /// from a second, teacher-forced pass (what the teacher did before issue 15).
+    Reference,
 }
 
 /// Where one batch's time went (`bench` reports the medians).
@@ -79,10 +95,16 @@ pub const FRAME_CACHE_ENTRIES: usize = 16_384;
 
 impl AdgenBackend {
     pub fn load(dir: &Path, device: Device) -> anyhow::Result<AdgenBackend> {
+        let generator = train::load(dir, device)?;
+        let native = match device {
+            Device::Cpu => Some(generator.model.native_decoder()?),
+            _ => None,
+        };
         Ok(AdgenBackend {
-            generator: train::load(dir, device)?,
+            generator,
             device,
-            uncached: false,
+            decoder: Decoder::Native,
+            native,
             last_stages: Stages::default(),
             frames: FrameCache {
                 features: FifoMap::new(FRAME_CACHE_ENTRIES),
@@ -101,7 +123,9 @@ impl AdgenBackend {
     fn encode(&mut self, windows: &[&Window]) -> anyhow::Result<(Context, usize, usize)> {
         let model = &self.generator.model;
         let dev = self.device;
-        if self.uncached || windows.iter().any(|w| w.frame_keys.len() != w.frames) {
+        if self.decoder == Decoder::Reference
+            || windows.iter().any(|w| w.frame_keys.len() != w.frames)
+        {
             let packed = Packed::new(windows, dev);
             let n = windows.iter().map(|w| w.frames).sum();
             return Ok((model.encode(&packed.window(), false)?, 0, n));
@@ -217,7 +241,14 @@ impl Backend for AdgenBackend {
         let t1 = Instant::now();
         let model = &self.generator.model;
         let k = soft_top_k.min(model.config.vocab_size as usize);
-        let (generated, mut soft) = if self.uncached {
+        let native = match (self.decoder, strategy, &self.native) {
+            (Decoder::Native, DecodeStrategy::Greedy, Some(n)) => Some(n),
+            _ => None,
+        };
+        let (generated, mut soft) = if let Some(n) = native {
+            let (g, s) = n.generate(&ctx, k)?;
+            (g, (k > 0).then_some(s))
+        } else if self.decoder == Decoder::Reference {
             (model.generate_uncached(&ctx, strategy)?, None)
         } else if k > 0 {
             let (g, s) = model.generate_with_soft_targets(&ctx, strategy, k as i64)?;

@@ -21,7 +21,7 @@ use serde_json::json;
 use tch::Device;
 use tokio_stream::StreamExt;
 
-use super::adgen::{AdgenBackend, Backend};
+use super::adgen::{AdgenBackend, Backend, Decoder};
 use super::batcher::{Batcher, BatcherConfig};
 use super::grpc::TeacherService;
 use super::window;
@@ -177,43 +177,49 @@ pub fn run(c: &BenchConfig) -> anyhow::Result<()> {
                     .collect::<anyhow::Result<_>>()?,
             };
             backend.clear_frame_cache();
-            // The warm-up batch, then the clock: the fast path and the reference
-            // alternating batch by batch.
+            // The warm-up batch, then the clock: the plain-Rust decoder (what `serve`
+            // runs), libtorch's cached decoding and the reference, batch by batch.
+            const DECODERS: [Decoder; 3] = [Decoder::Native, Decoder::Libtorch, Decoder::Reference];
             let refs: Vec<&window::Window> = batch_windows[0].iter().collect();
-            for uncached in [false, true] {
-                backend.uncached = uncached;
+            for decoder in DECODERS {
+                backend.decoder = decoder;
                 backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
             }
-            let mut times = [Vec::with_capacity(batches), Vec::with_capacity(batches)];
-            let mut stages = [Vec::new(), Vec::new(), Vec::new()];
+            let mut times: [Vec<f64>; 3] = Default::default();
+            // Per fast decoder: encode, words, soft targets.
+            let mut stages: [[Vec<f64>; 3]; 2] = Default::default();
             let (mut frames_cached, mut frames_computed) = (0, 0);
             for ws in &batch_windows[1..] {
                 let refs: Vec<&window::Window> = ws.iter().collect();
-                if pattern == Pattern::Independent {
-                    backend.clear_frame_cache();
-                }
-                for (k, uncached) in [false, true].into_iter().enumerate() {
-                    backend.uncached = uncached;
+                for (k, decoder) in DECODERS.into_iter().enumerate() {
+                    if pattern == Pattern::Independent {
+                        backend.clear_frame_cache();
+                    }
+                    backend.decoder = decoder;
                     let t = Instant::now();
                     backend.label(&refs, &DecodeStrategy::Greedy, c.soft_top_k)?;
                     times[k].push(t.elapsed().as_secs_f64());
-                    if !uncached {
-                        let s = backend.last_stages;
+                    let s = backend.last_stages;
+                    if k == 0 {
                         frames_cached += s.frames_cached;
                         frames_computed += s.frames_computed;
-                        for (v, x) in stages.iter_mut().zip([s.encode_s, s.decode_s, s.soft_s]) {
+                    }
+                    if let Some(st) = stages.get_mut(k) {
+                        for (v, x) in st.iter_mut().zip([s.encode_s, s.decode_s, s.soft_s]) {
                             v.push(x);
                         }
                     }
                 }
             }
-            backend.uncached = false;
-            for t in times.iter_mut().chain(stages.iter_mut()) {
+            backend.decoder = Decoder::Native;
+            for t in times.iter_mut().chain(stages.iter_mut().flatten()) {
                 t.sort_by(f64::total_cmp);
             }
-            let [encode_s, decode_s, soft_s] = stages.map(|v| percentile(&v, 0.5));
+            let [[encode_s, decode_s, soft_s], [_, libtorch_decode_s, _]] =
+                stages.map(|st| st.map(|v| percentile(&v, 0.5)));
             let median = percentile(&times[0], 0.5);
-            let reference = percentile(&times[1], 0.5);
+            let libtorch = percentile(&times[1], 0.5);
+            let reference = percentile(&times[2], 0.5);
             let pattern_name = match pattern {
                 Pattern::Independent => "independent",
                 Pattern::Stream => "stream",
@@ -222,6 +228,9 @@ pub fn run(c: &BenchConfig) -> anyhow::Result<()> {
                 "bench": "backend", "pattern": pattern_name, "batch": b, "frames": frames,
                 "soft_top_k": c.soft_top_k, "batches": batches, "median_batch_s": median,
                 "labels_per_s": b as f64 / median,
+                "libtorch_median_batch_s": libtorch, "libtorch_labels_per_s": b as f64 / libtorch,
+                "libtorch_median_decode_s": libtorch_decode_s,
+                "speedup_over_libtorch": libtorch / median,
                 "uncached_median_batch_s": reference, "uncached_labels_per_s": b as f64 / reference,
                 "speedup": reference / median, "threads": c.threads,
                 "median_encode_s": encode_s, "median_decode_s": decode_s, "median_soft_s": soft_s,
@@ -231,13 +240,16 @@ pub fn run(c: &BenchConfig) -> anyhow::Result<()> {
                 println!("{row}");
             } else {
                 println!(
-                    "backend  {pattern_name:11} batch {b:3}: {:8.1} labels/s (median batch {:.1} ms: encode {:.1}, words {:.1}, soft targets {:.1}; {frames} frames/window, {:.0} % of frames cached); reference: {:8.1} labels/s ({:.2}x)",
+                    "backend  {pattern_name:11} batch {b:3}: {:8.1} labels/s (median batch {:.1} ms: encode {:.1}, words {:.1}, soft targets {:.1}; {frames} frames/window, {:.0} % of frames cached); libtorch decoding: {:8.1} labels/s (words {:.1} ms; {:.2}x); reference: {:8.1} labels/s ({:.2}x)",
                     b as f64 / median,
                     median * 1e3,
                     encode_s * 1e3,
                     decode_s * 1e3,
                     soft_s * 1e3,
                     100.0 * frames_cached as f64 / (frames_cached + frames_computed).max(1) as f64,
+                    b as f64 / libtorch,
+                    libtorch_decode_s * 1e3,
+                    libtorch / median,
                     b as f64 / reference,
                     reference / median
                 );
