@@ -20,7 +20,7 @@ use crate::oracle;
 use crate::render::ViewMut;
 use crate::scene::{GoalDistances, Scene};
 use crate::sensors::{SceneSensors, SensorConfig};
-use crate::task::{TaskConfig, TaskKind};
+use crate::task::{SuccessBonus, TaskConfig, TaskKind};
 use crate::{Result, SimError};
 
 /// `prev_action` before the first action of an episode.
@@ -347,10 +347,11 @@ impl NavEnv {
         };
         if stopped {
             self.success = d_cur < threshold;
-            let bonus = if reward_spec.bonus_on_source_node_only {
-                Some(self.state.node) == self.episode.source_node
-            } else {
-                self.success
+            let bonus = match self.config.success_bonus {
+                SuccessBonus::SourceNode if task.is_audio() => {
+                    Some(self.state.node) == self.episode.source_node
+                }
+                _ => self.success,
             };
             if bonus {
                 reward += reward_spec.success;

@@ -78,22 +78,18 @@ impl TaskKind {
             TaskKind::SavNav | TaskKind::AudioNav => RewardSpec {
                 slack: -0.01,
                 success: 10.0,
-                bonus_on_source_node_only: true,
             },
             TaskKind::ObjNav => RewardSpec {
                 slack: -0.001,
                 success: 2.5,
-                bonus_on_source_node_only: false,
             },
             TaskKind::Vln => RewardSpec {
                 slack: -0.01,
                 success: 2.5,
-                bonus_on_source_node_only: false,
             },
             TaskKind::CartPole => RewardSpec {
                 slack: 1.0,
                 success: 0.0,
-                bonus_on_source_node_only: false,
             },
         }
     }
@@ -105,13 +101,28 @@ impl std::fmt::Display for TaskKind {
     }
 }
 
-/// Reward `r = slack + (d_prev - d_cur) + success·[bonus]` of a navigation task.
+/// Reward `r = slack + (d_prev - d_cur) + success·[bonus]` of a navigation task; where
+/// the bonus is paid on the audio tasks is [`TaskConfig::success_bonus`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RewardSpec {
     pub slack: f32,
     pub success: f32,
-    /// SAVi: the bonus is paid only for stopping on the sound-source node.
-    pub bonus_on_source_node_only: bool,
+}
+
+/// Which STOP earns the success bonus of SAVNav and AudioNav.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SuccessBonus {
+    /// Only a STOP on the sound-source node, the view point nearest the object
+    /// (SoundSpaces' `reaching_goal`), while the metrics count any view point.
+    #[default]
+    SourceNode,
+    /// Any STOP the metrics count as a success (closer than `success_distance` to one
+    /// of the goal's view points). On SAVNav tiny's val episodes the source node is
+    /// farther than the nearest view point in 61 % of them (1.8 actions more on the
+    /// shortest path), so this pays the shortest path; trained with it, the main job
+    /// scored lower (README, issue 14's table), so it is an option, not the default.
+    Success,
 }
 
 /// Task settings. Defaults are SoundSpaces' / habitat's where they give one.
@@ -139,6 +150,9 @@ pub struct TaskConfig {
     pub goal_categories: Vec<Category>,
     /// Length of the VLN instruction token field.
     pub instruction_len: usize,
+    /// Which STOP earns SAVNav's and AudioNav's success bonus: `"source_node"`
+    /// (SoundSpaces') or `"success"`.
+    pub success_bonus: SuccessBonus,
 }
 
 impl Default for TaskConfig {
@@ -155,6 +169,7 @@ impl Default for TaskConfig {
             distractor_prob: 0.0,
             goal_categories: Vec::new(),
             instruction_len: 128,
+            success_bonus: SuccessBonus::SourceNode,
         }
     }
 }

@@ -1,4 +1,4 @@
-//! Task rules on real scenes: rewards, success, SWS, the success bonus on the source node.
+//! Task rules on real scenes: rewards, success, SWS, where the success bonus is paid.
 
 use std::sync::Arc;
 
@@ -10,7 +10,7 @@ use descrl_sim::oracle;
 use descrl_sim::rng::SimRng;
 use descrl_sim::scene::Scene;
 use descrl_sim::sound::SoundSplit;
-use descrl_sim::task::{TaskConfig, TaskKind};
+use descrl_sim::task::{SuccessBonus, TaskConfig, TaskKind};
 use rand::SeedableRng;
 
 fn setup(task: TaskKind, seed: u64) -> (Arc<Scene>, Arc<TaskConfig>, Episode) {
@@ -21,10 +21,15 @@ fn setup(task: TaskKind, seed: u64) -> (Arc<Scene>, Arc<TaskConfig>, Episode) {
     (scene, config, episode)
 }
 
-#[test]
-fn savnav_reward_is_slack_plus_progress_plus_bonus_on_the_source_node() {
+/// The oracle's return on SAVNav: slack per action, Δd telescoping to d0, and the
+/// bonus when `bonus(final node)` says so.
+fn oracle_return_matches(success_bonus: SuccessBonus, bonus: impl Fn(&Episode, u32) -> bool) {
     for seed in 0..10 {
         let (scene, config, episode) = setup(TaskKind::SavNav, seed);
+        let config = Arc::new(TaskConfig {
+            success_bonus,
+            ..(*config).clone()
+        });
         let mut env = NavEnv::new(scene.clone(), config.clone(), episode.clone()).unwrap();
         let mut total = 0.0;
         let mut last = 0.0;
@@ -35,16 +40,55 @@ fn savnav_reward_is_slack_plus_progress_plus_bonus_on_the_source_node() {
         }
         let m = env.metrics();
         assert_eq!(m.success, 1.0);
-        // Progress terms telescope to d0; slack is paid per action.
-        let on_source = Some(env.state().node) == episode.source_node;
-        let expected =
-            -0.01 * m.steps as f32 + episode.geodesic + if on_source { 10.0 } else { 0.0 };
+        let paid = if bonus(&episode, env.state().node) {
+            10.0
+        } else {
+            0.0
+        };
+        let expected = -0.01 * m.steps as f32 + episode.geodesic + paid;
         assert!(
             (total - expected).abs() < 1e-3,
             "seed {seed}: {total} vs {expected}"
         );
-        assert!((last - (-0.01 + if on_source { 10.0 } else { 0.0 })).abs() < 1e-5);
+        assert!((last - (-0.01 + paid)).abs() < 1e-5);
     }
+}
+
+#[test]
+fn savnav_reward_pays_the_bonus_only_on_the_source_node_by_default() {
+    assert_eq!(
+        TaskConfig::default().success_bonus,
+        SuccessBonus::SourceNode
+    );
+    oracle_return_matches(SuccessBonus::SourceNode, |e, node| {
+        Some(node) == e.source_node
+    });
+}
+
+#[test]
+fn savnav_reward_with_success_bonus_pays_every_success() {
+    // The oracle stops at the nearest view point, often not the source node: it
+    // succeeds, so it is paid (the source-node rule pays it nothing on most of these).
+    oracle_return_matches(SuccessBonus::Success, |_, _| true);
+}
+
+#[test]
+fn the_nearest_view_point_is_often_not_the_source_node() {
+    // What `success_bonus = "success"` changes: the shortest path ends at the nearest
+    // view point, and in many episodes that is not SAVi's source node.
+    let mut elsewhere = 0;
+    for seed in 0..10 {
+        let (scene, config, episode) = setup(TaskKind::SavNav, seed);
+        let mut env = NavEnv::new(scene, config, episode.clone()).unwrap();
+        while !env.is_done() {
+            env.step(env.oracle_action(), 0).unwrap();
+        }
+        elsewhere += (Some(env.state().node) != episode.source_node) as u32;
+    }
+    assert!(
+        elsewhere >= 2,
+        "{elsewhere} of 10 oracle stops away from the source node"
+    );
 }
 
 #[test]
