@@ -9,6 +9,7 @@ mod bench;
 mod collapse;
 mod describe;
 mod eval;
+mod experiment;
 mod metrics_export;
 mod plot;
 mod pretrain;
@@ -126,6 +127,12 @@ enum Command {
         #[command(flatten)]
         args: pretrain::PretrainArgs,
     },
+    /// One of the paper's tables as a file: train every row × seed with the real
+    /// services, then report means with 95 % bootstrap intervals over seeds.
+    Experiment {
+        #[command(flatten)]
+        args: experiment::ExperimentArgs,
+    },
     /// Draw learning curves (evaluation metrics against env steps) as a PNG.
     Plot {
         #[command(flatten)]
@@ -161,6 +168,7 @@ fn main() {
         Command::Sync { run } => sync::run(&run),
         Command::Eval { args } => eval::command(&args),
         Command::Describe { args } => describe::command(&args),
+        Command::Experiment { args } => experiment::command(&args),
         Command::Plot { args } => plot::command(&args),
         Command::Bench { args } => bench::command(&args),
         Command::Pretrain { args } => pretrain::command(&args),

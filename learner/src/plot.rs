@@ -56,9 +56,29 @@ const PALETTE: [Rgb; 9] = [
 const BASELINE_GREYS: [Rgb; 3] = [[110, 110, 110], [160, 120, 60], [90, 140, 140]];
 
 /// One run's curve: (env steps, value) per evaluation, for each metric.
-struct Curve {
+pub(crate) struct Curve {
     label: String,
     points: Vec<Vec<[f64; 2]>>,
+}
+
+impl Curve {
+    /// The mean of several runs' curves, evaluation by evaluation (as far as the
+    /// shortest goes; the runs evaluate at the same update counts).
+    pub(crate) fn mean(label: String, runs: &[Curve]) -> Curve {
+        let metrics = runs.first().map_or(0, |r| r.points.len());
+        let points = (0..metrics)
+            .map(|k| {
+                let n = runs.iter().map(|r| r.points[k].len()).min().unwrap_or(0);
+                (0..n)
+                    .map(|i| {
+                        let y = runs.iter().map(|r| r.points[k][i][1]).sum::<f64>();
+                        [runs[0].points[k][i][0], y / runs.len() as f64]
+                    })
+                    .collect()
+            })
+            .collect();
+        Curve { label, points }
+    }
 }
 
 fn split_label(arg: &str, what: &str) -> anyhow::Result<(String, PathBuf)> {
@@ -69,7 +89,12 @@ fn split_label(arg: &str, what: &str) -> anyhow::Result<(String, PathBuf)> {
     }
 }
 
-fn read_curve(label: String, dir: &Path, split: &str, metrics: &[String]) -> anyhow::Result<Curve> {
+pub(crate) fn read_curve(
+    label: String,
+    dir: &Path,
+    split: &str,
+    metrics: &[String],
+) -> anyhow::Result<Curve> {
     let path = dir.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("cannot read {}", path.display()))?;
@@ -152,7 +177,11 @@ const GRID: Rgb = [225, 225, 225];
 
 /// Every panel, axis, curve and legend row, drawn by hand on the raster image: one
 /// long function until the curves move to a plotting library (issue 21, part 6).
-fn draw(args: &PlotArgs, curves: &[Curve], baselines: &[(String, Vec<f64>)]) -> RgbImage {
+pub(crate) fn draw(
+    args: &PlotArgs,
+    curves: &[Curve],
+    baselines: &[(String, Vec<f64>)],
+) -> RgbImage {
     let n = args.metrics.len() as i64;
     let width = n * (MARGIN_L + PANEL_W + MARGIN_R);
     // The legend wraps onto as many rows as it needs.

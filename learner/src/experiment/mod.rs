@@ -1,0 +1,355 @@
+//! `descrl-learner experiment`: one of the paper's tables as a file. An experiment
+//! (TOML) lists the table's rows (a config and its overrides), the seeds, the step
+//! budget and the evaluation; `run` trains every row × seed with the real services
+//! (`deploy/local.sh`: learner, actors, the teacher when the row trains on
+//! descriptions) and scores each final checkpoint on the same episodes; `report`
+//! writes the table with 95 % bootstrap intervals over seeds and each row's
+//! difference from the baseline row, and the learning curves.
+//!
+//! ```toml
+//! name = "savnav-tiny"
+//! seeds = [1, 2, 3, 4, 5]
+//! steps = 300000
+//! baseline = "SAVi"             # the row the others are compared with
+//!
+//! [eval]                        # the same episodes for every row and seed
+//! split = "val"
+//! episodes = 500
+//! seed = 1
+//!
+//! [[row]]
+//! name = "Random"
+//! config = "configs/savnav-tiny.toml"
+//! random = true                 # scored once, not trained
+//!
+//! [[row]]
+//! name = "SAVi"
+//! config = "configs/savnav-tiny.toml"
+//! set = ['model.preset_overrides.memory.kind="smt"']
+//! steps = 400000                # this row's own budget
+//! ```
+//!
+//! Each run lives in `OUT/<row>/s<seed>/` (a run directory plus `harness.json`, what
+//! made it, and `final/eval.jsonl`, its score). Finished runs are never run again
+//! nor touched; an interrupted one resumes from its newest checkpoint; a run whose
+//! learner failed stays failed (reported, never averaged in) until `--retry-failed`
+//! moves it aside.
+
+mod report;
+mod run;
+mod stats;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use descrl_rl::config::{RunConfig, Variant};
+use serde::Deserialize;
+
+/// `descrl-learner experiment`.
+#[derive(clap::Args)]
+pub struct ExperimentArgs {
+    #[command(subcommand)]
+    command: ExperimentCommand,
+}
+
+#[derive(clap::Subcommand)]
+enum ExperimentCommand {
+    /// Train and score every run that has not finished (resuming interrupted ones).
+    Run(run::RunArgs),
+    /// Write the table (Markdown) and the learning curves (PNG) of the finished runs.
+    Report(report::ReportArgs),
+}
+
+/// The experiment file and where its runs live.
+#[derive(clap::Args, Clone)]
+pub struct Target {
+    /// The experiment file (TOML).
+    pub file: PathBuf,
+    /// Where the runs live (default: runs/experiments/<name>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+impl Target {
+    /// The experiment, checked, and its output directory.
+    pub fn load(&self) -> anyhow::Result<(Experiment, PathBuf)> {
+        let exp = Experiment::load(&self.file)?;
+        let out = self
+            .out
+            .clone()
+            .unwrap_or_else(|| Path::new("runs/experiments").join(&exp.name));
+        Ok((exp, out))
+    }
+}
+
+pub fn command(args: &ExperimentArgs) -> anyhow::Result<()> {
+    match &args.command {
+        ExperimentCommand::Run(a) => run::command(a),
+        ExperimentCommand::Report(a) => report::command(a),
+    }
+}
+
+/// An experiment file.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub name: String,
+    /// Seeds of every trained row (a row's `seeds` overrides them).
+    pub seeds: Vec<u64>,
+    /// Env steps of every trained row (a row's `steps` overrides them).
+    pub steps: u64,
+    /// The row every other row is compared with (by name).
+    #[serde(default)]
+    pub baseline: Option<String>,
+    #[serde(default)]
+    pub eval: EvalSpec,
+    #[serde(rename = "row")]
+    pub rows: Vec<Row>,
+}
+
+/// How every final checkpoint is scored: the same episodes for all.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalSpec {
+    /// val or test.
+    pub split: String,
+    pub episodes: usize,
+    /// The episode set's seed (`run.seed` of the evaluation).
+    pub seed: u64,
+    /// More overrides for the evaluation (e.g. `eval.greedy=true`).
+    pub set: Vec<String>,
+}
+
+impl Default for EvalSpec {
+    fn default() -> Self {
+        EvalSpec {
+            split: "val".into(),
+            episodes: 500,
+            seed: 1,
+            set: Vec::new(),
+        }
+    }
+}
+
+/// One row of the table.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Row {
+    pub name: String,
+    pub config: PathBuf,
+    /// `--set KEY=VALUE` overrides of the config.
+    #[serde(default)]
+    pub set: Vec<String>,
+    #[serde(default)]
+    pub steps: Option<u64>,
+    #[serde(default)]
+    pub seeds: Option<Vec<u64>>,
+    /// The Random baseline: scored once on the episodes, never trained.
+    #[serde(default)]
+    pub random: bool,
+}
+
+/// One run: a row's seed (or the Random row's single evaluation).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Job {
+    pub row: usize,
+    /// None for a Random row.
+    pub seed: Option<u64>,
+    pub steps: u64,
+    pub dir: PathBuf,
+}
+
+impl Experiment {
+    pub fn load(path: &Path) -> anyhow::Result<Experiment> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read experiment file {}", path.display()))?;
+        let exp: Experiment =
+            toml::from_str(&text).with_context(|| format!("experiment file {}", path.display()))?;
+        exp.validate()
+            .with_context(|| format!("experiment file {}", path.display()))?;
+        Ok(exp)
+    }
+
+    /// Names, seeds, budgets, the split and every row's config (loaded with its
+    /// overrides), so a mistake is found before hours of training, not after.
+    fn validate(&self) -> anyhow::Result<()> {
+        if self.rows.is_empty() {
+            bail!("no [[row]]: an experiment needs at least one");
+        }
+        if !matches!(self.eval.split.as_str(), "val" | "test") {
+            bail!(
+                "eval.split = {:?}: allowed: val, test (held-out scenes)",
+                self.eval.split
+            );
+        }
+        if self.eval.episodes == 0 {
+            bail!("eval.episodes must be >= 1");
+        }
+        let mut slugs = Vec::new();
+        for row in &self.rows {
+            let slug = slug(&row.name);
+            if slug.is_empty() {
+                bail!("row name {:?}: needs a letter or digit", row.name);
+            }
+            if slugs.contains(&slug) {
+                bail!(
+                    "row {:?}: another row has the same name (or directory {slug})",
+                    row.name
+                );
+            }
+            slugs.push(slug);
+            let seeds = row.seeds.as_ref().unwrap_or(&self.seeds);
+            if !row.random && seeds.is_empty() {
+                bail!("row {:?}: no seeds", row.name);
+            }
+            let mut sorted = seeds.clone();
+            sorted.sort_unstable();
+            sorted.dedup();
+            if sorted.len() != seeds.len() {
+                bail!("row {:?}: a seed is listed twice in {seeds:?}", row.name);
+            }
+            if !row.random && row.steps.unwrap_or(self.steps) == 0 {
+                bail!("row {:?}: steps must be >= 1", row.name);
+            }
+            row.run_config()
+                .with_context(|| format!("row {:?}", row.name))?;
+        }
+        if let Some(b) = &self.baseline {
+            if !self.rows.iter().any(|r| &r.name == b) {
+                let names: Vec<&str> = self.rows.iter().map(|r| r.name.as_str()).collect();
+                bail!(
+                    "baseline = {b:?}: no row of that name; rows: {}",
+                    names.join(", ")
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Every run, row by row, seed by seed.
+    pub fn jobs(&self, out: &Path) -> Vec<Job> {
+        let mut jobs = Vec::new();
+        for (i, row) in self.rows.iter().enumerate() {
+            let dir = out.join(slug(&row.name));
+            if row.random {
+                jobs.push(Job {
+                    row: i,
+                    seed: None,
+                    steps: 0,
+                    dir: dir.join("random"),
+                });
+                continue;
+            }
+            for &seed in row.seeds.as_ref().unwrap_or(&self.seeds) {
+                jobs.push(Job {
+                    row: i,
+                    seed: Some(seed),
+                    steps: row.steps.unwrap_or(self.steps),
+                    dir: dir.join(format!("s{seed}")),
+                });
+            }
+        }
+        jobs
+    }
+}
+
+impl Row {
+    pub fn run_config(&self) -> anyhow::Result<RunConfig> {
+        RunConfig::load(&self.config, &self.set)
+            .with_context(|| format!("config {}", self.config.display()))
+    }
+
+    /// Whether the row trains on descriptions, and so needs the teacher.
+    pub fn needs_teacher(&self) -> anyhow::Result<bool> {
+        let c = self.run_config()?;
+        Ok(!self.random && c.descrl.variant != Variant::None && c.ppo.ce_coef > 0.0)
+    }
+}
+
+/// A row name as a directory name: lower case, runs of other characters as one '-'.
+pub fn slug(name: &str) -> String {
+    let mut s = String::new();
+    for c in name.chars() {
+        if c.is_ascii_alphanumeric() {
+            s.push(c.to_ascii_lowercase());
+        } else if !s.ends_with('-') && !s.is_empty() {
+            s.push('-');
+        }
+    }
+    s.trim_end_matches('-').to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn write_experiment(dir: &Path, body: &str) -> PathBuf {
+        std::fs::create_dir_all(dir).unwrap();
+        let path = dir.join("exp.toml");
+        std::fs::write(&path, body).unwrap();
+        path
+    }
+
+    fn repo_config() -> String {
+        // Tests run in the crate directory; the configs live one up.
+        format!("{}/../configs/cartpole.toml", env!("CARGO_MANIFEST_DIR"))
+    }
+
+    #[test]
+    fn rows_become_jobs_with_their_own_seeds_and_budgets() {
+        let dir = std::env::temp_dir().join(format!("descrl-exp-jobs-{}", std::process::id()));
+        let cfg = repo_config();
+        let path = write_experiment(
+            &dir,
+            &format!(
+                "name = \"t\"\nseeds = [1, 2]\nsteps = 1000\nbaseline = \"PPO\"\n\
+                 [[row]]\nname = \"Random\"\nconfig = \"{cfg}\"\nrandom = true\n\
+                 [[row]]\nname = \"PPO\"\nconfig = \"{cfg}\"\n\
+                 [[row]]\nname = \"PPO, lr 1e-3\"\nconfig = \"{cfg}\"\nset = [\"ppo.lr=1e-3\"]\nsteps = 500\nseeds = [3]\n"
+            ),
+        );
+        let exp = Experiment::load(&path).unwrap();
+        let jobs = exp.jobs(Path::new("out"));
+        let got: Vec<(usize, Option<u64>, u64, String)> = jobs
+            .iter()
+            .map(|j| (j.row, j.seed, j.steps, j.dir.display().to_string()))
+            .collect();
+        assert_eq!(
+            got,
+            vec![
+                (0, None, 0, "out/random/random".into()),
+                (1, Some(1), 1000, "out/ppo/s1".into()),
+                (1, Some(2), 1000, "out/ppo/s2".into()),
+                (2, Some(3), 500, "out/ppo-lr-1e-3/s3".into()),
+            ]
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn mistakes_are_found_at_load_and_named() {
+        let dir = std::env::temp_dir().join(format!("descrl-exp-bad-{}", std::process::id()));
+        let cfg = repo_config();
+        let cases = [
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\nbaseline = \"X\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "no row of that name"),
+            (format!("name = \"t\"\nseeds = [1, 1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "listed twice"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n[[row]]\nname = \"a\"\nconfig = \"{cfg}\"\n"), "same name"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nset = [\"ppo.nope=1\"]\n"), "row \"A\""),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[eval]\nsplit = \"train\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "allowed: val, test"),
+            ("name = \"t\"\nseeds = [1]\nsteps = 10\n".to_string(), "row"),
+        ];
+        for (body, want) in cases {
+            let path = write_experiment(&dir, &body);
+            let err = format!("{:#}", Experiment::load(&path).unwrap_err());
+            assert!(err.contains(want), "{want:?} not in {err:?}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn row_names_make_plain_directory_names() {
+        assert_eq!(slug("P-DescRL + PT"), "p-descrl-pt");
+        assert_eq!(slug("SAVi (stage 1)"), "savi-stage-1");
+        assert_eq!(slug("  w/ N_SD = 2 "), "w-n-sd-2");
+    }
+}

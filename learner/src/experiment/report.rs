@@ -1,0 +1,303 @@
+//! `descrl-learner experiment report`: the table of an experiment's finished runs,
+//! each cell a mean over seeds with its 95 % bootstrap interval, each row's difference
+//! from the baseline row, and the learning curves (mean over seeds) as a PNG.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+
+use super::run::{score, state, State};
+use super::stats::{bootstrap_diff, bootstrap_mean, Interval};
+use super::{Experiment, Target};
+use crate::plot;
+
+/// `descrl-learner experiment report`.
+#[derive(clap::Args)]
+pub struct ReportArgs {
+    #[command(flatten)]
+    pub target: Target,
+    /// Also a table of every seed's value of each metric.
+    #[arg(long)]
+    pub per_seed: bool,
+    /// The Markdown file (default: OUT/report.md; also printed).
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+    /// The learning curves' PNG (default: OUT/curves.png).
+    #[arg(long)]
+    pub curves: Option<PathBuf>,
+}
+
+/// The table's metrics: key of the evaluation line, column title, digits.
+const METRICS: [(&str, &str, usize); 5] = [
+    ("sr", "SR", 3),
+    ("spl", "SPL", 3),
+    ("sna", "SNA", 3),
+    ("dtg", "DTG (m)", 2),
+    ("sws", "SWS", 3),
+];
+
+/// One row's results: per finished seed, the metrics' values.
+pub struct RowResult {
+    pub name: String,
+    /// (seed, values in METRICS order); no seed for a Random row.
+    pub seeds: Vec<(Option<u64>, Vec<f64>)>,
+    pub planned: usize,
+    pub failed: Vec<(Option<u64>, String)>,
+    pub dirs: Vec<PathBuf>,
+}
+
+impl RowResult {
+    fn values(&self, m: usize) -> Vec<f64> {
+        self.seeds.iter().map(|(_, v)| v[m]).collect()
+    }
+}
+
+/// Reads every run's state and score.
+pub fn collect(exp: &Experiment, out: &Path) -> anyhow::Result<Vec<RowResult>> {
+    let mut rows: Vec<RowResult> = exp
+        .rows
+        .iter()
+        .map(|r| RowResult {
+            name: r.name.clone(),
+            seeds: Vec::new(),
+            planned: 0,
+            failed: Vec::new(),
+            dirs: Vec::new(),
+        })
+        .collect();
+    for job in exp.jobs(out) {
+        let row = &mut rows[job.row];
+        row.planned += 1;
+        match state(exp, &job)? {
+            State::Finished => {
+                let line = score(&job.dir, &exp.eval.split).context("a finished run's score")?;
+                let values = METRICS
+                    .iter()
+                    .map(|(k, _, _)| line[*k].as_f64().unwrap_or(f64::NAN))
+                    .collect();
+                row.seeds.push((job.seed, values));
+                row.dirs.push(job.dir.clone());
+            }
+            State::Failed(reason) => row.failed.push((job.seed, reason)),
+            _ => {}
+        }
+    }
+    Ok(rows)
+}
+
+fn cell(i: Interval, n: usize, digits: usize) -> String {
+    if n == 1 {
+        format!("{:.digits$}", i.mean)
+    } else {
+        format!("{:.digits$} [{:.digits$}, {:.digits$}]", i.mean, i.lo, i.hi)
+    }
+}
+
+fn runs_cell(r: &RowResult) -> String {
+    let mut s = format!("{} of {}", r.seeds.len(), r.planned);
+    if !r.failed.is_empty() {
+        let _ = write!(s, " ({} failed)", r.failed.len());
+    }
+    s
+}
+
+/// The difference of `row` from `base` for metric `m`: paired over the seeds both
+/// have when they share at least two, else unpaired.
+fn difference(row: &RowResult, base: &RowResult, m: usize) -> Option<(Interval, bool)> {
+    if row.seeds.is_empty() || base.seeds.is_empty() {
+        return None;
+    }
+    let shared: Vec<(f64, f64)> = row
+        .seeds
+        .iter()
+        .filter_map(|(s, v)| {
+            let b = base.seeds.iter().find(|(bs, _)| bs == s)?;
+            Some((v[m], b.1[m]))
+        })
+        .collect();
+    if shared.len() >= 2 && base.seeds.len() > 1 {
+        let (a, b): (Vec<f64>, Vec<f64>) = shared.into_iter().unzip();
+        return Some((bootstrap_diff(&a, &b, true), true));
+    }
+    Some((
+        bootstrap_diff(&row.values(m), &base.values(m), false),
+        false,
+    ))
+}
+
+/// The Markdown of the report.
+pub fn markdown(exp: &Experiment, rows: &[RowResult], per_seed: bool) -> String {
+    let ev = &exp.eval;
+    let mut md = format!(
+        "## {}\n\n{} split, {} episodes (episode set of seed {}), the same for every run. \
+         Each cell: mean over seeds [95 % bootstrap interval].\n\n",
+        exp.name, ev.split, ev.episodes, ev.seed
+    );
+    let heads: Vec<&str> = METRICS.iter().map(|m| m.1).collect();
+    let _ = writeln!(md, "| row | runs | {} |", heads.join(" | "));
+    let _ = writeln!(md, "|---|---|{}", "---|".repeat(METRICS.len()));
+    for r in rows {
+        let cells: Vec<String> = (0..METRICS.len())
+            .map(|m| match r.seeds.len() {
+                0 => "–".to_string(),
+                n => cell(bootstrap_mean(&r.values(m)), n, METRICS[m].2),
+            })
+            .collect();
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} |",
+            r.name,
+            runs_cell(r),
+            cells.join(" | ")
+        );
+    }
+    if let Some(base) = exp
+        .baseline
+        .as_ref()
+        .and_then(|b| rows.iter().find(|r| &r.name == b))
+    {
+        let _ = writeln!(
+            md,
+            "\nDifference from {} (mean [95 % bootstrap interval]; paired by seed where both rows have it):\n",
+            base.name
+        );
+        let _ = writeln!(md, "| row | {} | paired |", heads.join(" | "));
+        let _ = writeln!(md, "|---|{}---|", "---|".repeat(METRICS.len()));
+        for r in rows.iter().filter(|r| r.name != base.name) {
+            let diffs: Vec<Option<(Interval, bool)>> =
+                (0..METRICS.len()).map(|m| difference(r, base, m)).collect();
+            let cells: Vec<String> = diffs
+                .iter()
+                .zip(METRICS)
+                .map(|(d, (_, _, digits))| match d {
+                    Some((i, _)) => format!(
+                        "{:+.digits$} [{:+.digits$}, {:+.digits$}]",
+                        i.mean, i.lo, i.hi
+                    ),
+                    None => "–".into(),
+                })
+                .collect();
+            let paired = match diffs[0] {
+                Some((_, true)) => "yes",
+                Some((_, false)) => "no",
+                None => "–",
+            };
+            let _ = writeln!(md, "| {} | {} | {paired} |", r.name, cells.join(" | "));
+        }
+    }
+    if per_seed {
+        md.push_str(&per_seed_table(rows));
+    }
+    let failed: Vec<String> = rows
+        .iter()
+        .flat_map(|r| {
+            r.failed
+                .iter()
+                .map(move |(s, why)| format!("- {}{}: {why}", r.name, seed_name(*s)))
+        })
+        .collect();
+    if !failed.is_empty() {
+        let _ = write!(
+            md,
+            "\nFailed runs (not averaged in):\n\n{}\n",
+            failed.join("\n")
+        );
+    }
+    md
+}
+
+/// " seed 3", or nothing for the Random row.
+fn seed_name(seed: Option<u64>) -> String {
+    seed.map(|s| format!(" seed {s}")).unwrap_or_default()
+}
+
+fn per_seed_table(rows: &[RowResult]) -> String {
+    let mut md =
+        String::from("\nPer seed (SR, SPL):\n\n| row | seed | SR | SPL |\n|---|---|---|---|\n");
+    for r in rows {
+        let seed = |s: &Option<u64>| s.map_or("–".to_string(), |s| s.to_string());
+        for (s, v) in &r.seeds {
+            let _ = writeln!(
+                md,
+                "| {} | {} | {:.3} | {:.3} |",
+                r.name,
+                seed(s),
+                v[0],
+                v[1]
+            );
+        }
+        for (s, _) in &r.failed {
+            let _ = writeln!(md, "| {} | {} | failed | failed |", r.name, seed(s));
+        }
+    }
+    md
+}
+
+/// The curves: each trained row's mean over its finished seeds, the Random rows flat.
+fn curves(exp: &Experiment, rows: &[RowResult], path: &Path) -> anyhow::Result<bool> {
+    let metrics = vec!["sr".to_string(), "spl".to_string()];
+    let mut lines = Vec::new();
+    let mut flat = Vec::new();
+    for (row, r) in exp.rows.iter().zip(rows) {
+        if r.seeds.is_empty() {
+            continue;
+        }
+        if row.random {
+            flat.push((r.name.clone(), vec![r.values(0)[0], r.values(1)[0]]));
+            continue;
+        }
+        let runs: Vec<plot::Curve> = r
+            .dirs
+            .iter()
+            .map(|d| plot::read_curve(r.name.clone(), d, &exp.eval.split, &metrics))
+            .collect::<anyhow::Result<_>>()?;
+        lines.push(plot::Curve::mean(
+            format!("{} ({} seeds)", r.name, runs.len()),
+            &runs,
+        ));
+    }
+    if lines.is_empty() {
+        return Ok(false);
+    }
+    let args = plot::PlotArgs {
+        runs: Vec::new(),
+        baselines: Vec::new(),
+        split: exp.eval.split.clone(),
+        metrics,
+        title: format!("{}: mean over seeds", exp.name),
+        out: path.to_path_buf(),
+    };
+    plot::draw(&args, &lines, &flat).write_png(path)?;
+    Ok(true)
+}
+
+pub fn command(args: &ReportArgs) -> anyhow::Result<()> {
+    let (exp, out) = args.target.load()?;
+    let rows = collect(&exp, &out)?;
+    let md = markdown(&exp, &rows, args.per_seed);
+    print!("{md}");
+    std::fs::create_dir_all(&out)?;
+    let md_path = args
+        .markdown
+        .clone()
+        .unwrap_or_else(|| out.join("report.md"));
+    std::fs::write(&md_path, &md).with_context(|| format!("cannot write {}", md_path.display()))?;
+    let png = args
+        .curves
+        .clone()
+        .unwrap_or_else(|| out.join("curves.png"));
+    if curves(&exp, &rows, &png)? {
+        eprintln!(
+            "experiment: wrote {} and {}",
+            md_path.display(),
+            png.display()
+        );
+    } else {
+        eprintln!(
+            "experiment: wrote {} (no finished trained run to draw)",
+            md_path.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,818 @@
+//! `descrl-learner experiment run`: every row × seed trained with the real services
+//! and scored, skipping what has finished, resuming what was interrupted.
+
+use std::collections::VecDeque;
+use std::fs::OpenOptions;
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use serde_json::{json, Value};
+
+use super::{Experiment, Job, Target};
+
+/// `descrl-learner experiment run`.
+#[derive(clap::Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub target: Target,
+    /// Runs at once, each with its own ports (on 2 cores: 1).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=8))]
+    pub parallel: u16,
+    /// List the runs, what each needs and the time it should take; start nothing.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Move failed runs aside (to <dir>.failed-N) and run them again.
+    #[arg(long)]
+    pub retry_failed: bool,
+    /// Learner port of the first run slot; slot i uses PORT + 20·i and PORT + 20·i + 1.
+    #[arg(long, default_value_t = 50601)]
+    pub port: u16,
+    /// Metrics port of the first slot; slot i uses this + 20·i (+1, +2: the actors,
+    /// +90: the teacher).
+    #[arg(long, default_value_t = 9700)]
+    pub metrics_port: u16,
+    /// The descrl-* binaries (default: the directory of this program).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+    /// What starts a run's services, with deploy/local.sh's flags.
+    #[arg(long, default_value = "deploy/local.sh")]
+    pub launcher: PathBuf,
+    /// Env steps per second assumed by the estimate until a run has finished here.
+    #[arg(long, default_value_t = 400.0)]
+    pub steps_per_s: f64,
+}
+
+/// Seconds per evaluation episode assumed until an evaluation has finished here.
+const EVAL_S_PER_EPISODE: f64 = 0.3;
+
+/// Where a run stands.
+#[derive(Debug, Clone, PartialEq)]
+pub enum State {
+    New,
+    /// Trained part of the way: resumes from its newest checkpoint.
+    Interrupted,
+    /// Trained to its budget, not yet scored.
+    Trained,
+    Finished,
+    Failed(String),
+}
+
+/// What made a run, stored in its `harness.json`: a run made by another spec is not
+/// this experiment's to touch.
+pub fn spec(exp: &Experiment, job: &Job) -> Value {
+    let row = &exp.rows[job.row];
+    json!({
+        "row": row.name, "config": row.config, "set": row.set, "random": row.random,
+        "seed": job.seed, "steps": job.steps, "eval": exp.eval,
+    })
+}
+
+fn read_json(path: &Path) -> anyhow::Result<Option<Value>> {
+    match std::fs::read(path) {
+        Ok(b) => {
+            Ok(Some(serde_json::from_slice(&b).with_context(|| {
+                format!("{}: not JSON", path.display())
+            })?))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
+    }
+}
+
+fn write_record(dir: &Path, record: &Value) -> anyhow::Result<()> {
+    let tmp = dir.join("harness.json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(record)?)?;
+    std::fs::rename(&tmp, dir.join("harness.json"))?;
+    Ok(())
+}
+
+/// The final evaluation's line for `split`, once the run is scored.
+pub fn score(dir: &Path, split: &str) -> Option<Value> {
+    let text = std::fs::read_to_string(dir.join("final/eval.jsonl")).ok()?;
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .find(|v| v["split"].as_str() == Some(split))
+}
+
+/// Whether the learner reached the budget and was not stopped early.
+fn trained(job: &Job) -> anyhow::Result<bool> {
+    Ok(read_json(&job.dir.join("summary.json"))?.is_some_and(|s| {
+        s["env_steps"].as_u64().unwrap_or(0) >= job.steps
+            && !s["extra"]["interrupted"].as_bool().unwrap_or(false)
+    }))
+}
+
+pub fn state(exp: &Experiment, job: &Job) -> anyhow::Result<State> {
+    if !job.dir.exists() {
+        return Ok(State::New);
+    }
+    let Some(record) = read_json(&job.dir.join("harness.json"))? else {
+        bail!(
+            "{} exists but was not made by this harness (no harness.json): nothing was \
+             touched; move it away or choose another --out",
+            job.dir.display()
+        );
+    };
+    let want = spec(exp, job);
+    if record["spec"] != want {
+        bail!(
+            "{} was made by a different spec:\n  there: {}\n  here:  {}\nnothing was \
+             touched; use another --out for the changed experiment",
+            job.dir.display(),
+            record["spec"],
+            want
+        );
+    }
+    if record["status"] == "failed" {
+        let reason = record["reason"].as_str().unwrap_or("unknown");
+        return Ok(State::Failed(reason.to_string()));
+    }
+    if score(&job.dir, &exp.eval.split).is_some() && record["status"] == "finished" {
+        return Ok(State::Finished);
+    }
+    if job.seed.is_none() {
+        return Ok(State::New);
+    }
+    Ok(if trained(job)? {
+        State::Trained
+    } else if job.dir.join("checkpoints").is_dir() {
+        State::Interrupted
+    } else {
+        State::New
+    })
+}
+
+/// How a run ended this time.
+enum Outcome {
+    Finished {
+        steps: u64,
+        train_s: f64,
+        eval_s: f64,
+    },
+    Failed(String),
+    Interrupted,
+}
+
+/// What every run needs from the command line.
+struct Ctx<'a> {
+    exp: &'a Experiment,
+    args: &'a RunArgs,
+    bin_dir: PathBuf,
+    stop: Arc<AtomicBool>,
+}
+
+/// Waits for the child, sending it SIGTERM once a stop is asked for (it then writes
+/// its final checkpoint and exits).
+fn wait_child(mut cmd: Command, stop: &AtomicBool) -> anyhow::Result<ExitStatus> {
+    let mut child = cmd
+        .spawn()
+        .with_context(|| format!("cannot start {:?}", cmd.get_program()))?;
+    let mut signalled = false;
+    loop {
+        if let Some(status) = child.try_wait()? {
+            return Ok(status);
+        }
+        if stop.load(Ordering::Relaxed) && !signalled {
+            let _ = Command::new("kill")
+                .args(["-TERM", &child.id().to_string()])
+                .status();
+            signalled = true;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+fn log_file(dir: &Path) -> anyhow::Result<std::fs::File> {
+    Ok(OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("harness.log"))?)
+}
+
+fn train(ctx: &Ctx, job: &Job, slot: u16, resume: bool) -> anyhow::Result<ExitStatus> {
+    let row = &ctx.exp.rows[job.row];
+    let (port, mport) = (ctx.args.port + 20 * slot, ctx.args.metrics_port + 20 * slot);
+    let mut cmd = Command::new(&ctx.args.launcher);
+    cmd.arg("--config").arg(&row.config);
+    cmd.args(["--actors", "2"]).arg("--run-dir").arg(&job.dir);
+    cmd.args([
+        "--port",
+        &port.to_string(),
+        "--teacher-port",
+        &(port + 1).to_string(),
+    ]);
+    cmd.args(["--metrics-port", &mport.to_string()]);
+    cmd.arg("--bin-dir").arg(&ctx.bin_dir);
+    if row.needs_teacher()? {
+        cmd.args(["--teacher", "adgen"]);
+    }
+    if resume {
+        cmd.arg("--resume");
+    }
+    cmd.args(["--", "--total-env-steps", &job.steps.to_string()]);
+    cmd.args(["--progress-every-s", "60"]);
+    cmd.args(["--seed", &job.seed.expect("a trained row").to_string()]);
+    for s in &row.set {
+        cmd.args(["--set", s]);
+    }
+    let log = log_file(&job.dir)?;
+    cmd.stdout(log.try_clone()?)
+        .stderr(log)
+        .stdin(Stdio::null());
+    wait_child(cmd, &ctx.stop)
+}
+
+/// Scores the final checkpoint (or the Random policy) into `final/eval.jsonl`.
+fn evaluate(ctx: &Ctx, job: &Job) -> anyhow::Result<ExitStatus> {
+    let row = &ctx.exp.rows[job.row];
+    let ev = &ctx.exp.eval;
+    let out = job.dir.join("final");
+    std::fs::create_dir_all(&out)?;
+    let mut cmd = Command::new(ctx.bin_dir.join("descrl-learner"));
+    cmd.arg("eval");
+    if row.random {
+        cmd.arg("--config").arg(&row.config).arg("--random");
+        for s in &row.set {
+            cmd.args(["--set", s]);
+        }
+    } else {
+        cmd.arg("--checkpoint").arg(&job.dir);
+    }
+    cmd.arg("--out").arg(&out);
+    cmd.args(["--set", &format!("eval.episodes={}", ev.episodes)]);
+    cmd.args(["--set", &format!("run.seed={}", ev.seed)]);
+    cmd.args(["--set", &format!("eval.splits=[\"{}\"]", ev.split)]);
+    for s in &ev.set {
+        cmd.args(["--set", s]);
+    }
+    let tmp = out.join("eval.jsonl.tmp");
+    cmd.stdout(std::fs::File::create(&tmp)?)
+        .stderr(log_file(&job.dir)?)
+        .stdin(Stdio::null());
+    let status = wait_child(cmd, &ctx.stop)?;
+    if status.success() {
+        std::fs::rename(&tmp, out.join("eval.jsonl"))?;
+    }
+    Ok(status)
+}
+
+/// "status 3", "signal 9".
+fn exit(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("status {c}"),
+        (None, Some(s)) => format!("signal {s}"),
+        _ => status.to_string(),
+    }
+}
+
+/// Trains (or resumes) and scores one run, keeping its `harness.json` current.
+fn execute(ctx: &Ctx, job: &Job, slot: u16) -> anyhow::Result<Outcome> {
+    let state = state(ctx.exp, job)?;
+    std::fs::create_dir_all(&job.dir)?;
+    let mut record = json!({"spec": spec(ctx.exp, job), "status": "running"});
+    write_record(&job.dir, &record)?;
+    let fail = |record: &mut Value, reason: String| -> anyhow::Result<Outcome> {
+        record["status"] = json!("failed");
+        record["reason"] = json!(reason);
+        write_record(&job.dir, record)?;
+        Ok(Outcome::Failed(reason))
+    };
+    let t0 = Instant::now();
+    if job.seed.is_some() && matches!(state, State::New | State::Interrupted) {
+        let status = train(ctx, job, slot, state == State::Interrupted)?;
+        if ctx.stop.load(Ordering::Relaxed) || status.code() == Some(130) {
+            return Ok(Outcome::Interrupted);
+        }
+        if !status.success() {
+            let see = job.dir.join("harness.log");
+            let why = format!("the run ended with {}; see {}", exit(status), see.display());
+            return fail(&mut record, why);
+        }
+        if !trained(job)? {
+            return fail(
+                &mut record,
+                format!("the learner stopped before {} env steps", job.steps),
+            );
+        }
+    }
+    let train_s = t0.elapsed().as_secs_f64();
+    let status = evaluate(ctx, job)?;
+    if ctx.stop.load(Ordering::Relaxed) {
+        return Ok(Outcome::Interrupted);
+    }
+    if !status.success() || score(&job.dir, &ctx.exp.eval.split).is_none() {
+        let see = job.dir.join("harness.log");
+        let why = format!(
+            "the evaluation ended with {}; see {}",
+            exit(status),
+            see.display()
+        );
+        return fail(&mut record, why);
+    }
+    let eval_s = t0.elapsed().as_secs_f64() - train_s;
+    record["status"] = json!("finished");
+    record["train_s"] = json!(train_s);
+    record["eval_s"] = json!(eval_s);
+    write_record(&job.dir, &record)?;
+    let steps = if state == State::Trained {
+        0
+    } else {
+        job.steps
+    };
+    Ok(Outcome::Finished {
+        steps,
+        train_s,
+        eval_s,
+    })
+}
+
+/// Counts and rates for the progress lines and the estimate of the time left.
+struct Progress {
+    total: usize,
+    done: usize,
+    failed: usize,
+    steps_left: u64,
+    evals_left: usize,
+    trained: (u64, f64),
+    evals: (usize, f64),
+    parallel: f64,
+    default_rate: f64,
+    eval_guess_s: f64,
+}
+
+impl Progress {
+    fn seconds_left(&self) -> f64 {
+        let rate = if self.trained.1 > 0.0 {
+            self.trained.0 as f64 / self.trained.1
+        } else {
+            self.default_rate
+        };
+        let per_eval = if self.evals.0 > 0 {
+            self.evals.1 / self.evals.0 as f64
+        } else {
+            self.eval_guess_s
+        };
+        (self.steps_left as f64 / rate + self.evals_left as f64 * per_eval) / self.parallel
+    }
+
+    fn line(&self, what: &str) -> String {
+        format!(
+            "experiment: [{}/{}] {what} ({} failed; about {} left)",
+            self.done,
+            self.total,
+            self.failed,
+            duration(self.seconds_left())
+        )
+    }
+}
+
+/// "1 h 05 min", "12 min", "40 s".
+pub fn duration(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    match s {
+        0..60 => format!("{s} s"),
+        60..3600 => format!("{} min", (s + 30) / 60),
+        _ => format!("{} h {:02} min", s / 3600, (s % 3600 + 30) / 60 % 60),
+    }
+}
+
+fn job_name(exp: &Experiment, job: &Job) -> String {
+    match job.seed {
+        Some(s) => format!("{} seed {s}", exp.rows[job.row].name),
+        None => exp.rows[job.row].name.clone(),
+    }
+}
+
+/// What is to be done, run by run, with each run's state.
+fn plan(exp: &Experiment, out: &Path, retry: bool) -> anyhow::Result<Vec<(Job, State)>> {
+    let mut plan = Vec::new();
+    for job in exp.jobs(out) {
+        let mut state = state(exp, &job)?;
+        if retry && matches!(state, State::Failed(_)) {
+            let aside = (1..)
+                .map(|n| job.dir.with_extension(format!("failed-{n}")))
+                .find(|p| !p.exists())
+                .expect("a free name");
+            std::fs::rename(&job.dir, &aside)?;
+            eprintln!(
+                "experiment: moved the failed {} to {}",
+                job.dir.display(),
+                aside.display()
+            );
+            state = State::New;
+        }
+        plan.push((job, state));
+    }
+    Ok(plan)
+}
+
+fn dry_run(exp: &Experiment, plan: &[(Job, State)], progress: &Progress) {
+    println!("| run | directory | env steps | state | to do |");
+    println!("|---|---|---|---|---|");
+    for (job, state) in plan {
+        let todo = match state {
+            State::New if job.seed.is_none() => "score",
+            State::New => "train, score",
+            State::Interrupted => "resume, score",
+            State::Trained => "score",
+            State::Finished => "nothing",
+            State::Failed(_) => "nothing (failed; --retry-failed runs it again)",
+        };
+        let st = match state {
+            State::Failed(r) => format!("failed: {r}"),
+            s => format!("{s:?}").to_lowercase(),
+        };
+        println!(
+            "| {} | {} | {} | {st} | {todo} |",
+            job_name(exp, job),
+            job.dir.display(),
+            job.steps
+        );
+    }
+    println!(
+        "{} runs, {} to train or score: about {} at {:.0} env steps/s, {} parallel",
+        plan.len(),
+        progress.evals_left,
+        duration(progress.seconds_left()),
+        progress.default_rate,
+        progress.parallel
+    );
+}
+
+pub fn command(args: &RunArgs) -> anyhow::Result<()> {
+    let (exp, out) = args.target.load()?;
+    let plan = plan(&exp, &out, args.retry_failed && !args.dry_run)?;
+    let todo: Vec<&(Job, State)> = plan
+        .iter()
+        .filter(|(_, s)| !matches!(s, State::Finished | State::Failed(_)))
+        .collect();
+    let progress = Progress {
+        total: plan.len(),
+        done: plan
+            .iter()
+            .filter(|(_, s)| matches!(s, State::Finished))
+            .count(),
+        failed: plan
+            .iter()
+            .filter(|(_, s)| matches!(s, State::Failed(_)))
+            .count(),
+        steps_left: todo.iter().map(|(j, s)| to_train(j, s)).sum(),
+        evals_left: todo.len(),
+        trained: (0, 0.0),
+        evals: (0, 0.0),
+        parallel: f64::from(args.parallel),
+        default_rate: args.steps_per_s,
+        eval_guess_s: exp.eval.episodes as f64 * EVAL_S_PER_EPISODE,
+    };
+    if args.dry_run {
+        dry_run(&exp, &plan, &progress);
+        return Ok(());
+    }
+    let bin_dir = match &args.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()?
+            .parent()
+            .context("this program's directory")?
+            .to_path_buf(),
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))?;
+    }
+    let ctx = Ctx {
+        exp: &exp,
+        args,
+        bin_dir,
+        stop,
+    };
+    let queue = todo
+        .into_iter()
+        .map(|(j, s)| (j.clone(), to_train(j, s)))
+        .collect::<VecDeque<_>>();
+    let queue = Mutex::new(queue);
+    let progress = Mutex::new(progress);
+    let errors = Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for slot in 0..args.parallel {
+            let (ctx, queue, progress, errors) = (&ctx, &queue, &progress, &errors);
+            s.spawn(move || worker(ctx, slot, queue, progress, errors));
+        }
+    });
+    finish(
+        &ctx,
+        &out,
+        &progress.into_inner().expect("progress"),
+        errors.into_inner().expect("errors"),
+    )
+}
+
+/// Env steps a run in `state` has yet to train (its whole budget when resumed: the
+/// estimate errs long).
+fn to_train(job: &Job, state: &State) -> u64 {
+    match state {
+        State::New | State::Interrupted if job.seed.is_some() => job.steps,
+        _ => 0,
+    }
+}
+
+/// Takes runs off the queue until it is empty or a stop is asked for.
+fn worker(
+    ctx: &Ctx,
+    slot: u16,
+    queue: &Mutex<VecDeque<(Job, u64)>>,
+    progress: &Mutex<Progress>,
+    errors: &Mutex<Vec<String>>,
+) {
+    while !ctx.stop.load(Ordering::Relaxed) {
+        let Some((job, planned)) = queue.lock().expect("queue").pop_front() else {
+            return;
+        };
+        let name = job_name(ctx.exp, &job);
+        eprintln!(
+            "{}",
+            progress
+                .lock()
+                .expect("progress")
+                .line(&format!("{name}: started"))
+        );
+        let outcome = execute(ctx, &job, slot);
+        let mut p = progress.lock().expect("progress");
+        match outcome {
+            Ok(Outcome::Finished {
+                steps,
+                train_s,
+                eval_s,
+            }) => {
+                p.done += 1;
+                p.evals_left -= 1;
+                p.steps_left = p.steps_left.saturating_sub(planned);
+                if steps > 0 {
+                    p.trained = (p.trained.0 + steps, p.trained.1 + train_s);
+                }
+                p.evals = (p.evals.0 + 1, p.evals.1 + eval_s);
+                eprintln!("{}", p.line(&format!("{name}: finished")));
+            }
+            Ok(Outcome::Failed(reason)) => {
+                p.failed += 1;
+                p.evals_left -= 1;
+                p.steps_left = p.steps_left.saturating_sub(planned);
+                eprintln!("{}", p.line(&format!("{name}: FAILED: {reason}")));
+                errors
+                    .lock()
+                    .expect("errors")
+                    .push(format!("{name}: {reason}"));
+            }
+            Ok(Outcome::Interrupted) => eprintln!("experiment: {name}: interrupted"),
+            Err(e) => {
+                eprintln!("experiment: {name}: {e:#}");
+                errors
+                    .lock()
+                    .expect("errors")
+                    .push(format!("{name}: {e:#}"));
+            }
+        }
+    }
+}
+
+fn finish(ctx: &Ctx, out: &Path, p: &Progress, errors: Vec<String>) -> anyhow::Result<()> {
+    if ctx.stop.load(Ordering::Relaxed) {
+        bail!(
+            "interrupted: {} of {} runs finished; the same command resumes the rest",
+            p.done,
+            p.total
+        );
+    }
+    if !errors.is_empty() {
+        bail!("{} run(s) failed:\n  {}", errors.len(), errors.join("\n  "));
+    }
+    if p.failed > 0 {
+        bail!(
+            "{} of {} runs finished; {} failed in an earlier run of this command (the \
+             report lists why; --retry-failed runs them again)",
+            p.done,
+            p.total,
+            p.failed
+        );
+    }
+    eprintln!(
+        "experiment: all {} runs finished; the table: descrl-learner experiment report {} --out {}",
+        p.total,
+        ctx.args.target.file.display(),
+        out.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiment::report;
+
+    /// Stands in for deploy/local.sh: writes what a finished run leaves (metrics,
+    /// summary, a checkpoint directory), remembers whether it was asked to resume, and
+    /// fails where a `fail-s<seed>` file sits beside the run.
+    const FAKE_LAUNCHER: &str = r#"#!/usr/bin/env bash
+set -e
+resume=0 steps=0 seed=0
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --run-dir) dir="$2"; shift 2 ;;
+    --resume) resume=1; shift ;;
+    --total-env-steps) steps="$2"; shift 2 ;;
+    --seed) seed="$2"; shift 2 ;;
+    *) shift ;;
+  esac
+done
+mkdir -p "$dir/checkpoints"
+echo "$resume" >> "$dir/launches"
+[[ -e "$(dirname "$dir")/fail-$(basename "$dir")" ]] && { echo "learner: boom" >&2; exit 3; }
+off=0; [[ "$(basename "$(dirname "$dir")")" == b ]] && off=5
+for s in 1000 2000; do
+  echo "{\"env_steps\":$s,\"eval\":{\"val\":{\"sr\":0.$seed$off,\"spl\":0.$seed}}}" >> "$dir/metrics.jsonl"
+done
+echo "{\"env_steps\": $steps, \"extra\": {\"interrupted\": false}}" > "$dir/summary.json"
+echo "0.$seed$off" > "$dir/fake_sr"
+"#;
+
+    /// Stands in for `descrl-learner eval`: the run's value, or Random's 0.3.
+    const FAKE_EVAL: &str = r#"#!/usr/bin/env bash
+ck="" random=0
+while [[ $# -gt 0 ]]; do
+  case "$1" in --checkpoint) ck="$2"; shift 2 ;; --random) random=1; shift ;; *) shift ;; esac
+done
+sr=0.3; [[ $random == 0 ]] && sr=$(cat "$ck/fake_sr")
+echo "{\"split\":\"val\",\"sr\":$sr,\"spl\":$sr,\"sna\":$sr,\"dtg\":1.0,\"sws\":0.1}"
+"#;
+
+    fn script(path: &Path, body: &str) {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::write(path, body).unwrap();
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+
+    struct Fixture {
+        root: PathBuf,
+        args: RunArgs,
+    }
+
+    fn fixture(name: &str) -> Fixture {
+        let root = std::env::temp_dir().join(format!("descrl-exp-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(root.join("bin")).unwrap();
+        script(&root.join("launch.sh"), FAKE_LAUNCHER);
+        script(&root.join("bin/descrl-learner"), FAKE_EVAL);
+        let cfg = format!("{}/../configs/cartpole.toml", env!("CARGO_MANIFEST_DIR"));
+        let file = crate::experiment::tests::write_experiment(
+            &root,
+            &format!(
+                "name = \"t\"\nseeds = [1, 2]\nsteps = 2000\nbaseline = \"A\"\n[eval]\nepisodes = 10\n\
+                 [[row]]\nname = \"Random\"\nconfig = \"{cfg}\"\nrandom = true\n\
+                 [[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n[[row]]\nname = \"B\"\nconfig = \"{cfg}\"\n"
+            ),
+        );
+        let args = RunArgs {
+            target: Target {
+                file,
+                out: Some(root.join("out")),
+            },
+            parallel: 1,
+            dry_run: false,
+            retry_failed: false,
+            port: 50601,
+            metrics_port: 9700,
+            bin_dir: Some(root.join("bin")),
+            launcher: root.join("launch.sh"),
+            steps_per_s: 400.0,
+        };
+        Fixture { root, args }
+    }
+
+    fn report(f: &Fixture) -> String {
+        let (exp, out) = f.args.target.load().unwrap();
+        report::markdown(&exp, &report::collect(&exp, &out).unwrap(), true)
+    }
+
+    /// Every file under `dir` with its bytes and modification time.
+    fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>, std::time::SystemTime)> {
+        let mut all = Vec::new();
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                all.extend(snapshot(&p));
+            } else {
+                let m = std::fs::metadata(&p).unwrap().modified().unwrap();
+                all.push((p.clone(), std::fs::read(&p).unwrap(), m));
+            }
+        }
+        all.sort_by(|a, b| a.0.cmp(&b.0));
+        all
+    }
+
+    #[test]
+    fn a_broken_run_is_reported_as_failed_and_not_averaged_in() {
+        let f = fixture("failed");
+        let out = f.root.join("out");
+        std::fs::create_dir_all(out.join("b")).unwrap();
+        std::fs::write(out.join("b/fail-s2"), "").unwrap();
+        let err = format!("{:#}", command(&f.args).unwrap_err());
+        assert!(
+            err.contains("1 run(s) failed") && err.contains("B seed 2"),
+            "{err}"
+        );
+        let md = report(&f);
+        // B's SR is seed 1's alone (0.15), not a mean with the failed seed.
+        assert!(md.contains("| B | 1 of 2 (1 failed) | 0.150 |"), "{md}");
+        // Two seeds: resample means 0.10, 0.15, 0.15, 0.20.
+        assert!(md.contains("| A | 2 of 2 | 0.150 [0.104, 0.196] |"), "{md}");
+        assert!(
+            md.contains("- B seed 2: the run ended with status 3"),
+            "{md}"
+        );
+        // A failed run stays failed until asked: a second run does not start it.
+        let launches = || std::fs::read_to_string(out.join("b/s2/launches")).unwrap();
+        assert_eq!(launches().lines().count(), 1);
+        assert!(command(&f.args).is_err());
+        assert_eq!(launches().lines().count(), 1);
+        // --retry-failed moves it aside and runs it again.
+        std::fs::remove_file(out.join("b/fail-s2")).unwrap();
+        let retry = RunArgs {
+            retry_failed: true,
+            ..f.args
+        };
+        command(&retry).unwrap();
+        assert!(out.join("b/s2.failed-1/launches").exists());
+        let f = Fixture {
+            args: retry,
+            root: f.root,
+        };
+        assert!(report(&f).contains("| B | 2 of 2 | 0.200 [0.154, 0.246] |"));
+        std::fs::remove_dir_all(&f.root).ok();
+    }
+
+    #[test]
+    fn an_interrupted_run_resumes_and_the_finished_ones_are_untouched() {
+        let f = fixture("resume");
+        command(&f.args).unwrap();
+        let before = report(&f);
+        assert!(before.contains("| Random | 1 of 1 | 0.300 |"), "{before}");
+        assert!(before.contains("| B | +0.050 [+0.050, +0.050]"), "{before}");
+        // A's seed 2 is cut short: its score gone, its learner stopped mid-way.
+        let out = f.root.join("out");
+        let s2 = out.join("a/s2");
+        std::fs::remove_file(s2.join("final/eval.jsonl")).unwrap();
+        std::fs::write(
+            s2.join("summary.json"),
+            r#"{"env_steps": 700, "extra": {"interrupted": true}}"#,
+        )
+        .unwrap();
+        let mut record = read_json(&s2.join("harness.json")).unwrap().unwrap();
+        record["status"] = json!("running");
+        write_record(&s2, &record).unwrap();
+        let untouched = [out.join("a/s1"), out.join("b"), out.join("random")].map(|d| snapshot(&d));
+        let (exp, _) = f.args.target.load().unwrap();
+        let job = exp.jobs(&out).into_iter().find(|j| j.dir == s2).unwrap();
+        assert_eq!(state(&exp, &job).unwrap(), State::Interrupted);
+        command(&f.args).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(s2.join("launches")).unwrap(),
+            "0\n1\n",
+            "resumed"
+        );
+        let after = [out.join("a/s1"), out.join("b"), out.join("random")].map(|d| snapshot(&d));
+        assert!(untouched == after, "finished runs were touched");
+        assert_eq!(report(&f), before);
+        std::fs::remove_dir_all(&f.root).ok();
+    }
+
+    #[test]
+    fn a_run_made_by_another_spec_is_refused_and_left_alone() {
+        let f = fixture("spec");
+        command(&f.args).unwrap();
+        let text = std::fs::read_to_string(&f.args.target.file).unwrap();
+        std::fs::write(
+            &f.args.target.file,
+            text.replace("steps = 2000", "steps = 3000"),
+        )
+        .unwrap();
+        let before = snapshot(&f.root.join("out"));
+        let err = format!("{:#}", command(&f.args).unwrap_err());
+        assert!(
+            err.contains("made by a different spec") && err.contains("another --out"),
+            "{err}"
+        );
+        assert!(before == snapshot(&f.root.join("out")));
+        std::fs::remove_dir_all(&f.root).ok();
+    }
+
+    #[test]
+    fn durations_read_like_a_person_wrote_them() {
+        assert_eq!(duration(40.0), "40 s");
+        assert_eq!(duration(720.0), "12 min");
+        assert_eq!(duration(3900.0), "1 h 05 min");
+    }
+}
