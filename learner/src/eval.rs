@@ -22,6 +22,7 @@ use descrl_sim::graph::{Action, NUM_ACTIONS};
 use descrl_sim::metrics::AggregateMetrics;
 use descrl_sim::rng::SimRng;
 use descrl_sim::scene::ScenePool;
+use descrl_sim::sound::SoundSplit;
 use descrl_sim::split::Split;
 use descrl_sim::vec_env::{VecEnv, VecEnvConfig};
 use rand::{Rng, SeedableRng};
@@ -60,7 +61,7 @@ impl Evaluator {
             let spec = EpisodeSetSpec {
                 task: config.env.task,
                 split,
-                sounds: None,
+                sounds: config.eval.sounds,
                 num_scenes: config.eval.num_scenes,
                 num_episodes: config.eval.episodes,
                 seed: config.run.seed,
@@ -71,6 +72,14 @@ impl Evaluator {
             ));
         }
         Ok(Evaluator { sets })
+    }
+
+    /// The clips the episodes of `split` play.
+    pub fn sounds(&self, split: Split) -> Option<SoundSplit> {
+        self.sets
+            .iter()
+            .find(|(s, _)| *s == split)
+            .map(|(_, set)| set.sounds)
     }
 
     /// Runs every set with `agent`; returns the means per split.
@@ -128,7 +137,7 @@ fn run_set(
         split,
         num_scenes: config.eval.num_scenes,
         auto_reset: true,
-        sounds: None,
+        sounds: Some(set.sounds),
         obs: config.env.obs.clone(),
     };
     let mut env = VecEnv::from_set(env_config, set)?;
@@ -268,6 +277,7 @@ pub fn command(args: &EvalArgs) -> anyhow::Result<()> {
                 "source": source,
                 "updates": updates,
                 "split": split.name(),
+                "sounds": evaluator.sounds(split).map(SoundSplit::name),
                 "episodes": m.episodes,
                 "sr": m.sr, "spl": m.spl, "sna": m.sna, "dtg": m.dtg, "sws": m.sws,
                 "steps": m.steps, "episode_return": m.episode_return,
@@ -297,4 +307,36 @@ pub(crate) fn load_checkpoint(path: &Path) -> anyhow::Result<checkpoint::Loaded>
             root.display()
         )
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(overrides: &[&str]) -> anyhow::Result<RunConfig> {
+        let path = format!("{}/../configs/savnav-tiny.toml", env!("CARGO_MANIFEST_DIR"));
+        let mut ov: Vec<String> = vec!["eval.episodes=6".into()];
+        ov.extend(overrides.iter().map(|s| s.to_string()));
+        Ok(RunConfig::load(Path::new(&path), &ov)?)
+    }
+
+    #[test]
+    fn eval_sounds_picks_the_heard_or_unheard_clips() {
+        let unheard = Evaluator::new(&config(&[]).unwrap()).unwrap();
+        assert_eq!(
+            unheard.sounds(Split::Val),
+            Some(SoundSplit::Unheard),
+            "the default"
+        );
+        let heard = Evaluator::new(&config(&["eval.sounds=\"heard\""]).unwrap()).unwrap();
+        assert_eq!(heard.sounds(Split::Val), Some(SoundSplit::Heard));
+        for (ev, want) in [(&unheard, SoundSplit::Unheard), (&heard, SoundSplit::Heard)] {
+            for e in &ev.sets[0].1.episodes {
+                let clip = e.sound.as_ref().expect("a SAVNav sound").clip;
+                assert!(want.clips().contains(&clip), "clip {clip} not {want:?}");
+            }
+        }
+        let err = format!("{:#}", config(&["eval.sounds=\"loud\""]).unwrap_err());
+        assert!(err.contains("heard") && err.contains("unheard"), "{err}");
+    }
 }

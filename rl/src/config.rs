@@ -11,6 +11,7 @@ use descrl_model::PolicyConfig;
 use descrl_sim::cartpole::CartPoleConfig;
 use descrl_sim::env::ObsConfig;
 use descrl_sim::house::HouseConfig;
+use descrl_sim::sound::SoundSplit;
 use descrl_sim::split::Split;
 use descrl_sim::task::{TaskConfig, TaskKind};
 use descrl_sim::vec_env::VecEnvConfig;
@@ -252,6 +253,9 @@ pub struct EvalSection {
     pub greedy: bool,
     /// Envs stepped together.
     pub num_envs: usize,
+    /// `heard` or `unheard` clips (default: unheard, the clips no training episode
+    /// plays; the paper's Heard and Unheard columns).
+    pub sounds: Option<SoundSplit>,
 }
 
 /// The agent network's kind (`model.kind`).
@@ -455,6 +459,7 @@ impl Default for EvalSection {
             num_scenes: 10,
             greedy: false,
             num_envs: 8,
+            sounds: None,
         }
     }
 }

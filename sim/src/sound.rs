@@ -38,6 +38,13 @@ impl SoundSplit {
     }
 
     /// Parses `heard` / `unheard`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SoundSplit::Heard => "heard",
+            SoundSplit::Unheard => "unheard",
+        }
+    }
+
     pub fn from_name(name: &str) -> Result<SoundSplit> {
         match name {
             "heard" => Ok(SoundSplit::Heard),
