@@ -137,7 +137,7 @@ fn run_set(
         split,
         num_scenes: config.eval.num_scenes,
         auto_reset: true,
-        sounds: Some(set.sounds),
+        sounds: None,
         obs: config.env.obs.clone(),
     };
     let mut env = VecEnv::from_set(env_config, set)?;

@@ -148,11 +148,7 @@ pub fn state(exp: &Experiment, job: &Job) -> anyhow::Result<State> {
 
 /// How a run ended this time.
 enum Outcome {
-    Finished {
-        steps: u64,
-        train_s: f64,
-        eval_s: f64,
-    },
+    Finished { train_s: f64, eval_s: f64 },
     Failed(String),
     Interrupted,
 }
@@ -270,9 +266,9 @@ fn exit(status: ExitStatus) -> String {
     }
 }
 
-/// Trains (or resumes) and scores one run, keeping its `harness.json` current.
-fn execute(ctx: &Ctx, job: &Job, slot: u16) -> anyhow::Result<Outcome> {
-    let state = state(ctx.exp, job)?;
+/// Trains (or resumes) and scores one run in the `state` the plan found, keeping its
+/// `harness.json` current.
+fn execute(ctx: &Ctx, job: &Job, state: &State, slot: u16) -> anyhow::Result<Outcome> {
     std::fs::create_dir_all(&job.dir)?;
     let mut record = json!({"spec": spec(ctx.exp, job), "status": "running"});
     write_record(&job.dir, &record)?;
@@ -284,7 +280,7 @@ fn execute(ctx: &Ctx, job: &Job, slot: u16) -> anyhow::Result<Outcome> {
     };
     let t0 = Instant::now();
     if job.seed.is_some() && matches!(state, State::New | State::Interrupted) {
-        let status = train(ctx, job, slot, state == State::Interrupted)?;
+        let status = train(ctx, job, slot, *state == State::Interrupted)?;
         if ctx.stop.load(Ordering::Relaxed) || status.code() == Some(130) {
             return Ok(Outcome::Interrupted);
         }
@@ -319,16 +315,7 @@ fn execute(ctx: &Ctx, job: &Job, slot: u16) -> anyhow::Result<Outcome> {
     record["train_s"] = json!(train_s);
     record["eval_s"] = json!(eval_s);
     write_record(&job.dir, &record)?;
-    let steps = if state == State::Trained {
-        0
-    } else {
-        job.steps
-    };
-    Ok(Outcome::Finished {
-        steps,
-        train_s,
-        eval_s,
-    })
+    Ok(Outcome::Finished { train_s, eval_s })
 }
 
 /// Counts and rates for the progress lines and the estimate of the time left.
@@ -374,10 +361,11 @@ impl Progress {
 /// "1 h 05 min", "12 min", "40 s".
 pub fn duration(s: f64) -> String {
     let s = s.max(0.0).round() as u64;
-    match s {
-        0..60 => format!("{s} s"),
-        60..3600 => format!("{} min", (s + 30) / 60),
-        _ => format!("{} h {:02} min", s / 3600, (s % 3600 + 30) / 60 % 60),
+    let m = (s + 30) / 60;
+    match (s, m) {
+        (0..60, _) => format!("{s} s"),
+        (_, 0..60) => format!("{m} min"),
+        _ => format!("{} h {:02} min", m / 60, m % 60),
     }
 }
 
@@ -490,11 +478,7 @@ pub fn command(args: &RunArgs) -> anyhow::Result<()> {
         bin_dir,
         stop,
     };
-    let queue = todo
-        .into_iter()
-        .map(|(j, s)| (j.clone(), to_train(j, s)))
-        .collect::<VecDeque<_>>();
-    let queue = Mutex::new(queue);
+    let queue = Mutex::new(todo.into_iter().cloned().collect::<VecDeque<_>>());
     let progress = Mutex::new(progress);
     let errors = Mutex::new(Vec::new());
     std::thread::scope(|s| {
@@ -524,14 +508,15 @@ fn to_train(job: &Job, state: &State) -> u64 {
 fn worker(
     ctx: &Ctx,
     slot: u16,
-    queue: &Mutex<VecDeque<(Job, u64)>>,
+    queue: &Mutex<VecDeque<(Job, State)>>,
     progress: &Mutex<Progress>,
     errors: &Mutex<Vec<String>>,
 ) {
     while !ctx.stop.load(Ordering::Relaxed) {
-        let Some((job, planned)) = queue.lock().expect("queue").pop_front() else {
+        let Some((job, state)) = queue.lock().expect("queue").pop_front() else {
             return;
         };
+        let planned = to_train(&job, &state);
         let name = job_name(ctx.exp, &job);
         eprintln!(
             "{}",
@@ -540,19 +525,15 @@ fn worker(
                 .expect("progress")
                 .line(&format!("{name}: started"))
         );
-        let outcome = execute(ctx, &job, slot);
+        let outcome = execute(ctx, &job, &state, slot);
         let mut p = progress.lock().expect("progress");
         match outcome {
-            Ok(Outcome::Finished {
-                steps,
-                train_s,
-                eval_s,
-            }) => {
+            Ok(Outcome::Finished { train_s, eval_s }) => {
                 p.done += 1;
                 p.evals_left -= 1;
                 p.steps_left = p.steps_left.saturating_sub(planned);
-                if steps > 0 {
-                    p.trained = (p.trained.0 + steps, p.trained.1 + train_s);
+                if planned > 0 {
+                    p.trained = (p.trained.0 + planned, p.trained.1 + train_s);
                 }
                 p.evals = (p.evals.0 + 1, p.evals.1 + eval_s);
                 eprintln!("{}", p.line(&format!("{name}: finished")));
@@ -814,5 +795,8 @@ echo "{\"split\":\"val\",\"sr\":$sr,\"spl\":$sr,\"sna\":$sr,\"dtg\":1.0,\"sws\":
         assert_eq!(duration(40.0), "40 s");
         assert_eq!(duration(720.0), "12 min");
         assert_eq!(duration(3900.0), "1 h 05 min");
+        // 1 h 59 min 30 s rounds up to the next hour, not down to 1 h 00 min.
+        assert_eq!(duration(7170.0), "2 h 00 min");
+        assert_eq!(duration(3590.0), "1 h 00 min");
     }
 }
