@@ -22,7 +22,7 @@ use descrl_sim::graph::Action;
 use descrl_sim::obs::{names, Buffer, ObsSpec};
 use descrl_sim::oracle::lookahead;
 use descrl_sim::render::ViewMut;
-use descrl_sim::vec_env::VecEnv;
+use descrl_sim::vec_env::BatchEnv;
 use descrl_transport::tensor::{from_f32, from_i64, from_u8, observation_window, to_f32, to_i64};
 
 use crate::teacher_link::{NotSent, TeacherLink};
@@ -437,7 +437,13 @@ impl Labeler {
     }
 
     /// Sends env `i`'s window for `step` of segment `seg`.
-    fn request(&mut self, seg: u64, step: usize, env: usize, vec: &VecEnv) -> Result<(), String> {
+    fn request(
+        &mut self,
+        seg: u64,
+        step: usize,
+        env: usize,
+        vec: &dyn BatchEnv,
+    ) -> Result<(), String> {
         self.stats.requested += 1;
         if !self.link.connected() {
             self.stats.unavailable += 1;
@@ -516,7 +522,7 @@ impl Labeler {
     fn future_into(
         &self,
         env: usize,
-        vec: &VecEnv,
+        vec: &dyn BatchEnv,
         out: &mut Frames,
         after_now: bool,
     ) -> Result<(), String> {
@@ -563,7 +569,7 @@ impl StepHook for Labeler {
         &mut self,
         segment_id: u64,
         step: usize,
-        env: &VecEnv,
+        env: &dyn BatchEnv,
         actions: &[i64],
     ) -> Result<(), String> {
         self.absorb();

@@ -13,7 +13,7 @@ use descrl_proto::tensor::{from_bool, from_f32, from_i64, from_u8, TensorError};
 use descrl_proto::v1::{EpisodeSummary, NamedTensor, Segment};
 use descrl_sim::obs::{Buffer, ObsBatch, ObsSpec};
 use descrl_sim::rng::SimRng;
-use descrl_sim::vec_env::{StepBatch, VecEnv};
+use descrl_sim::vec_env::{BatchEnv, StepBatch};
 use rand::{Rng, SeedableRng};
 use tch::{Device, Kind, Tensor};
 
@@ -190,7 +190,7 @@ pub trait StepHook {
         &mut self,
         segment_id: u64,
         step: usize,
-        env: &VecEnv,
+        env: &dyn BatchEnv,
         actions: &[i64],
     ) -> std::result::Result<(), String>;
     /// After the envs stepped: `done[i]` when env i's episode ended on that action.
@@ -199,7 +199,7 @@ pub trait StepHook {
 
 /// The actor's rollout state over its vector env.
 pub struct Collector {
-    env: VecEnv,
+    env: Box<dyn BatchEnv>,
     spec: ObsSpec,
     steps: u32,
     state: Option<Tensor>,
@@ -212,8 +212,14 @@ pub struct Collector {
 }
 
 impl Collector {
-    /// Wraps `env`; T = `steps`; actions are drawn from `seed`.
-    pub fn new(env: VecEnv, steps: u32, seed: u64, agent: &Agent) -> Collector {
+    /// Wraps `env` (the embedded `VecEnv` or a remote one); T = `steps`; actions are
+    /// drawn from `seed`.
+    pub fn new(env: impl BatchEnv + 'static, steps: u32, seed: u64, agent: &Agent) -> Collector {
+        Collector::from_boxed(Box::new(env), steps, seed, agent)
+    }
+
+    /// [`Collector::new`] over an env already boxed.
+    pub fn from_boxed(env: Box<dyn BatchEnv>, steps: u32, seed: u64, agent: &Agent) -> Collector {
         let n = env.num_envs();
         let spec = env.spec().clone();
         Collector {
@@ -276,8 +282,13 @@ impl Collector {
                 &mut self.rng,
             )?;
             if let Some(h) = hook.as_mut() {
-                h.before_step(self.next_segment_id, step, &self.env, &acted.actions)
-                    .map_err(RolloutError::Hook)?;
+                h.before_step(
+                    self.next_segment_id,
+                    step,
+                    self.env.as_ref(),
+                    &acted.actions,
+                )
+                .map_err(RolloutError::Hook)?;
             }
             let out = self.env.step(&acted.actions)?;
             let done = track_episodes(

@@ -51,6 +51,11 @@ pub enum SimError {
     /// Reading or writing a file failed.
     #[error("{path}: {message}")]
     Io { path: String, message: String },
+
+    /// A remote simulator (the `Simulator` service) failed or answered something
+    /// unusable.
+    #[error("remote simulator {addr}: {message}")]
+    Remote { addr: String, message: String },
 }
 
 impl SimError {

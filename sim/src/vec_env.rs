@@ -125,6 +125,45 @@ pub struct StepBatch {
     pub reports: Vec<Option<EpisodeReport>>,
 }
 
+/// What an actor steps: N envs of one task in lock-step, with auto-reset. The embedded
+/// [`VecEnv`] is one; a client of a remote `Simulator` service is another.
+pub trait BatchEnv: Send {
+    fn num_envs(&self) -> usize;
+    /// Number of discrete actions.
+    fn num_actions(&self) -> usize;
+    fn spec(&self) -> &ObsSpec;
+    /// The envs' current observations `[N, ...]`.
+    fn obs(&self) -> &ObsBatch;
+    /// Steps every env with its action; envs whose episode ended start the next.
+    fn step(&mut self, actions: &[i64]) -> Result<&StepBatch>;
+    /// The embedded navigation env behind env `index`, where there is one (the
+    /// F-DescRL oracle look-ahead renders from it); None for remote envs.
+    fn nav_env(&self, _index: usize) -> Option<&NavEnv> {
+        None
+    }
+}
+
+impl BatchEnv for VecEnv {
+    fn num_envs(&self) -> usize {
+        VecEnv::num_envs(self)
+    }
+    fn num_actions(&self) -> usize {
+        VecEnv::num_actions(self)
+    }
+    fn spec(&self) -> &ObsSpec {
+        VecEnv::spec(self)
+    }
+    fn obs(&self) -> &ObsBatch {
+        VecEnv::obs(self)
+    }
+    fn step(&mut self, actions: &[i64]) -> Result<&StepBatch> {
+        VecEnv::step(self, actions)
+    }
+    fn nav_env(&self, index: usize) -> Option<&NavEnv> {
+        VecEnv::nav_env(self, index)
+    }
+}
+
 /// Many envs of one task.
 pub struct VecEnv {
     config: VecEnvConfig,
@@ -292,6 +331,38 @@ impl VecEnv {
             .get_mut(index)
             .ok_or_else(|| SimError::config("env index", index, &format!("must be < {n}")))?;
         reset_slot(slot, &self.world)?;
+        self.write_all_obs()
+    }
+
+    /// Starts a new episode in each env of `indices` (all when empty). With `seed`,
+    /// each of them first takes the random stream a fresh `VecEnv` of that seed gives
+    /// it (and starts its episode count and episode set over), so resetting every env
+    /// with seed `s` plays what a new `VecEnv` with `seed = s` plays. Every index is
+    /// checked first: a bad one changes nothing.
+    pub fn reset_envs(&mut self, indices: &[usize], seed: Option<u64>) -> Result<()> {
+        let n = self.slots.len();
+        if let Some(&bad) = indices.iter().find(|&&i| i >= n) {
+            return Err(SimError::config(
+                "env index",
+                bad,
+                &format!("must be < {n} (the number of envs)"),
+            ));
+        }
+        let all: Vec<usize> = (0..n).collect();
+        let indices = if indices.is_empty() { &all } else { indices };
+        for &i in indices {
+            let slot = &mut self.slots[i];
+            if let Some(seed) = seed {
+                slot.rng = SimRng::seed_from_u64(mix_seed(seed, i as u64));
+                slot.episodes_started = 0;
+                if let Source::Set { next, .. } = &mut slot.source {
+                    *next = i;
+                }
+            }
+            reset_slot(slot, &self.world)?;
+            slot.outcome = StepOutcome::default();
+            slot.report = None;
+        }
         self.write_all_obs()
     }
 
