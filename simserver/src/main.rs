@@ -2,7 +2,8 @@
 //!
 //! Subcommands: `tour` (a house, an oracle SAVNav episode, its map and metrics),
 //! `map` (a house's picture), `episodes` (build an episode set), `speaker` (write a
-//! speaker dataset), `bench` (stepping throughput, `--json`).
+//! speaker dataset), `bench` (stepping throughput, `--json`), `serve` (the envs as a
+//! `descrl.v1.Simulator` gRPC service).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -66,6 +67,49 @@ enum Command {
     View(ViewArgs),
     /// Measure stepping throughput (graph + task, and the sensors asked for).
     Bench(BenchArgs),
+    /// Serve a vector env as the `descrl.v1.Simulator` gRPC service (batched reset and
+    /// step), for actors with `env.backend = "remote"` and for other languages.
+    Serve(ServeArgs),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// A run config (TOML): its `[env]` table says what to serve (task, house, scenes,
+    /// sensors, task settings), so the server and the learner read one file.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The task, replacing the config's: cartpole, savnav, audionav, objnav, vln.
+    #[arg(long)]
+    task: Option<String>,
+    /// Envs stepped per call (N).
+    #[arg(long, default_value_t = 8)]
+    num_envs: usize,
+    /// Worker threads that step the envs.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Seed of the envs' random streams (a Reset with a seed replaces it).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Scenes from this split: train, val, test.
+    #[arg(long, default_value = "train")]
+    split: String,
+    /// Serve the privileged training-only fields (point goal, oracle action, ...):
+    /// off without `--config`; with it, `[env.obs] privileged` decides unless this
+    /// flag turns them on.
+    #[arg(long)]
+    privileged: bool,
+    /// Leave finished envs ended until a Reset names them (default: they restart
+    /// inside Step, as the actors' vector env does).
+    #[arg(long)]
+    no_auto_reset: bool,
+    /// Address to listen on. Plaintext gRPC with no authentication: keep it on
+    /// loopback unless the network is trusted.
+    #[arg(long, default_value = "127.0.0.1:50071")]
+    addr: std::net::SocketAddr,
+    /// Serve Prometheus metrics (`descrl_sim_requests_total`,
+    /// `descrl_sim_refused_total`) on this address.
+    #[arg(long)]
+    metrics_addr: Option<std::net::SocketAddr>,
 }
 
 /// House and task settings shared by the subcommands.
@@ -257,7 +301,93 @@ fn run(cli: Cli) -> Result<()> {
         Command::Speaker(a) => speaker_cmd(a),
         Command::View(a) => view(a),
         Command::Bench(a) => bench(a),
+        Command::Serve(a) => serve(a),
     }
+}
+
+fn serve(a: ServeArgs) -> Result<()> {
+    use descrl_simserver::server::{self, EnvTable, ServeLimits, SimService};
+    let mut table = match &a.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading config {}", path.display()))?;
+            EnvTable::from_run_config(&text)
+                .map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?
+        }
+        // Without a run config the privileged fields are served only when asked.
+        None => {
+            let mut t = EnvTable::default();
+            t.obs.privileged = false;
+            t
+        }
+    };
+    if let Some(t) = &a.task {
+        table.task = TaskKind::from_name(t)?;
+    }
+    if a.privileged {
+        table.obs.privileged = true;
+    }
+    let split = Split::from_name(&a.split)?;
+    let env = table
+        .vec_env(a.num_envs, a.threads, a.seed, split, !a.no_auto_reset)
+        .context("building the envs")?;
+    let service = SimService::new(env, ServeLimits::default());
+    let spec = service.spec().clone();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Some(m) = a.metrics_addr {
+        metrics_exporter_prometheus::PrometheusBuilder::new()
+            .with_http_listener(m)
+            .install()
+            .context("starting the metrics endpoint")?;
+    }
+    if !a.addr.ip().is_loopback() {
+        tracing::warn!(addr = %a.addr, "serving plaintext gRPC without authentication on a non-loopback address: anyone who reaches it can step these envs");
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(a.addr)
+            .await
+            .with_context(|| format!("binding {}", a.addr))?;
+        let bound = listener.local_addr()?;
+        // The line scripts and tests wait for.
+        println!(
+            "descrl-sim serve: listening on {bound}: task {}, {} envs, {} actions, auto-reset {}",
+            spec.task, spec.num_envs, spec.num_actions, spec.auto_reset
+        );
+        use std::io::Write;
+        std::io::stdout().flush().ok();
+        let shutdown = async {
+            let _ = tokio::signal::ctrl_c().await;
+        };
+        let term = async {
+            #[cfg(unix)]
+            {
+                if let Ok(mut s) =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                {
+                    s.recv().await;
+                }
+            }
+        };
+        let stop = async {
+            tokio::select! {
+                _ = shutdown => {},
+                _ = term => {},
+            }
+            tracing::info!("stopping");
+        };
+        server::serve(service, listener, stop).await?;
+        Ok::<_, anyhow::Error>(())
+    })
 }
 
 fn print_metrics(label: &str, m: &EpisodeMetrics) {

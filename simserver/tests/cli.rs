@@ -160,3 +160,65 @@ fn bad_input_is_a_clear_error_not_a_panic() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Starts `descrl-sim serve` with `args` on a free port; returns the child and the
+/// address it printed.
+fn serve(args: &[&str]) -> (std::process::Child, String) {
+    use std::io::BufRead;
+    let mut child = bin()
+        .arg("serve")
+        .args(args)
+        .args(["--addr", "127.0.0.1:0"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .split("listening on ")
+        .nth(1)
+        .and_then(|r| r.split(':').take(2).collect::<Vec<_>>().join(":").into())
+        .unwrap_or_default();
+    assert!(
+        line.contains("task cartpole, 2 envs, 2 actions, auto-reset true")
+            || line.contains("task savnav"),
+        "{line}"
+    );
+    (child, addr)
+}
+
+#[test]
+fn serve_steps_envs_for_a_remote_client_and_refuses_a_bad_config() {
+    use descrl_sim::vec_env::BatchEnv;
+    use descrl_simserver::remote::{RemoteEnv, RemoteOptions};
+    let (mut child, addr) = serve(&["--task", "cartpole", "--num-envs", "2"]);
+    let result = std::panic::catch_unwind(|| {
+        let opts = RemoteOptions::new(descrl_sim::task::TaskKind::CartPole);
+        let mut env = RemoteEnv::connect(&[addr.clone()], opts).unwrap();
+        assert_eq!((env.num_envs(), env.num_actions()), (2, 2));
+        let mut ended = 0;
+        for t in 0..300 {
+            let out = env.step(&[t % 2, (t / 3) % 2]).unwrap();
+            ended += out.reports.iter().flatten().count();
+        }
+        assert!(ended > 0, "no CartPole episode ended in 300 steps");
+    });
+    child.kill().ok();
+    child.wait().ok();
+    result.unwrap();
+
+    // A run config's [env] table is what it serves: one with a field that does not
+    // exist is refused with its name.
+    let dir = tmp("serve-bad");
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[env]\ntask = \"savnav\"\nnum_scense = 4\n").unwrap();
+    let (out, text) = run(bin().arg("serve").arg("--config").arg(&cfg));
+    assert!(!out.status.success());
+    assert!(text.contains("num_scense"), "{text}");
+    let (out, text) = run(bin().args(["serve", "--task", "chess"]));
+    assert!(!out.status.success());
+    assert!(text.contains("chess") && text.contains("savnav"), "{text}");
+}

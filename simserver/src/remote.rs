@@ -1,0 +1,549 @@
+//! Envs behind one or more `descrl.v1.Simulator` servers, stepped as one
+//! [`BatchEnv`]: what an actor with `env.backend = "remote"` runs.
+//!
+//! The envs of server k are envs `offset_k .. offset_k + N_k` of the batch. A step
+//! sends each server its slice of the actions at once (the calls overlap) and
+//! assembles the answers; servers that do not reset by themselves are reset here, so
+//! the batch always auto-resets, as the embedded vector env does.
+//!
+//! A server that goes away (the call fails as unavailable, cancelled, or with a
+//! broken connection) is a fault, not an error: the client reconnects with backoff
+//! for up to `reconnect_timeout`, resets that server's envs and reports each of them
+//! as truncated on this step with reward 0 and no metrics (their episodes were
+//! lost), so the rollout cuts them and goes on. Each such env counts in
+//! `descrl_actor_remote_env_resets_total`. A server that answers a request with an
+//! error (it refused the actions) is an error: the caller stops with its message.
+
+use std::time::{Duration, Instant};
+
+use descrl_proto::spec::obs_spec_from_proto;
+use descrl_proto::tensor::{from_i64, to_buffer, to_f32, to_u8};
+use descrl_proto::v1::simulator_client::SimulatorClient;
+use descrl_proto::v1::{
+    EnvInfo, NamedTensor, ResetRequest, SpecRequest, SpecResponse, StepRequest, StepResponse,
+};
+use descrl_sim::env::EpisodeReport;
+use descrl_sim::graph::AgentState;
+use descrl_sim::metrics::EpisodeMetrics;
+use descrl_sim::obs::{Buffer, ObsBatch, ObsSpec};
+use descrl_sim::rng::mix_seed;
+use descrl_sim::task::TaskKind;
+use descrl_sim::vec_env::{BatchEnv, StepBatch};
+use descrl_sim::{Result, SimError};
+use tonic::transport::{Channel, Endpoint};
+
+use crate::endpoint_url;
+
+/// How a remote batch connects and what it expects.
+#[derive(Debug, Clone)]
+pub struct RemoteOptions {
+    /// The task the servers must run (`SpecResponse.task`): the learner's network is
+    /// built for it.
+    pub task: TaskKind,
+    /// Seed of the first reset; server k gets `mix_seed(seed, k)`. None keeps each
+    /// server's own stream.
+    pub seed: Option<u64>,
+    /// How long to keep trying a server at start.
+    pub connect_timeout: Duration,
+    /// How long to wait for a server that went away to come back.
+    pub reconnect_timeout: Duration,
+    /// Largest encoded message either side sends.
+    pub max_message_bytes: usize,
+}
+
+impl RemoteOptions {
+    pub fn new(task: TaskKind) -> RemoteOptions {
+        RemoteOptions {
+            task,
+            seed: None,
+            connect_timeout: Duration::from_secs(30),
+            reconnect_timeout: Duration::from_secs(120),
+            max_message_bytes: 64 << 20,
+        }
+    }
+}
+
+struct Server {
+    addr: String,
+    client: SimulatorClient<Channel>,
+    spec: SpecResponse,
+    /// Its first env's index in the batch.
+    offset: usize,
+    num_envs: usize,
+}
+
+/// N envs over the `Simulator` servers of `addrs`.
+pub struct RemoteEnv {
+    runtime: tokio::runtime::Runtime,
+    servers: Vec<Server>,
+    spec: ObsSpec,
+    num_actions: usize,
+    task: TaskKind,
+    obs: ObsBatch,
+    batch: StepBatch,
+    options: RemoteOptions,
+    env_resets: u64,
+}
+
+fn remote(addr: &str, message: impl Into<String>) -> SimError {
+    SimError::Remote {
+        addr: addr.to_string(),
+        message: message.into(),
+    }
+}
+
+/// Whether a failed call means the server went away (retry) rather than refused.
+fn is_fault(status: &tonic::Status) -> bool {
+    use tonic::Code::*;
+    matches!(
+        status.code(),
+        Unavailable | Unknown | Cancelled | DeadlineExceeded | Aborted
+    )
+}
+
+async fn connect_once(
+    addr: &str,
+    options: &RemoteOptions,
+) -> std::result::Result<SimulatorClient<Channel>, String> {
+    let channel = Endpoint::from_shared(endpoint_url(addr))
+        .map_err(|e| format!("not an address: {e}"))?
+        .connect_timeout(Duration::from_secs(5))
+        .tcp_nodelay(true)
+        .connect()
+        .await
+        .map_err(|e| format!("{e} ({e:?})"))?;
+    Ok(SimulatorClient::new(channel)
+        .max_decoding_message_size(options.max_message_bytes)
+        .max_encoding_message_size(options.max_message_bytes))
+}
+
+/// Connects and asks for the spec, retrying with backoff until `within`.
+async fn connect(
+    addr: &str,
+    options: &RemoteOptions,
+    within: Duration,
+) -> Result<(SimulatorClient<Channel>, SpecResponse)> {
+    let deadline = Instant::now() + within;
+    let mut backoff = Duration::from_millis(100);
+    loop {
+        let attempt = async {
+            let mut client = connect_once(addr, options).await?;
+            let spec = client
+                .get_spec(SpecRequest {})
+                .await
+                .map_err(|s| format!("GetSpec: {}", s.message()))?
+                .into_inner();
+            Ok::<_, String>((client, spec))
+        };
+        match attempt.await {
+            Ok(ok) => return Ok(ok),
+            Err(e) if Instant::now() + backoff > deadline => {
+                return Err(remote(
+                    addr,
+                    format!("not reachable within {within:?}: {e}"),
+                ))
+            }
+            Err(_) => {
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_secs(2));
+            }
+        }
+    }
+}
+
+/// Copies the `[n, ...]` observation tensors of one server into envs
+/// `offset .. offset + n` of `obs`, checking names, dtypes and shapes.
+fn write_obs(
+    obs: &mut ObsBatch,
+    tensors: &[NamedTensor],
+    offset: usize,
+    n: usize,
+    addr: &str,
+) -> Result<()> {
+    if tensors.len() != obs.spec.fields.len() {
+        return Err(remote(
+            addr,
+            format!(
+                "answered {} observation fields, the spec has {} ({})",
+                tensors.len(),
+                obs.spec.fields.len(),
+                obs.spec
+                    .fields
+                    .iter()
+                    .map(|f| f.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        ));
+    }
+    for ((field, buf), nt) in obs
+        .spec
+        .fields
+        .iter()
+        .zip(obs.buffers.iter_mut())
+        .zip(tensors)
+    {
+        if nt.name != field.name {
+            return Err(remote(
+                addr,
+                format!(
+                    "observation `{}` where the spec has `{}`",
+                    nt.name, field.name
+                ),
+            ));
+        }
+        let t = nt
+            .tensor
+            .as_ref()
+            .ok_or_else(|| remote(addr, format!("observation `{}` has no tensor", field.name)))?;
+        let mut want: Vec<u64> = vec![n as u64];
+        want.extend(field.shape.iter().map(|&d| d as u64));
+        if t.shape != want {
+            return Err(remote(
+                addr,
+                format!(
+                    "observation `{}` has shape {:?}, expected {want:?}",
+                    field.name, t.shape
+                ),
+            ));
+        }
+        let got =
+            to_buffer(t, &field.name, field.dtype).map_err(|e| remote(addr, e.to_string()))?;
+        let (from, to) = (offset * field.numel(), (offset + n) * field.numel());
+        match (buf, got) {
+            (Buffer::U8(dst), Buffer::U8(src)) => dst[from..to].copy_from_slice(&src),
+            (Buffer::F32(dst), Buffer::F32(src)) => dst[from..to].copy_from_slice(&src),
+            (Buffer::I64(dst), Buffer::I64(src)) => dst[from..to].copy_from_slice(&src),
+            _ => unreachable!("to_buffer returns the spec's dtype"),
+        }
+    }
+    Ok(())
+}
+
+/// Whether two observation specs have the same fields in the same order: names,
+/// dtypes and shapes (the docs and privileged flags are for people).
+pub fn same_layout(a: &ObsSpec, b: &ObsSpec) -> bool {
+    a.fields.len() == b.fields.len()
+        && a.fields
+            .iter()
+            .zip(&b.fields)
+            .all(|(x, y)| x.name == y.name && x.dtype == y.dtype && x.shape == y.shape)
+}
+
+/// An episode report that carries only the metrics a server sent.
+fn report_of(task: TaskKind, info: &EnvInfo) -> EpisodeReport {
+    let get = |k: &str| info.metrics.get(k).copied().unwrap_or(0.0);
+    EpisodeReport {
+        task,
+        scene_seed: 0,
+        episode_id: 0,
+        start: AgentState {
+            node: 0,
+            heading: 0,
+        },
+        goal_category: None,
+        goal_objects: Vec::new(),
+        goal_nodes: Vec::new(),
+        instruction: None,
+        path: Vec::new(),
+        actions: Vec::new(),
+        metrics: EpisodeMetrics {
+            success: get("success") as f32,
+            spl: get("spl") as f32,
+            sna: get("sna") as f32,
+            dtg: get("dtg") as f32,
+            sws: get("sws") as f32,
+            ne: get("ne") as f32,
+            steps: get("length") as u32,
+            path_length: get("path_length") as f32,
+            geodesic: get("geodesic") as f32,
+            optimal_actions: get("optimal_actions") as u32,
+            collisions: get("collisions") as u32,
+            episode_return: get("return") as f32,
+        },
+        descriptions: Vec::new(),
+    }
+}
+
+/// The per-env flags of a step answer, `[n]` u8.
+fn flags(
+    t: Option<&descrl_proto::v1::Tensor>,
+    name: &str,
+    n: usize,
+    addr: &str,
+) -> Result<Vec<bool>> {
+    let t = t.ok_or_else(|| remote(addr, format!("Step answered no `{name}`")))?;
+    if t.shape != [n as u64] {
+        return Err(remote(
+            addr,
+            format!("`{name}` has shape {:?}, expected [{n}]", t.shape),
+        ));
+    }
+    Ok(to_u8(t, name)
+        .map_err(|e| remote(addr, e.to_string()))?
+        .into_iter()
+        .map(|b| b != 0)
+        .collect())
+}
+
+impl RemoteEnv {
+    /// Connects to every server of `addrs` (in order: their envs are numbered so),
+    /// checks that they agree on the spec and run `options.task`, and resets them.
+    pub fn connect(addrs: &[String], options: RemoteOptions) -> Result<RemoteEnv> {
+        if addrs.is_empty() {
+            return Err(SimError::config(
+                "env.remote",
+                "[]",
+                "name at least one Simulator server (host:port)",
+            ));
+        }
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| remote(&addrs[0], format!("starting the client runtime: {e}")))?;
+        let mut servers = Vec::with_capacity(addrs.len());
+        let mut offset = 0;
+        for addr in addrs {
+            let (client, spec) =
+                runtime.block_on(connect(addr, &options, options.connect_timeout))?;
+            if spec.task != options.task.name() {
+                return Err(remote(
+                    addr,
+                    format!(
+                        "serves task `{}`, the run trains `{}`: serve the run's task",
+                        spec.task,
+                        options.task.name()
+                    ),
+                ));
+            }
+            if let Some(first) = servers.first().map(|s: &Server| &s.spec) {
+                let layout = |s: &SpecResponse| {
+                    obs_spec_from_proto(s.obs_spec.as_ref().unwrap_or(&Default::default())).ok()
+                };
+                let same = match (layout(first), layout(&spec)) {
+                    (Some(a), Some(b)) => same_layout(&a, &b),
+                    _ => false,
+                };
+                if !same || first.num_actions != spec.num_actions {
+                    return Err(remote(
+                        addr,
+                        format!(
+                            "its observation spec or action count differs from {}'s",
+                            addrs[0]
+                        ),
+                    ));
+                }
+            }
+            if spec.num_envs == 0 {
+                return Err(remote(addr, "serves 0 envs"));
+            }
+            let num_envs = spec.num_envs as usize;
+            servers.push(Server {
+                addr: addr.clone(),
+                client,
+                spec,
+                offset,
+                num_envs,
+            });
+            offset += num_envs;
+        }
+        let first = &servers[0].spec;
+        let spec = obs_spec_from_proto(first.obs_spec.as_ref().unwrap_or(&Default::default()))
+            .map_err(|e| remote(&addrs[0], e.to_string()))?;
+        let num_actions = first.num_actions as usize;
+        let n = offset;
+        let mut env = RemoteEnv {
+            runtime,
+            spec: spec.clone(),
+            num_actions,
+            task: options.task,
+            obs: ObsBatch::new(spec, n),
+            batch: StepBatch {
+                rewards: vec![0.0; n],
+                terminated: vec![false; n],
+                truncated: vec![false; n],
+                reports: vec![None; n],
+            },
+            servers,
+            options,
+            env_resets: 0,
+        };
+        for k in 0..env.servers.len() {
+            let seed = env.options.seed.map(|s| mix_seed(s, k as u64));
+            env.reset_server(k, Vec::new(), seed)?;
+        }
+        Ok(env)
+    }
+
+    /// Envs reset because their server went away, so far.
+    pub fn env_resets(&self) -> u64 {
+        self.env_resets
+    }
+
+    /// The servers' addresses, in env order.
+    pub fn addrs(&self) -> Vec<&str> {
+        self.servers.iter().map(|s| s.addr.as_str()).collect()
+    }
+
+    /// Resets envs `indices` (of server k's own numbering; empty = all) and copies
+    /// the server's observations in.
+    fn reset_server(&mut self, k: usize, indices: Vec<u32>, seed: Option<u64>) -> Result<()> {
+        let s = &mut self.servers[k];
+        let reply = self
+            .runtime
+            .block_on(s.client.reset(ResetRequest {
+                env_indices: indices,
+                seed,
+            }))
+            .map_err(|st| remote(&s.addr, format!("Reset: {}", st.message())))?
+            .into_inner();
+        write_obs(
+            &mut self.obs,
+            &reply.observations,
+            s.offset,
+            s.num_envs,
+            &s.addr,
+        )
+    }
+
+    /// Server k went away: wait for it, reset all its envs and mark them truncated.
+    fn recover(&mut self, k: usize, why: &tonic::Status) -> Result<()> {
+        let addr = self.servers[k].addr.clone();
+        tracing::warn!(server = %addr, reason = %why.message(), "simulator server went away; reconnecting");
+        metrics::counter!("descrl_actor_remote_server_faults_total").increment(1);
+        let within = self.options.reconnect_timeout;
+        let (client, spec) = self
+            .runtime
+            .block_on(connect(&addr, &self.options, within))?;
+        if spec != self.servers[k].spec {
+            return Err(remote(
+                &addr,
+                "came back with another spec, env count or task",
+            ));
+        }
+        self.servers[k].client = client;
+        self.reset_server(k, Vec::new(), None)?;
+        let (from, n) = (self.servers[k].offset, self.servers[k].num_envs);
+        for i in from..from + n {
+            self.batch.rewards[i] = 0.0;
+            self.batch.terminated[i] = false;
+            self.batch.truncated[i] = true;
+            self.batch.reports[i] = None;
+        }
+        self.env_resets += n as u64;
+        metrics::counter!("descrl_actor_remote_env_resets_total").increment(n as u64);
+        tracing::info!(server = %addr, envs = n, "simulator server back; its envs were reset");
+        Ok(())
+    }
+
+    /// Files server k's step answer into the batch; returns the envs it did not
+    /// reset itself (server-local indices) when it does not auto-reset.
+    fn absorb(&mut self, k: usize, reply: StepResponse) -> Result<Vec<u32>> {
+        let s = &self.servers[k];
+        let (from, n, addr) = (s.offset, s.num_envs, s.addr.clone());
+        write_obs(&mut self.obs, &reply.observations, from, n, &addr)?;
+        let rewards = reply
+            .rewards
+            .as_ref()
+            .ok_or_else(|| remote(&addr, "Step answered no `rewards`"))?;
+        if rewards.shape != [n as u64] {
+            return Err(remote(
+                &addr,
+                format!("`rewards` has shape {:?}, expected [{n}]", rewards.shape),
+            ));
+        }
+        let rewards = to_f32(rewards, "rewards").map_err(|e| remote(&addr, e.to_string()))?;
+        let terminated = flags(reply.terminated.as_ref(), "terminated", n, &addr)?;
+        let truncated = flags(reply.truncated.as_ref(), "truncated", n, &addr)?;
+        let mut ended = Vec::new();
+        for i in 0..n {
+            self.batch.rewards[from + i] = rewards[i];
+            self.batch.terminated[from + i] = terminated[i];
+            self.batch.truncated[from + i] = truncated[i];
+            self.batch.reports[from + i] = None;
+            if terminated[i] || truncated[i] {
+                ended.push(i as u32);
+            }
+        }
+        for info in &reply.infos {
+            let i = info.env as usize;
+            if i >= n {
+                return Err(remote(&addr, format!("an info for env {i} of {n}")));
+            }
+            self.batch.reports[from + i] = Some(report_of(self.task, info));
+        }
+        let auto = self.servers[k].spec.auto_reset;
+        Ok(if auto { Vec::new() } else { ended })
+    }
+}
+
+impl BatchEnv for RemoteEnv {
+    fn num_envs(&self) -> usize {
+        self.obs.num_envs
+    }
+    fn num_actions(&self) -> usize {
+        self.num_actions
+    }
+    fn spec(&self) -> &ObsSpec {
+        &self.spec
+    }
+    fn obs(&self) -> &ObsBatch {
+        &self.obs
+    }
+
+    fn step(&mut self, actions: &[i64]) -> Result<&StepBatch> {
+        if actions.len() != self.obs.num_envs {
+            return Err(SimError::BatchSize {
+                got: actions.len(),
+                expected: self.obs.num_envs,
+            });
+        }
+        // Every server's call at once.
+        let mut calls = Vec::with_capacity(self.servers.len());
+        for s in &self.servers {
+            let slice = &actions[s.offset..s.offset + s.num_envs];
+            let tensor =
+                from_i64(&[s.num_envs], slice).map_err(|e| remote(&s.addr, e.to_string()))?;
+            let mut client = s.client.clone();
+            calls.push(self.runtime.spawn(async move {
+                client
+                    .step(StepRequest {
+                        actions: Some(tensor),
+                    })
+                    .await
+                    .map(|r| r.into_inner())
+            }));
+        }
+        let replies: Vec<_> = self.runtime.block_on(async {
+            let mut out = Vec::with_capacity(calls.len());
+            for c in calls {
+                out.push(c.await);
+            }
+            out
+        });
+        for (k, reply) in replies.into_iter().enumerate() {
+            let addr = self.servers[k].addr.clone();
+            let reply = reply.map_err(|e| remote(&addr, format!("the step call failed: {e}")))?;
+            match reply {
+                Ok(r) => {
+                    let ended = self.absorb(k, r)?;
+                    if !ended.is_empty() {
+                        self.reset_server(k, ended, None)?;
+                    }
+                }
+                Err(status) if is_fault(&status) => self.recover(k, &status)?,
+                Err(status) => {
+                    return Err(remote(
+                        &addr,
+                        format!(
+                            "refused the step ({:?}): {}",
+                            status.code(),
+                            status.message()
+                        ),
+                    ))
+                }
+            }
+        }
+        Ok(&self.batch)
+    }
+}
