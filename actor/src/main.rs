@@ -21,10 +21,11 @@ use clap::{Parser, ValueEnum};
 use credit::Credit;
 use descrl_proto::v1::AckCode;
 use descrl_proto::PROTOCOL_VERSION;
-use descrl_rl::config::Variant;
+use descrl_rl::config::{EnvBackend, Variant};
 use descrl_rl::rollout::{Collector, StepHook};
 use descrl_rl::{Agent, RunConfig};
-use descrl_sim::vec_env::VecEnv;
+use descrl_sim::vec_env::{BatchEnv, VecEnv};
+use descrl_simserver::remote::{RemoteEnv, RemoteOptions};
 use descrl_transport::{SegmentSender, TransportError};
 use labels::Labeler;
 use link::{connect, health_uptime, unix_s, with_backoff, Fatal, Link};
@@ -65,6 +66,11 @@ struct Cli {
     /// the config's `descrl.teacher`).
     #[arg(long)]
     teacher: Option<String>,
+    /// A `Simulator` server this actor steps (host:port; repeat for several, their
+    /// envs are numbered in this order). Only with `env.backend = "remote"`; replaces
+    /// the run config's `env.remote[index % len]`.
+    #[arg(long = "sim")]
+    sim: Vec<String>,
     /// Protocol version to announce (for testing the learner's refusal only).
     #[arg(long, default_value_t = PROTOCOL_VERSION, hide = true)]
     protocol_version: u32,
@@ -164,14 +170,7 @@ impl Actor {
         let config = RunConfig::from_toml(&link.reg.run_config)
             .map_err(|e| anyhow::Error::new(Fatal(format!("the learner's run config: {e}"))))?;
         tch::set_num_threads(config.actor.torch_threads);
-        let mut env_config = config.vec_env_config(cli.index);
-        env_config.num_envs = link.reg.num_envs as usize;
-        let env = VecEnv::new(
-            env_config,
-            config.house()?,
-            config.env.task_config.clone(),
-            config.env.cartpole,
-        )?;
+        let env = envs(cli, &config, link.reg.num_envs as usize)?;
         let agent = Agent::for_run(&config, tch::Device::Cpu)?;
         let labeler = match config.descrl.variant {
             Variant::None => None,
@@ -180,12 +179,12 @@ impl Actor {
                 runtime,
                 &config,
                 &agent,
-                &env,
+                env.as_ref(),
                 link.reg.actor_id,
             )?),
         };
         let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
-        let collector = Collector::new(env, config.actor.segment_steps, seed, &agent);
+        let collector = Collector::from_boxed(env, config.actor.segment_steps, seed, &agent);
         tracing::info!(
             actor_id = link.reg.actor_id,
             num_envs = link.reg.num_envs,
@@ -345,13 +344,77 @@ impl Actor {
     }
 }
 
+/// The actor's envs: its own vector env of `num_envs` (what the learner assigned), or
+/// with `env.backend = "remote"` the envs of its `Simulator` servers, checked against
+/// what the learner expects (task, observation spec, at most `num_envs` envs).
+fn envs(cli: &Cli, config: &RunConfig, num_envs: usize) -> anyhow::Result<Box<dyn BatchEnv>> {
+    let fatal = |m: String| anyhow::Error::new(Fatal(m));
+    match config.env.backend {
+        EnvBackend::Embedded => {
+            if !cli.sim.is_empty() {
+                return Err(fatal(
+                    "--sim names Simulator servers, but the run has env.backend = \"embedded\""
+                        .into(),
+                ));
+            }
+            let mut env_config = config.vec_env_config(cli.index);
+            env_config.num_envs = num_envs;
+            Ok(Box::new(VecEnv::new(
+                env_config,
+                config.house()?,
+                config.env.task_config.clone(),
+                config.env.cartpole,
+            )?))
+        }
+        EnvBackend::Remote => {
+            let addrs = if !cli.sim.is_empty() {
+                cli.sim.clone()
+            } else if config.env.remote.is_empty() {
+                return Err(fatal(
+                    "env.backend = \"remote\" needs servers: list them in env.remote or pass --sim host:port".into(),
+                ));
+            } else {
+                let r = &config.env.remote;
+                vec![r[cli.index as usize % r.len()].clone()]
+            };
+            let mut options = RemoteOptions::new(config.env.task);
+            options.seed = Some(descrl_sim::rng::mix_seed(config.run.seed, 1000 + cli.index));
+            tracing::info!(servers = ?addrs, "connecting to the Simulator servers");
+            let env = RemoteEnv::connect(&addrs, options).map_err(|e| fatal(e.to_string()))?;
+            let expected = descrl_rl::obs_spec(config);
+            if !descrl_simserver::remote::same_layout(env.spec(), &expected) {
+                let names = |s: &descrl_sim::obs::ObsSpec| {
+                    s.fields
+                        .iter()
+                        .map(|f| format!("{} {:?} {:?}", f.name, f.dtype, f.shape))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                };
+                return Err(fatal(format!(
+                    "the Simulator servers observe [{}], the run's [env] table gives [{}]: serve the run's config (descrl-sim serve --config RUN.toml)",
+                    names(env.spec()),
+                    names(&expected)
+                )));
+            }
+            if env.num_envs() > num_envs {
+                return Err(fatal(format!(
+                    "the Simulator servers {addrs:?} have {} envs, the learner takes at most {num_envs} per actor (actor.num_envs): raise it or serve fewer",
+                    env.num_envs()
+                )));
+            }
+            tracing::info!(envs = env.num_envs(), "stepping remote envs");
+            Ok(Box::new(env))
+        }
+    }
+}
+
 /// The labeler of a description variant, with its link to the teacher.
 fn labeler(
     cli: &Cli,
     runtime: &tokio::runtime::Runtime,
     config: &RunConfig,
     agent: &Agent,
-    env: &VecEnv,
+    env: &dyn BatchEnv,
     actor_id: u64,
 ) -> anyhow::Result<Labeler> {
     let (vocab, max_len) = agent.ad_dims().ok_or_else(|| {
@@ -444,7 +507,7 @@ impl StepHook for Shipping<'_> {
         &mut self,
         segment_id: u64,
         step: usize,
-        env: &VecEnv,
+        env: &dyn BatchEnv,
         actions: &[i64],
     ) -> Result<(), String> {
         self.labeler.before_step(segment_id, step, env, actions)?;

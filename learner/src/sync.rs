@@ -78,6 +78,12 @@ pub(crate) fn collectors(
     config: &descrl_rl::RunConfig,
     agent: &descrl_rl::Agent,
 ) -> anyhow::Result<Vec<Collector>> {
+    if config.env.backend == descrl_rl::config::EnvBackend::Remote {
+        anyhow::bail!(
+            "env.backend = \"remote\": the synchronous loop steps embedded envs only; \
+             train remote envs with `descrl-learner train` and actors (deploy/local.sh)"
+        );
+    }
     let house: HouseConfig = config.house()?;
     (0..config.learner.segments_per_update as u64)
         .map(|i| {

@@ -107,6 +107,26 @@ pub struct EnvSection {
     pub task_config: TaskConfig,
     /// CartPole settings (step limit).
     pub cartpole: CartPoleConfig,
+    /// Where the actors' envs run: `embedded` (each actor's own simulator) or
+    /// `remote` (`Simulator` services, e.g. `descrl-sim serve` or a Python
+    /// simulator; their observation spec must be the one this section describes).
+    pub backend: EnvBackend,
+    /// Addresses (`host:port` or `http://host:port`) of the `Simulator` servers when
+    /// `backend = "remote"`: actor i steps `remote[i % len]`, unless its own `--sim`
+    /// flags name its servers.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub remote: Vec<String>,
+}
+
+/// Where an actor's envs run (`env.backend`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvBackend {
+    /// The actor's own vector env (`descrl-sim` in process).
+    #[default]
+    Embedded,
+    /// `descrl.v1.Simulator` servers, stepped over gRPC.
+    Remote,
 }
 
 /// The agent network.
@@ -315,6 +335,11 @@ impl Variant {
             Variant::PastFuture => "past_future",
         }
     }
+
+    /// Whether its windows hold frames along the oracle's path ahead (F-, PF-DescRL).
+    pub fn uses_future(self) -> bool {
+        matches!(self, Variant::Future | Variant::PastFuture)
+    }
 }
 
 /// The description path (paper §3.3): what windows the actors send to the teacher,
@@ -375,6 +400,8 @@ impl Default for EnvSection {
             obs: ObsConfig::default(),
             task_config: TaskConfig::default(),
             cartpole: CartPoleConfig::default(),
+            backend: EnvBackend::Embedded,
+            remote: Vec::new(),
         }
     }
 }
@@ -744,6 +771,34 @@ impl RunConfig {
         if self.env.num_scenes == 0 {
             return Err(bad("env.num_scenes", 0, "must be >= 1"));
         }
+        if self.env.backend == EnvBackend::Embedded && !self.env.remote.is_empty() {
+            return Err(bad(
+                "env.remote",
+                format!("{:?}", self.env.remote),
+                "is read only with env.backend = \"remote\"; set that, or drop env.remote",
+            ));
+        }
+        if let Some(a) = self
+            .env
+            .remote
+            .iter()
+            .find(|a| a.is_empty() || a.len() > 256)
+        {
+            return Err(bad(
+                "env.remote",
+                format!("{a:?}"),
+                "each entry must be a host:port of 1 to 256 characters",
+            ));
+        }
+        if self.env.backend == EnvBackend::Remote && self.descrl.variant.uses_future() {
+            return Err(bad(
+                "descrl.variant",
+                self.descrl.variant.name(),
+                "future windows need the oracle's look-ahead, which remote envs do not offer: \
+                 use descrl.variant = \"past\" or \"none\" with env.backend = \"remote\", \
+                 or env.backend = \"embedded\"",
+            ));
+        }
         Ok(())
     }
 
@@ -968,6 +1023,12 @@ mod tests {
             ("[actor]\nnum_envs = 0\n", "actor.num_envs"),
             ("[model]\nkind = \"cnn\"\n", "model.kind"),
             ("[env]\nhouse = \"huge\"\n", "env.house"),
+            ("[env]\nbackend = \"cloud\"\n", "env.backend"),
+            ("[env]\nremote = [\"127.0.0.1:1\"]\n", "env.remote"),
+            (
+                "[env]\nbackend = \"remote\"\nremote = [\"\"]\n",
+                "env.remote",
+            ),
             (
                 "[learner]\nsegments_per_update = 0\n",
                 "learner.segments_per_update",
@@ -983,6 +1044,30 @@ mod tests {
         ] {
             let m = RunConfig::from_toml(text).unwrap_err().to_string();
             assert!(m.contains(field), "{text}: {m}");
+        }
+    }
+
+    #[test]
+    fn remote_envs_take_past_windows_only() {
+        let text =
+            "[env]\ntask = \"savnav\"\nbackend = \"remote\"\nremote = [\"127.0.0.1:50071\"]\n";
+        for (variant, ok) in [("none", true), ("future", false), ("past_future", false)] {
+            let t = format!("{text}[descrl]\nvariant = \"{variant}\"\n");
+            match RunConfig::from_toml(&t) {
+                Ok(c) => {
+                    assert!(ok, "{variant} accepted");
+                    assert_eq!(c.env.backend, EnvBackend::Remote);
+                    assert_eq!(c.env.remote, ["127.0.0.1:50071"]);
+                }
+                Err(e) => {
+                    let m = e.to_string();
+                    assert!(!ok, "{variant}: {m}");
+                    assert!(
+                        m.contains("descrl.variant") && m.contains("look-ahead"),
+                        "{m}"
+                    );
+                }
+            }
         }
     }
 
