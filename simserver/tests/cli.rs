@@ -197,7 +197,7 @@ fn serve_steps_envs_for_a_remote_client_and_refuses_a_bad_config() {
     let (mut child, addr) = serve(&["--task", "cartpole", "--num-envs", "2"]);
     let result = std::panic::catch_unwind(|| {
         let opts = RemoteOptions::new(descrl_sim::task::TaskKind::CartPole);
-        let mut env = RemoteEnv::connect(&[addr.clone()], opts).unwrap();
+        let mut env = RemoteEnv::connect(std::slice::from_ref(&addr), opts).unwrap();
         assert_eq!((env.num_envs(), env.num_actions()), (2, 2));
         let mut ended = 0;
         for t in 0..300 {

@@ -1,7 +1,8 @@
 //! Envs over the `Simulator` service: CartPole served by two `descrl-sim serve`
 //! processes, stepped by two actors with `env.backend = "remote"`, learns through the
 //! learner as the embedded envs do; one server killed and started again mid-run is a
-//! fault the actor rides out (its envs reset, counted); an actor pointed at a server
+//! fault the actor rides out (it waits for the server, then its envs are reset and
+//! counted); an actor pointed at a server
 //! of another task exits at start with both tasks named.
 
 use std::io::{BufRead, BufReader};
@@ -76,7 +77,16 @@ fn cartpole_served_over_the_simulator_service_learns_and_survives_a_server_resta
     );
     s1.0.kill().unwrap();
     s1.0.wait().unwrap();
-    std::thread::sleep(Duration::from_secs(1));
+    // It stays down until actor 1 has noticed. (A server that restarts between two
+    // calls is not noticed yet: tonic's channel reconnects by itself, and the new
+    // server's fresh episodes carry on the old ones' trajectories. Known gap.)
+    assert!(
+        wait_until(Duration::from_secs(60), || a1
+            .log_text()
+            .contains("simulator server went away")),
+        "actor 1 did not notice its server die:\n{}",
+        a1.log_text()
+    );
     let _s1 = Killed(serve(p1, &cartpole));
     let code = learner.service.wait_timeout(Duration::from_secs(600));
     assert_eq!(
@@ -98,7 +108,11 @@ fn cartpole_served_over_the_simulator_service_learns_and_survives_a_server_resta
         log1.contains("simulator server back; its envs were reset"),
         "{log1}"
     );
-    assert!(!a0.log_text().contains("went away"), "{}", a0.log_text());
+    assert!(
+        !a0.log_text().contains("simulator server went away"),
+        "{}",
+        a0.log_text()
+    );
 }
 
 #[test]
