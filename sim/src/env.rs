@@ -182,6 +182,30 @@ pub struct EpisodeReport {
     pub descriptions: Vec<(u32, String)>,
 }
 
+impl EpisodeReport {
+    /// A report that carries metrics only: no scene, path or goal (CartPole's, or an
+    /// episode a remote simulator reported).
+    pub fn metrics_only(task: TaskKind, episode_id: u64, metrics: EpisodeMetrics) -> EpisodeReport {
+        EpisodeReport {
+            task,
+            scene_seed: 0,
+            episode_id,
+            start: AgentState {
+                node: 0,
+                heading: 0,
+            },
+            goal_category: None,
+            goal_objects: Vec::new(),
+            goal_nodes: Vec::new(),
+            instruction: None,
+            path: Vec::new(),
+            actions: Vec::new(),
+            metrics,
+            descriptions: Vec::new(),
+        }
+    }
+}
+
 /// What one step returned.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StepOutcome {
@@ -557,35 +581,14 @@ impl CartPoleEnv {
     }
 
     pub(crate) fn report(&self) -> EpisodeReport {
-        EpisodeReport {
-            task: TaskKind::CartPole,
-            scene_seed: 0,
-            episode_id: self.episode_id,
-            start: AgentState {
-                node: 0,
-                heading: 0,
-            },
-            goal_category: None,
-            goal_objects: Vec::new(),
-            goal_nodes: Vec::new(),
-            instruction: None,
-            path: Vec::new(),
-            actions: Vec::new(),
-            metrics: EpisodeMetrics {
-                success: 0.0,
-                spl: 0.0,
-                sna: 0.0,
-                dtg: 0.0,
-                sws: 0.0,
-                ne: 0.0,
+        EpisodeReport::metrics_only(
+            TaskKind::CartPole,
+            self.episode_id,
+            EpisodeMetrics {
                 steps: self.inner.steps(),
-                path_length: 0.0,
-                geodesic: 0.0,
-                optimal_actions: 0,
-                collisions: 0,
                 episode_return: self.episode_return,
+                ..EpisodeMetrics::default()
             },
-            descriptions: Vec::new(),
-        }
+        )
     }
 }

@@ -48,7 +48,7 @@ pub fn sws(success: bool, actions: u32, sound_duration: Option<u32>) -> f32 {
 }
 
 /// The metrics of one episode.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeMetrics {
     pub success: f32,
     pub spl: f32,

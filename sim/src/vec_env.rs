@@ -125,6 +125,18 @@ pub struct StepBatch {
     pub reports: Vec<Option<EpisodeReport>>,
 }
 
+impl StepBatch {
+    /// Zeros for `n` envs (no episode ended).
+    pub fn new(n: usize) -> StepBatch {
+        StepBatch {
+            rewards: vec![0.0; n],
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            reports: vec![None; n],
+        }
+    }
+}
+
 /// What an actor steps: N envs of one task in lock-step, with auto-reset. The embedded
 /// [`VecEnv`] is one; a client of a remote `Simulator` service is another.
 pub trait BatchEnv: Send {
@@ -270,12 +282,7 @@ impl VecEnv {
         let n = config.num_envs;
         let mut vec_env = VecEnv {
             obs: ObsBatch::new(spec, n),
-            batch: StepBatch {
-                rewards: vec![0.0; n],
-                terminated: vec![false; n],
-                truncated: vec![false; n],
-                reports: vec![None; n],
-            },
+            batch: StepBatch::new(n),
             config,
             world,
             slots,
@@ -325,13 +332,7 @@ impl VecEnv {
 
     /// Starts a new episode in env `index` (needed when auto-reset is off).
     pub fn reset_env(&mut self, index: usize) -> Result<()> {
-        let n = self.slots.len();
-        let slot = self
-            .slots
-            .get_mut(index)
-            .ok_or_else(|| SimError::config("env index", index, &format!("must be < {n}")))?;
-        reset_slot(slot, &self.world)?;
-        self.write_all_obs()
+        self.reset_envs(&[index], None)
     }
 
     /// Starts a new episode in each env of `indices` (all when empty). With `seed`,

@@ -20,11 +20,9 @@ use descrl_proto::spec::obs_spec_from_proto;
 use descrl_proto::tensor::{from_i64, to_buffer, to_f32, to_u8};
 use descrl_proto::v1::simulator_client::SimulatorClient;
 use descrl_proto::v1::{
-    EnvInfo, NamedTensor, ResetRequest, SpecRequest, SpecResponse, StepRequest, StepResponse,
+    NamedTensor, ResetRequest, SpecRequest, SpecResponse, StepRequest, StepResponse,
 };
 use descrl_sim::env::EpisodeReport;
-use descrl_sim::graph::AgentState;
-use descrl_sim::metrics::EpisodeMetrics;
 use descrl_sim::obs::{Buffer, ObsBatch, ObsSpec};
 use descrl_sim::rng::mix_seed;
 use descrl_sim::task::TaskKind;
@@ -76,7 +74,6 @@ struct Server {
 pub struct RemoteEnv {
     runtime: tokio::runtime::Runtime,
     servers: Vec<Server>,
-    spec: ObsSpec,
     num_actions: usize,
     task: TaskKind,
     obs: ObsBatch,
@@ -230,41 +227,6 @@ pub fn same_layout(a: &ObsSpec, b: &ObsSpec) -> bool {
             .all(|(x, y)| x.name == y.name && x.dtype == y.dtype && x.shape == y.shape)
 }
 
-/// An episode report that carries only the metrics a server sent.
-fn report_of(task: TaskKind, info: &EnvInfo) -> EpisodeReport {
-    let get = |k: &str| info.metrics.get(k).copied().unwrap_or(0.0);
-    EpisodeReport {
-        task,
-        scene_seed: 0,
-        episode_id: 0,
-        start: AgentState {
-            node: 0,
-            heading: 0,
-        },
-        goal_category: None,
-        goal_objects: Vec::new(),
-        goal_nodes: Vec::new(),
-        instruction: None,
-        path: Vec::new(),
-        actions: Vec::new(),
-        metrics: EpisodeMetrics {
-            success: get("success") as f32,
-            spl: get("spl") as f32,
-            sna: get("sna") as f32,
-            dtg: get("dtg") as f32,
-            sws: get("sws") as f32,
-            ne: get("ne") as f32,
-            steps: get("length") as u32,
-            path_length: get("path_length") as f32,
-            geodesic: get("geodesic") as f32,
-            optimal_actions: get("optimal_actions") as u32,
-            collisions: get("collisions") as u32,
-            episode_return: get("return") as f32,
-        },
-        descriptions: Vec::new(),
-    }
-}
-
 /// The per-env flags of a step answer, `[n]` u8.
 fn flags(
     t: Option<&descrl_proto::v1::Tensor>,
@@ -302,6 +264,8 @@ impl RemoteEnv {
             .build()
             .map_err(|e| remote(&addrs[0], format!("starting the client runtime: {e}")))?;
         let mut servers = Vec::with_capacity(addrs.len());
+        // The first server's observation layout and action count: the others must match.
+        let mut layout: Option<(ObsSpec, u32)> = None;
         let mut offset = 0;
         for addr in addrs {
             let (client, spec) =
@@ -316,22 +280,20 @@ impl RemoteEnv {
                     ),
                 ));
             }
-            if let Some(first) = servers.first().map(|s: &Server| &s.spec) {
-                let layout = |s: &SpecResponse| {
-                    obs_spec_from_proto(s.obs_spec.as_ref().unwrap_or(&Default::default())).ok()
-                };
-                let same = match (layout(first), layout(&spec)) {
-                    (Some(a), Some(b)) => same_layout(&a, &b),
-                    _ => false,
-                };
-                if !same || first.num_actions != spec.num_actions {
-                    return Err(remote(
-                        addr,
-                        format!(
-                            "its observation spec or action count differs from {}'s",
-                            addrs[0]
-                        ),
-                    ));
+            let obs = obs_spec_from_proto(spec.obs_spec.as_ref().unwrap_or(&Default::default()))
+                .map_err(|e| remote(addr, e.to_string()))?;
+            match &layout {
+                None => layout = Some((obs, spec.num_actions)),
+                Some((first, actions)) => {
+                    if !same_layout(first, &obs) || *actions != spec.num_actions {
+                        return Err(remote(
+                            addr,
+                            format!(
+                                "its observation spec or action count differs from {}'s",
+                                addrs[0]
+                            ),
+                        ));
+                    }
                 }
             }
             if spec.num_envs == 0 {
@@ -347,23 +309,13 @@ impl RemoteEnv {
             });
             offset += num_envs;
         }
-        let first = &servers[0].spec;
-        let spec = obs_spec_from_proto(first.obs_spec.as_ref().unwrap_or(&Default::default()))
-            .map_err(|e| remote(&addrs[0], e.to_string()))?;
-        let num_actions = first.num_actions as usize;
-        let n = offset;
+        let (spec, num_actions) = layout.expect("at least one server");
         let mut env = RemoteEnv {
             runtime,
-            spec: spec.clone(),
-            num_actions,
+            num_actions: num_actions as usize,
             task: options.task,
-            obs: ObsBatch::new(spec, n),
-            batch: StepBatch {
-                rewards: vec![0.0; n],
-                terminated: vec![false; n],
-                truncated: vec![false; n],
-                reports: vec![None; n],
-            },
+            obs: ObsBatch::new(spec, offset),
+            batch: StepBatch::new(offset),
             servers,
             options,
             env_resets: 0,
@@ -378,11 +330,6 @@ impl RemoteEnv {
     /// Envs reset because their server went away, so far.
     pub fn env_resets(&self) -> u64 {
         self.env_resets
-    }
-
-    /// The servers' addresses, in env order.
-    pub fn addrs(&self) -> Vec<&str> {
-        self.servers.iter().map(|s| s.addr.as_str()).collect()
     }
 
     /// Resets envs `indices` (of server k's own numbering; empty = all) and copies
@@ -440,21 +387,21 @@ impl RemoteEnv {
     /// reset itself (server-local indices) when it does not auto-reset.
     fn absorb(&mut self, k: usize, reply: StepResponse) -> Result<Vec<u32>> {
         let s = &self.servers[k];
-        let (from, n, addr) = (s.offset, s.num_envs, s.addr.clone());
-        write_obs(&mut self.obs, &reply.observations, from, n, &addr)?;
+        let (from, n, addr) = (s.offset, s.num_envs, s.addr.as_str());
+        write_obs(&mut self.obs, &reply.observations, from, n, addr)?;
         let rewards = reply
             .rewards
             .as_ref()
-            .ok_or_else(|| remote(&addr, "Step answered no `rewards`"))?;
+            .ok_or_else(|| remote(addr, "Step answered no `rewards`"))?;
         if rewards.shape != [n as u64] {
             return Err(remote(
-                &addr,
+                addr,
                 format!("`rewards` has shape {:?}, expected [{n}]", rewards.shape),
             ));
         }
-        let rewards = to_f32(rewards, "rewards").map_err(|e| remote(&addr, e.to_string()))?;
-        let terminated = flags(reply.terminated.as_ref(), "terminated", n, &addr)?;
-        let truncated = flags(reply.truncated.as_ref(), "truncated", n, &addr)?;
+        let rewards = to_f32(rewards, "rewards").map_err(|e| remote(addr, e.to_string()))?;
+        let terminated = flags(reply.terminated.as_ref(), "terminated", n, addr)?;
+        let truncated = flags(reply.truncated.as_ref(), "truncated", n, addr)?;
         let mut ended = Vec::new();
         for i in 0..n {
             self.batch.rewards[from + i] = rewards[i];
@@ -468,12 +415,15 @@ impl RemoteEnv {
         for info in &reply.infos {
             let i = info.env as usize;
             if i >= n {
-                return Err(remote(&addr, format!("an info for env {i} of {n}")));
+                return Err(remote(addr, format!("an info for env {i} of {n}")));
             }
-            self.batch.reports[from + i] = Some(report_of(self.task, info));
+            self.batch.reports[from + i] = Some(EpisodeReport::metrics_only(
+                self.task,
+                0,
+                crate::metrics_from_map(&info.metrics),
+            ));
         }
-        let auto = self.servers[k].spec.auto_reset;
-        Ok(if auto { Vec::new() } else { ended })
+        Ok(if s.spec.auto_reset { Vec::new() } else { ended })
     }
 }
 
@@ -485,7 +435,7 @@ impl BatchEnv for RemoteEnv {
         self.num_actions
     }
     fn spec(&self) -> &ObsSpec {
-        &self.spec
+        &self.obs.spec
     }
     fn obs(&self) -> &ObsBatch {
         &self.obs
@@ -522,8 +472,8 @@ impl BatchEnv for RemoteEnv {
             out
         });
         for (k, reply) in replies.into_iter().enumerate() {
-            let addr = self.servers[k].addr.clone();
-            let reply = reply.map_err(|e| remote(&addr, format!("the step call failed: {e}")))?;
+            let reply = reply
+                .map_err(|e| remote(&self.servers[k].addr, format!("the step call failed: {e}")))?;
             match reply {
                 Ok(r) => {
                     let ended = self.absorb(k, r)?;
@@ -534,7 +484,7 @@ impl BatchEnv for RemoteEnv {
                 Err(status) if is_fault(&status) => self.recover(k, &status)?,
                 Err(status) => {
                     return Err(remote(
-                        &addr,
+                        &self.servers[k].addr,
                         format!(
                             "refused the step ({:?}): {}",
                             status.code(),

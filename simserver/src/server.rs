@@ -9,7 +9,6 @@
 //! `FAILED_PRECONDITION` with the field named and what is allowed, counted in
 //! `descrl_sim_refused_total{reason}`, and the envs are as they were.
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -20,7 +19,6 @@ use descrl_proto::v1::simulator_server::{Simulator, SimulatorServer};
 use descrl_proto::v1::{
     EnvInfo, ResetRequest, ResetResponse, SpecRequest, SpecResponse, StepRequest, StepResponse,
 };
-use descrl_sim::metrics::EpisodeMetrics;
 use descrl_sim::vec_env::VecEnv;
 use descrl_sim::SimError;
 use tonic::{Request, Response, Status};
@@ -127,27 +125,6 @@ fn tensor_status(e: impl std::fmt::Display) -> Status {
     Status::internal(format!("encoding the answer: {e}"))
 }
 
-/// The metrics of an ended episode as `EnvInfo.metrics`.
-pub fn metrics_map(m: &EpisodeMetrics) -> HashMap<String, f64> {
-    [
-        ("success", m.success as f64),
-        ("spl", m.spl as f64),
-        ("sna", m.sna as f64),
-        ("dtg", m.dtg as f64),
-        ("sws", m.sws as f64),
-        ("ne", m.ne as f64),
-        ("return", m.episode_return as f64),
-        ("length", m.steps as f64),
-        ("path_length", m.path_length as f64),
-        ("geodesic", m.geodesic as f64),
-        ("optimal_actions", m.optimal_actions as f64),
-        ("collisions", m.collisions as f64),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect()
-}
-
 /// The actions of a `StepRequest`: i64 `[N]`.
 fn actions_of(req: &StepRequest, n: usize) -> Result<Vec<i64>, Status> {
     let bad = |m: String| refuse("bad_actions", tonic::Code::InvalidArgument, m);
@@ -217,7 +194,7 @@ impl Simulator for SimService {
                     .filter_map(|(i, r)| {
                         r.as_ref().map(|r| EnvInfo {
                             env: i as u32,
-                            metrics: metrics_map(&r.metrics),
+                            metrics: crate::metrics_to_map(&r.metrics),
                         })
                     })
                     .collect();
