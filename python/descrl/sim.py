@@ -13,6 +13,7 @@ exist) are answered INVALID_ARGUMENT with the field named; the server keeps serv
 `RemoteEnv(addr)` is a gymnasium env over a server's env 0.
 """
 
+import os
 import threading
 from concurrent import futures
 
@@ -53,6 +54,8 @@ class GymnasiumSimulator(simulator_pb2_grpc.SimulatorServicer):
         self.dict_obs = isinstance(self.envs[0].observation_space, gym.spaces.Dict)
         self.task = task
         self.lock = threading.Lock()
+        # Non-zero and the same in every answer: a client sees a restart as a new id.
+        self.instance = int.from_bytes(os.urandom(8), "little") | 1
         self.returns = np.zeros(num_envs)
         self.lengths = np.zeros(num_envs, dtype=np.int64)
         self.obs = [None] * num_envs
@@ -82,6 +85,7 @@ class GymnasiumSimulator(simulator_pb2_grpc.SimulatorServicer):
             num_envs=self.num_envs,
             task=self.task,
             auto_reset=True,
+            instance=self.instance,
         )
 
     def Reset(self, request, context):
@@ -97,7 +101,7 @@ class GymnasiumSimulator(simulator_pb2_grpc.SimulatorServicer):
             for i in list(request.env_indices) or range(n):
                 self.obs[i], _ = self.envs[i].reset(seed=None if seed is None else seed + i)
                 self.returns[i], self.lengths[i] = 0.0, 0
-            return simulator_pb2.ResetResponse(observations=self._observations())
+            return simulator_pb2.ResetResponse(observations=self._observations(), instance=self.instance)
 
     def Step(self, request, context):
         n = self.num_envs
@@ -146,6 +150,7 @@ class GymnasiumSimulator(simulator_pb2_grpc.SimulatorServicer):
                 terminated=to_tensor(terminated),
                 truncated=to_tensor(truncated),
                 infos=infos,
+                instance=self.instance,
             )
 
 

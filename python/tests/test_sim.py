@@ -26,6 +26,7 @@ def cartpole():
 def test_served_gymnasium_envs_step_as_gymnasium_does(cartpole):
     client = SimClient(cartpole)
     assert (client.num_envs, client.num_actions, client.spec.task) == (3, 2, "cartpole")
+    assert client.spec.instance != 0
     field = client.spec.obs_spec.fields[0]
     assert (field.name, list(field.shape), field.dtype) == ("state", [4], tensor_pb2.DTYPE_F32)
     obs = client.reset(seed=7)

@@ -7,7 +7,8 @@
 //! the batch always auto-resets, as the embedded vector env does.
 //!
 //! A server that goes away (the call fails as unavailable, cancelled, or with a
-//! broken connection) is a fault, not an error: the client reconnects with backoff
+//! broken connection, or the answer comes from another server instance than before:
+//! it restarted between two calls) is a fault, not an error: the client reconnects with backoff
 //! for up to `reconnect_timeout`, resets that server's envs and reports each of them
 //! as truncated on this step with reward 0 and no metrics (their episodes were
 //! lost), so the rollout cuts them and goes on. Each such env counts in
@@ -362,13 +363,19 @@ impl RemoteEnv {
         let (client, spec) = self
             .runtime
             .block_on(connect(&addr, &self.options, within))?;
-        if spec != self.servers[k].spec {
+        let old = &self.servers[k].spec;
+        if (SpecResponse {
+            instance: old.instance,
+            ..spec.clone()
+        }) != *old
+        {
             return Err(remote(
                 &addr,
                 "came back with another spec, env count or task",
             ));
         }
         self.servers[k].client = client;
+        self.servers[k].spec = spec;
         self.reset_server(k, Vec::new(), None)?;
         let (from, n) = (self.servers[k].offset, self.servers[k].num_envs);
         for i in from..from + n {
@@ -475,6 +482,13 @@ impl BatchEnv for RemoteEnv {
             let reply = reply
                 .map_err(|e| remote(&self.servers[k].addr, format!("the step call failed: {e}")))?;
             match reply {
+                // An answer from another instance than before: the server restarted
+                // since the last call (the channel reconnected by itself) and the
+                // episodes its envs were in are gone.
+                Ok(r) if r.instance != 0 && r.instance != self.servers[k].spec.instance => {
+                    let why = tonic::Status::aborted("it restarted since the last call");
+                    self.recover(k, &why)?
+                }
                 Ok(r) => {
                     let ended = self.absorb(k, r)?;
                     if !ended.is_empty() {

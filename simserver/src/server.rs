@@ -60,6 +60,8 @@ impl SimService {
             num_envs: env.num_envs() as u32,
             task: env.config().task.name().to_string(),
             auto_reset: env.config().auto_reset,
+            // Non-zero: 0 means "not told".
+            instance: rand::random::<u64>() | 1,
         };
         SimService {
             env: Arc::new(Mutex::new(env)),
@@ -177,12 +179,16 @@ impl Simulator for SimService {
                 obs_batch_to_tensors(env.obs()).map_err(tensor_status)
             })
             .await?;
-        Ok(Response::new(ResetResponse { observations }))
+        Ok(Response::new(ResetResponse {
+            observations,
+            instance: self.spec.instance,
+        }))
     }
 
     async fn step(&self, req: Request<StepRequest>) -> Result<Response<StepResponse>, Status> {
         metrics::counter!("descrl_sim_requests_total", "method" => "step").increment(1);
         let n = self.spec.num_envs as usize;
+        let instance = self.spec.instance;
         let actions = actions_of(req.get_ref(), n)?;
         let reply = self
             .with_env(move |env| {
@@ -207,6 +213,7 @@ impl Simulator for SimService {
                     terminated: Some(terminated),
                     truncated: Some(truncated),
                     infos,
+                    instance,
                 })
             })
             .await?;

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use descrl_proto::tensor::{from_f32, from_i64};
 use descrl_proto::v1::simulator_client::SimulatorClient;
+use descrl_proto::v1::simulator_server::Simulator;
 use descrl_proto::v1::{ResetRequest, SpecRequest, StepRequest};
 use descrl_sim::split::Split;
 use descrl_sim::task::TaskKind;
@@ -238,6 +239,7 @@ fn bad_requests_are_refused_with_the_field_named_and_change_nothing() {
         (4, 4, "savnav")
     );
     assert!(spec.auto_reset);
+    assert_ne!(spec.instance, 0, "a server says which instance it is");
 
     let step = |client: &mut SimulatorClient<_>, actions| {
         rt.block_on(client.step(StepRequest { actions }))
@@ -366,4 +368,80 @@ fn a_server_that_dies_and_comes_back_has_its_envs_reset_and_the_batch_goes_on() 
         remote.step(&acts).unwrap();
     }
     assert_eq!(remote.env_resets(), 3);
+}
+
+/// A `Simulator` that forwards to one `SimService` and can be switched to another
+/// on the same connection: a server restarted behind a proxy, which the client cannot
+/// see from its connection, only from the instance id of the answers.
+#[derive(Clone)]
+struct Switch(std::sync::Arc<std::sync::Mutex<SimService>>);
+
+impl Switch {
+    fn now(&self) -> SimService {
+        self.0.lock().unwrap().clone()
+    }
+}
+
+#[tonic::async_trait]
+impl Simulator for Switch {
+    async fn get_spec(
+        &self,
+        r: tonic::Request<SpecRequest>,
+    ) -> Result<tonic::Response<descrl_proto::v1::SpecResponse>, tonic::Status> {
+        self.now().get_spec(r).await
+    }
+    async fn reset(
+        &self,
+        r: tonic::Request<ResetRequest>,
+    ) -> Result<tonic::Response<descrl_proto::v1::ResetResponse>, tonic::Status> {
+        self.now().reset(r).await
+    }
+    async fn step(
+        &self,
+        r: tonic::Request<StepRequest>,
+    ) -> Result<tonic::Response<descrl_proto::v1::StepResponse>, tonic::Status> {
+        self.now().step(r).await
+    }
+}
+
+#[test]
+fn a_server_restarted_between_two_calls_is_noticed_by_its_instance_id() {
+    use descrl_proto::v1::simulator_server::SimulatorServer;
+    let service = || SimService::new(env(TaskKind::SavNav, 3, 1, true), ServeLimits::default());
+    let switch = Switch(std::sync::Arc::new(std::sync::Mutex::new(service())));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let addr = listener.local_addr().unwrap();
+    let served = switch.clone();
+    rt.spawn(async move {
+        tonic::transport::Server::builder()
+            .add_service(SimulatorServer::new(served))
+            .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener))
+            .await
+    });
+    let mut remote = RemoteEnv::connect(&[addr.to_string()], options(TaskKind::SavNav)).unwrap();
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+    for _ in 0..5 {
+        let out = remote.step(&random_actions(&mut rng, 3, 4)).unwrap();
+        assert!(out.truncated.iter().all(|t| !t), "{out:?}");
+    }
+    // "Restarted": the same connection, another instance with fresh episodes.
+    *switch.0.lock().unwrap() = service();
+    let out = remote
+        .step(&random_actions(&mut rng, 3, 4))
+        .unwrap()
+        .clone();
+    assert_eq!(out.truncated, [true, true, true], "{out:?}");
+    assert_eq!(out.rewards, [0.0, 0.0, 0.0]);
+    assert_eq!(remote.env_resets(), 3);
+    for _ in 0..10 {
+        remote.step(&random_actions(&mut rng, 3, 4)).unwrap();
+    }
+    assert_eq!(
+        remote.env_resets(),
+        3,
+        "the new instance is the one now known"
+    );
 }

@@ -77,9 +77,9 @@ fn cartpole_served_over_the_simulator_service_learns_and_survives_a_server_resta
     );
     s1.0.kill().unwrap();
     s1.0.wait().unwrap();
-    // It stays down until actor 1 has noticed. (A server that restarts between two
-    // calls is not noticed yet: tonic's channel reconnects by itself, and the new
-    // server's fresh episodes carry on the old ones' trajectories. Known gap.)
+    // It stays down until actor 1 has noticed, so the test sees the wait-and-reconnect
+    // path (a restart between two calls is noticed by the server's instance id:
+    // simserver/tests/service.rs).
     assert!(
         wait_until(Duration::from_secs(60), || a1
             .log_text()
