@@ -24,11 +24,15 @@
 #   --teacher-transport grpc|shm  how the actors reach the teacher (default grpc;
 #                      shm: iceoryx2 shared memory, the teacher also serving
 #                      --shm-prefix descrl-teacher/<pid>)
+#   --secure           TLS and a token on every gRPC service: makes a self-signed set
+#                      in RUN_DIR/certs (descrl-learner certs) once, serves the
+#                      learner and teacher with it and gives the actors the CA and
+#                      the token through DESCRL_TLS_CA / DESCRL_TOKEN_FILE
 # Everything after `--` goes to `descrl-learner train` (e.g. --set ppo.lr=3e-4).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-config="" actors=2 grpc_actors=0 run_dir="" port=50051 mport=9100 resume="" profile=release bin_dir=""
+secure="" config="" actors=2 grpc_actors=0 run_dir="" port=50051 mport=9100 resume="" profile=release bin_dir=""
 teacher="" ttransport=grpc tport="" tckpt="models/adgen-tiny" vlm_url="" vlm_model="" vlm_key_env="" vlm_input="scene-text"
 extra=()
 while [[ $# -gt 0 ]]; do
@@ -40,6 +44,7 @@ while [[ $# -gt 0 ]]; do
     --port) port="$2"; shift 2 ;;
     --metrics-port) mport="$2"; shift 2 ;;
     --resume) resume="--resume"; shift ;;
+    --secure) secure=1; shift ;;
     --debug) profile=debug; shift ;;
     --bin-dir) bin_dir="$2"; shift 2 ;;
     --teacher) teacher="$2"; shift 2 ;;
@@ -51,7 +56,7 @@ while [[ $# -gt 0 ]]; do
     --vlm-api-key-env) vlm_key_env="$2"; shift 2 ;;
     --vlm-input) vlm_input="$2"; shift 2 ;;
     --) shift; extra=("$@"); break ;;
-    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,32p' "$0"; exit 0 ;;
     *) echo "deploy/local.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -89,6 +94,17 @@ else
   bin="${CARGO_TARGET_DIR:-target}/$profile"
 fi
 
+# --secure: the servers' flags, the clients' environment, and https:// addresses.
+scheme=http server_tls=()
+if [[ -n "$secure" ]]; then
+  certs="$run_dir/certs"
+  [[ -f "$certs/token" ]] || "$bin/descrl-learner" certs --out "$certs" >/dev/null
+  server_tls=(--tls-cert "$certs/server.pem" --tls-key "$certs/server.key" --token-file "$certs/token")
+  export DESCRL_TLS_CA="$certs/ca.pem" DESCRL_TOKEN_FILE="$certs/token"
+  scheme=https
+  echo "deploy/local.sh: TLS and a token on every service (certificates in $certs)" >&2
+fi
+
 pids=()
 stop_all() {
   trap - INT TERM
@@ -115,7 +131,7 @@ wait_listening() {
 
 actor_flags=()
 if [[ -n "$teacher" ]]; then
-  targs=(serve --addr "127.0.0.1:$tport" --metrics-addr "127.0.0.1:$((mport + 90))")
+  targs=(serve --addr "127.0.0.1:$tport" --metrics-addr "127.0.0.1:$((mport + 90))" "${server_tls[@]}")
   if [[ "$teacher" == adgen ]]; then
     targs+=(--backend adgen --checkpoint "$tckpt")
   else
@@ -130,14 +146,14 @@ if [[ -n "$teacher" ]]; then
   if [[ "$ttransport" == shm ]]; then
     actor_flags=(--teacher "shm://$tshm")
   else
-    actor_flags=(--teacher "http://127.0.0.1:$tport")
+    actor_flags=(--teacher "$scheme://127.0.0.1:$tport")
   fi
   echo "deploy/local.sh: teacher ($teacher) on :$tport, actors over $ttransport (metrics :$((mport + 90)))" >&2
 fi
 
 "$bin/descrl-learner" train --config "$config" --run-dir "$run_dir" \
   --grpc-addr "127.0.0.1:$port" --metrics-addr "127.0.0.1:$mport" \
-  --shm-prefix "descrl/$name-$$" $resume "${extra[@]}" \
+  --shm-prefix "descrl/$name-$$" $resume "${server_tls[@]}" "${extra[@]}" \
   > "$run_dir/learner.out" 2> >(tee "$run_dir/learner.log" >&2) &
 learner=$!
 
@@ -146,7 +162,7 @@ wait_listening "$port" "$learner" learner "$run_dir/learner.log"
 for ((i = 0; i < actors; i++)); do
   transport=shm
   (( i >= actors - grpc_actors )) && transport=grpc
-  "$bin/descrl-actor" --learner "http://127.0.0.1:$port" --transport "$transport" \
+  "$bin/descrl-actor" --learner "$scheme://127.0.0.1:$port" --transport "$transport" \
     --name "actor$i" --index "$i" --metrics-addr "127.0.0.1:$((mport + 1 + i))" \
     "${actor_flags[@]}" > "$run_dir/actor$i.log" 2>&1 &
   pids+=($!)

@@ -7,7 +7,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::bail;
-use descrl_proto::v1::learner_client::LearnerClient;
 use descrl_proto::v1::{DataPlane, RegisterRequest, RegisterResponse};
 use descrl_transport::grpc::{GrpcLimits, GrpcSegmentSender, GrpcWeightSubscriber};
 use descrl_transport::shm::{ShmConfig, ShmSegmentSender, ShmWeightSubscriber};
@@ -47,13 +46,21 @@ fn register(
     };
     let endpoint = cli.learner.clone();
     runtime.block_on(async move {
-        let mut client = LearnerClient::connect(endpoint.clone())
-            .await
-            .map_err(|e| anyhow::anyhow!("cannot connect to the learner at {endpoint}: {e}"))?;
+        let mut client =
+            descrl_transport::grpc::connect(&endpoint, GrpcLimits::default(), &cli.creds)
+                .await
+                .map_err(|e| anyhow::anyhow!("cannot connect to the learner at {endpoint}: {e}"))?;
         match client.register(req).await {
             Ok(r) => Ok(r.into_inner()),
             Err(status) if status.code() == tonic::Code::FailedPrecondition => {
                 Err(anyhow::Error::new(Fatal(status.message().to_string())))
+            }
+            // Retrying with the same token cannot help.
+            Err(status) if status.code() == tonic::Code::Unauthenticated => {
+                Err(anyhow::Error::new(Fatal(format!(
+                    "the learner at {endpoint} refused this actor: {}",
+                    status.message()
+                ))))
             }
             Err(status) => bail!("Register failed: {status}"),
         }
@@ -72,7 +79,8 @@ pub fn connect(
     stop: &Arc<AtomicBool>,
 ) -> anyhow::Result<Link> {
     let reg = register(runtime, cli, num_envs)?;
-    let learner_started = unix_s().saturating_sub(health_uptime(runtime, &cli.learner)?);
+    let learner_started = unix_s().saturating_sub(health_uptime(runtime, cli)?);
+    let creds = cli.creds.for_actor(&reg);
     let (sender, weights): (Box<dyn SegmentSender>, Box<dyn WeightSubscriber>) = match cli.transport
     {
         Transport::Grpc => (
@@ -80,12 +88,14 @@ pub fn connect(
                 runtime.handle(),
                 &cli.learner,
                 GrpcLimits::default(),
+                &creds,
                 2,
             )?),
             Box::new(GrpcWeightSubscriber::connect(
                 runtime.handle(),
                 &cli.learner,
                 GrpcLimits::default(),
+                &creds,
                 reg.actor_id,
                 0,
             )?),
@@ -122,11 +132,13 @@ pub fn unix_s() -> u64 {
 }
 
 /// The learner's uptime from `Health` (fails within 2 s if it is not there).
-pub fn health_uptime(runtime: &tokio::runtime::Runtime, endpoint: &str) -> anyhow::Result<u64> {
-    let endpoint = endpoint.to_string();
+pub fn health_uptime(runtime: &tokio::runtime::Runtime, cli: &Cli) -> anyhow::Result<u64> {
+    let endpoint = cli.learner.clone();
     runtime.block_on(async move {
         let fut = async {
-            let mut client = LearnerClient::connect(endpoint.clone()).await?;
+            let mut client =
+                descrl_transport::grpc::connect(&endpoint, GrpcLimits::default(), &cli.creds)
+                    .await?;
             let h = client.health(descrl_proto::v1::HealthRequest {}).await?;
             anyhow::Ok(h.into_inner().uptime_s)
         };

@@ -74,14 +74,26 @@ struct Cli {
     /// Protocol version to announce (for testing the learner's refusal only).
     #[arg(long, default_value_t = PROTOCOL_VERSION, hide = true)]
     protocol_version: u32,
+    /// TLS and the run's token, for the learner, the teacher and Simulator servers.
+    #[command(flatten)]
+    security: descrl_security::SecurityArgs,
+    /// What `security` says, read and checked at start.
+    #[arg(skip)]
+    creds: descrl_transport::grpc::Credentials,
 }
 
 fn main() {
     descrl_transport::init_tracing();
     // Freed activations stay in the process for the next step (see the function).
     descrl_model::device::keep_freed_tensor_memory();
-    let cli = Cli::parse();
-    if let Err(e) = run(&cli) {
+    let mut cli = Cli::parse();
+    let result = descrl_security::Security::from_args(&cli.security)
+        .map_err(anyhow::Error::from)
+        .and_then(|s| {
+            cli.creds = descrl_transport::grpc::Credentials::new(s);
+            run(&cli)
+        });
+    if let Err(e) = result {
         eprintln!("descrl-actor {}: error: {e:#}", cli.name);
         std::process::exit(1);
     }
@@ -113,7 +125,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     };
     let mut actor = Actor::build(cli, &runtime, &link)?;
     let started = Instant::now();
-    let probe = || health_uptime(&runtime, &cli.learner);
+    let probe = || health_uptime(&runtime, cli);
     let control = Control {
         stop: &stop,
         probe: &probe,
@@ -378,6 +390,7 @@ fn envs(cli: &Cli, config: &RunConfig, num_envs: usize) -> anyhow::Result<Box<dy
                 vec![r[cli.index as usize % r.len()].clone()]
             };
             let mut options = RemoteOptions::new(config.env.task);
+            options.security = cli.creds.security.clone();
             options.seed = Some(descrl_sim::rng::mix_seed(config.run.seed, 1000 + cli.index));
             tracing::info!(servers = ?addrs, "connecting to the Simulator servers");
             let env = RemoteEnv::connect(&addrs, options).map_err(|e| fatal(e.to_string()))?;
@@ -433,6 +446,7 @@ fn labeler(
         endpoint,
         config.descrl.max_in_flight,
         actor_id,
+        &cli.creds.security,
     )
     .map_err(|e| anyhow::Error::new(Fatal(format!("{e:#}"))))?;
     Labeler::new(

@@ -43,6 +43,7 @@ impl TeacherLink {
         endpoint: String,
         queue: usize,
         actor_id: u64,
+        security: &descrl_security::Security,
     ) -> anyhow::Result<TeacherLink> {
         Ok(match endpoint.strip_prefix("shm://") {
             Some(prefix) => {
@@ -51,7 +52,7 @@ impl TeacherLink {
                     .map_err(|e| anyhow::anyhow!("the teacher's shared memory `{prefix}`: {e}"))?;
                 TeacherLink::Shm(Box::new(ShmLink { client, was: None }))
             }
-            None => TeacherLink::Grpc(GrpcLink::start(runtime, endpoint, queue)),
+            None => TeacherLink::Grpc(GrpcLink::start(runtime, endpoint, queue, security.clone())),
         })
     }
 
@@ -129,12 +130,18 @@ pub struct GrpcLink {
 
 impl GrpcLink {
     /// Starts the background task on `runtime` for the teacher at `endpoint`.
-    pub fn start(runtime: &tokio::runtime::Handle, endpoint: String, queue: usize) -> GrpcLink {
+    pub fn start(
+        runtime: &tokio::runtime::Handle,
+        endpoint: String,
+        queue: usize,
+        security: descrl_security::Security,
+    ) -> GrpcLink {
         let (tx, rx) = tmpsc::channel(queue.max(1));
         let (answer_tx, answers) = mpsc::channel();
         let connected = Arc::new(AtomicBool::new(false));
         runtime.spawn(run(
             endpoint,
+            security,
             rx,
             answer_tx,
             connected.clone(),
@@ -166,6 +173,7 @@ impl GrpcLink {
 
 async fn run(
     endpoint: String,
+    security: descrl_security::Security,
     mut rx: tmpsc::Receiver<LabelRequest>,
     answers: mpsc::Sender<LabelResponse>,
     connected: Arc<AtomicBool>,
@@ -173,7 +181,7 @@ async fn run(
 ) {
     let mut delay = 0.2f64;
     loop {
-        match open(&endpoint, queue).await {
+        match open(&endpoint, &security, queue).await {
             Ok((itx, mut responses)) => {
                 delay = 0.2;
                 connected.store(true, Ordering::Relaxed);
@@ -200,7 +208,13 @@ async fn run(
                 metrics::counter!("descrl_actor_teacher_reconnects_total").increment(1);
             }
             Err(e) => {
-                tracing::debug!(teacher = %endpoint, error = %e, "teacher unreachable");
+                if e.downcast_ref::<tonic::Status>()
+                    .is_some_and(|s| s.code() == tonic::Code::Unauthenticated)
+                {
+                    tracing::warn!(teacher = %endpoint, error = %e, "the teacher refused this actor's token");
+                } else {
+                    tracing::debug!(teacher = %endpoint, error = %e, "teacher unreachable");
+                }
             }
         }
         // Requests queued while the stream was down are dropped: the segment masks
@@ -214,12 +228,17 @@ async fn run(
 
 type Opened = (tmpsc::Sender<LabelRequest>, tonic::Streaming<LabelResponse>);
 
-async fn open(endpoint: &str, queue: usize) -> anyhow::Result<Opened> {
-    let channel = tonic::transport::Endpoint::from_shared(endpoint.to_string())?
+async fn open(
+    endpoint: &str,
+    security: &descrl_security::Security,
+    queue: usize,
+) -> anyhow::Result<Opened> {
+    let channel = security
+        .endpoint(endpoint)?
         .connect_timeout(Duration::from_secs(2))
         .connect()
         .await?;
-    let mut client = TeacherClient::new(channel)
+    let mut client = TeacherClient::with_interceptor(channel, security.client_auth())
         .max_decoding_message_size(64 << 20)
         .max_encoding_message_size(64 << 20);
     let (itx, irx) = tmpsc::channel(queue);

@@ -102,6 +102,8 @@ enum Command {
         /// Do not open the shared-memory services (gRPC actors only).
         #[arg(long)]
         no_shm: bool,
+        #[command(flatten)]
+        security: descrl_security::SecurityArgs,
     },
     /// Act and learn in one process, alternating: the synchronous baseline.
     Sync {
@@ -145,12 +147,50 @@ enum Command {
         args: bench::BenchArgs,
     },
     /// Check a config file and print it with every default filled in.
+    /// Write a self-signed CA, server and client certificates and a token for one run
+    /// (tests and small clusters): give the learner and teacher `--tls-cert
+    /// DIR/server.pem --tls-key DIR/server.key`, every client `--tls-ca DIR/ca.pem`,
+    /// and all of them `--token-file DIR/token` (add `--tls-client-ca DIR/ca.pem` on
+    /// the servers and `--tls-cert DIR/client.pem --tls-key DIR/client.key` on the
+    /// clients for mutual TLS).
+    Certs {
+        /// Directory to write into (created; existing files are never overwritten).
+        #[arg(long)]
+        out: PathBuf,
+        /// Names and addresses the servers are reached by (besides localhost and
+        /// 127.0.0.1); repeat or comma-separate.
+        #[arg(long = "host", value_delimiter = ',')]
+        hosts: Vec<String>,
+        /// Days the certificates are valid.
+        #[arg(long, default_value_t = 365)]
+        days: u32,
+    },
     CheckConfig {
         #[arg(long)]
         config: PathBuf,
         #[arg(long = "set", value_name = "KEY=VALUE")]
         overrides: Vec<String>,
     },
+}
+
+fn certs(out: &std::path::Path, hosts: &[String], days: u32) -> anyhow::Result<()> {
+    let set = descrl_security::self_signed(out, hosts, days)?;
+    println!("CA (every client: --tls-ca):        {}", set.ca.display());
+    println!(
+        "server (learner, teacher, descrl-sim serve: --tls-cert / --tls-key): {} {}",
+        set.server_cert.display(),
+        set.server_key.display()
+    );
+    println!(
+        "client, for mutual TLS (clients: --tls-cert / --tls-key; servers: --tls-client-ca the CA): {} {}",
+        set.client_cert.display(),
+        set.client_key.display()
+    );
+    println!(
+        "token (everyone: --token-file or DESCRL_TOKEN_FILE): {}",
+        set.token.display()
+    );
+    Ok(())
 }
 
 fn main() {
@@ -164,7 +204,19 @@ fn main() {
             grpc_addr,
             shm_prefix,
             no_shm,
-        } => serve::train(&run, grpc_addr, shm_prefix, !no_shm),
+            security,
+        } => descrl_security::Security::from_args(&security)
+            .map_err(anyhow::Error::from)
+            .and_then(|security| {
+                let listen = serve::Listen {
+                    grpc_addr,
+                    shm_prefix,
+                    use_shm: !no_shm,
+                    security,
+                };
+                serve::train(&run, listen)
+            }),
+        Command::Certs { out, hosts, days } => certs(&out, &hosts, days),
         Command::Sync { run } => sync::run(&run),
         Command::Eval { args } => eval::command(&args),
         Command::Describe { args } => describe::command(&args),

@@ -30,13 +30,20 @@ use crate::RunArgs;
 /// Format tag of weight blobs (safetensors, every variable by name).
 pub const WEIGHTS_FORMAT: &str = "safetensors";
 
+/// Where and how the learner serves its actors.
+pub struct Listen {
+    /// gRPC address (`--grpc-addr`).
+    pub grpc_addr: SocketAddr,
+    /// Prefix of the iceoryx2 services (default: descrl/<pid>).
+    pub shm_prefix: Option<String>,
+    /// Whether to open the shared-memory services.
+    pub use_shm: bool,
+    /// TLS and the run's token on the gRPC service.
+    pub security: descrl_security::Security,
+}
+
 /// Serves actors and trains until `run.total_env_steps`, the wall budget, or a signal.
-pub fn train(
-    args: &RunArgs,
-    grpc_addr: SocketAddr,
-    shm_prefix: Option<String>,
-    use_shm: bool,
-) -> anyhow::Result<()> {
+pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
     let config = args.config()?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -50,7 +57,7 @@ pub fn train(
         stop,
         deadline,
     } = run_dir::start(args, &config, "learner")?;
-    let mut server = Server::start(&runtime, &trainer, grpc_addr, shm_prefix, use_shm)?;
+    let mut server = Server::start(&runtime, &trainer, listen)?;
     eprintln!(
         "descrl-learner: serving gRPC on {}{}; run directory {}",
         server.bound,
@@ -141,10 +148,14 @@ impl Server {
     fn start(
         runtime: &tokio::runtime::Runtime,
         trainer: &descrl_rl::Trainer,
-        grpc_addr: SocketAddr,
-        shm_prefix: Option<String>,
-        use_shm: bool,
+        listen: Listen,
     ) -> anyhow::Result<Server> {
+        let Listen {
+            grpc_addr,
+            shm_prefix,
+            use_shm,
+            security,
+        } = listen;
         let config = &trainer.config;
         let spec = segment_spec(config, &trainer.agent);
         let prefix = shm_prefix.unwrap_or_else(|| format!("descrl/{}", std::process::id()));
@@ -179,7 +190,7 @@ impl Server {
         let updates = service.updates();
         updates.store(trainer.counters.updates, Ordering::Relaxed);
         let (bound, stop_grpc) = runtime
-            .block_on(grpc::spawn(service, grpc_addr))
+            .block_on(grpc::spawn(service, grpc_addr, security))
             .with_context(|| format!("cannot listen on {grpc_addr} (--grpc-addr)"))?;
         let shm = if use_shm {
             Some(start_shm(&prefix, &ingest, &weights)?)

@@ -102,10 +102,12 @@ struct ServeArgs {
     /// inside Step, as the actors' vector env does).
     #[arg(long)]
     no_auto_reset: bool,
-    /// Address to listen on. Plaintext gRPC with no authentication: keep it on
-    /// loopback unless the network is trusted.
+    /// Address to listen on. Without --tls-cert only a loopback address is served
+    /// (or any with --allow-plaintext).
     #[arg(long, default_value = "127.0.0.1:50071")]
     addr: std::net::SocketAddr,
+    #[command(flatten)]
+    security: descrl_security::SecurityArgs,
     /// Serve Prometheus metrics (`descrl_sim_requests_total`,
     /// `descrl_sim_refused_total`) on this address.
     #[arg(long)]
@@ -346,9 +348,8 @@ fn serve(a: ServeArgs) -> Result<()> {
             .install()
             .context("starting the metrics endpoint")?;
     }
-    if !a.addr.ip().is_loopback() {
-        tracing::warn!(addr = %a.addr, "serving plaintext gRPC without authentication on a non-loopback address: anyone who reaches it can step these envs");
-    }
+    let security = descrl_security::Security::from_args(&a.security)?;
+    security.check_bind("descrl-sim serve", a.addr)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -385,7 +386,9 @@ fn serve(a: ServeArgs) -> Result<()> {
             }
             tracing::info!("stopping");
         };
-        server::serve(service, listener, stop).await?;
+        server::serve(service, listener, &security, stop)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok::<_, anyhow::Error>(())
     })
 }

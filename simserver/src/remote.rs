@@ -23,13 +23,13 @@ use descrl_proto::v1::simulator_client::SimulatorClient;
 use descrl_proto::v1::{
     NamedTensor, ResetRequest, SpecRequest, SpecResponse, StepRequest, StepResponse,
 };
+use descrl_security::{AuthChannel, Security};
 use descrl_sim::env::EpisodeReport;
 use descrl_sim::obs::{Buffer, ObsBatch, ObsSpec};
 use descrl_sim::rng::mix_seed;
 use descrl_sim::task::TaskKind;
 use descrl_sim::vec_env::{BatchEnv, StepBatch};
 use descrl_sim::{Result, SimError};
-use tonic::transport::{Channel, Endpoint};
 
 use crate::endpoint_url;
 
@@ -48,6 +48,8 @@ pub struct RemoteOptions {
     pub reconnect_timeout: Duration,
     /// Largest encoded message either side sends.
     pub max_message_bytes: usize,
+    /// TLS (`https://` addresses) and the run's token.
+    pub security: Security,
 }
 
 impl RemoteOptions {
@@ -58,13 +60,14 @@ impl RemoteOptions {
             connect_timeout: Duration::from_secs(30),
             reconnect_timeout: Duration::from_secs(120),
             max_message_bytes: 64 << 20,
+            security: Security::none(),
         }
     }
 }
 
 struct Server {
     addr: String,
-    client: SimulatorClient<Channel>,
+    client: SimulatorClient<AuthChannel>,
     spec: SpecResponse,
     /// Its first env's index in the batch.
     offset: usize,
@@ -102,17 +105,21 @@ fn is_fault(status: &tonic::Status) -> bool {
 async fn connect_once(
     addr: &str,
     options: &RemoteOptions,
-) -> std::result::Result<SimulatorClient<Channel>, String> {
-    let channel = Endpoint::from_shared(endpoint_url(addr))
-        .map_err(|e| format!("not an address: {e}"))?
+) -> std::result::Result<SimulatorClient<AuthChannel>, String> {
+    let channel = options
+        .security
+        .endpoint(&endpoint_url(addr))
+        .map_err(|e| e.to_string())?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
         .connect()
         .await
         .map_err(|e| format!("{e} ({e:?})"))?;
-    Ok(SimulatorClient::new(channel)
-        .max_decoding_message_size(options.max_message_bytes)
-        .max_encoding_message_size(options.max_message_bytes))
+    Ok(
+        SimulatorClient::with_interceptor(channel, options.security.client_auth())
+            .max_decoding_message_size(options.max_message_bytes)
+            .max_encoding_message_size(options.max_message_bytes),
+    )
 }
 
 /// Connects and asks for the spec, retrying with backoff until `within`.
@@ -120,7 +127,7 @@ async fn connect(
     addr: &str,
     options: &RemoteOptions,
     within: Duration,
-) -> Result<(SimulatorClient<Channel>, SpecResponse)> {
+) -> Result<(SimulatorClient<AuthChannel>, SpecResponse)> {
     let deadline = Instant::now() + within;
     let mut backoff = Duration::from_millis(100);
     loop {

@@ -221,30 +221,38 @@ impl Simulator for SimService {
     }
 }
 
-/// Serves `service` on `listener` until `shutdown` resolves.
+/// Serves `service` on `listener` until `shutdown` resolves, with TLS and the token
+/// check as `security` says.
 pub async fn serve(
     service: SimService,
     listener: tokio::net::TcpListener,
+    security: &descrl_security::Security,
     shutdown: impl std::future::Future<Output = ()> + Send,
-) -> Result<(), tonic::transport::Error> {
+) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let limits = service.limits;
     let svc = SimulatorServer::new(service)
         .max_decoding_message_size(limits.max_message_bytes)
         .max_encoding_message_size(limits.max_message_bytes);
+    let svc = tonic::service::interceptor::InterceptedService::new(
+        svc,
+        security.server_auth("simulator"),
+    );
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    tonic::transport::Server::builder()
+    security
+        .server_builder()?
         .max_concurrent_streams(limits.max_concurrent_streams)
         .timeout(limits.request_timeout)
         .http2_keepalive_interval(Some(Duration::from_secs(20)))
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
         .add_service(svc)
         .serve_with_incoming_shutdown(incoming, shutdown)
-        .await
+        .await?;
+    Ok(())
 }
 
-/// Binds `addr` (port 0 for any), serves in a task on the current runtime, and
-/// returns the bound address and a sender that stops the server when sent to or
-/// dropped.
+/// Binds `addr` (port 0 for any), serves plaintext in a task on the current
+/// runtime (tests), and returns the bound address and a sender that stops the
+/// server when sent to or dropped.
 pub async fn spawn(
     service: SimService,
     addr: SocketAddr,
@@ -256,7 +264,14 @@ pub async fn spawn(
         let shutdown = async {
             let _ = stop_rx.await;
         };
-        if let Err(e) = serve(service, listener, shutdown).await {
+        if let Err(e) = serve(
+            service,
+            listener,
+            &descrl_security::Security::none(),
+            shutdown,
+        )
+        .await
+        {
             tracing::error!(error = %e, "simulator gRPC server stopped");
         }
     });

@@ -26,7 +26,7 @@ enum Command {
     /// accuracy and BLEU-4; write the checkpoint.
     TrainGenerator(TrainArgs),
     /// Serve the `Teacher` gRPC service (Label stream, Describe).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Step 1 (PT) data: oracle episodes of a run config with each window described
     /// by the ADGenerator, in checksummed shards; re-running finishes an interrupted
     /// build.
@@ -97,9 +97,12 @@ struct ServeArgs {
     /// ADGenerator checkpoint directory (from train-generator).
     #[arg(long, default_value = "models/adgen-tiny")]
     checkpoint: PathBuf,
-    /// gRPC address.
+    /// gRPC address. Without --tls-cert only a loopback address is served (or any
+    /// with --allow-plaintext).
     #[arg(long, default_value = "127.0.0.1:50061")]
     addr: std::net::SocketAddr,
+    #[command(flatten)]
+    security: descrl_security::SecurityArgs,
     /// Also serve label requests over iceoryx2 under this prefix, for actors on this
     /// host (`--teacher shm://PREFIX`).
     #[arg(long)]
@@ -204,6 +207,10 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
         }
         None => None,
     };
+    let security = descrl_security::Security::from_args(&a.security)?;
+    security.check_bind("descrl-teacher", a.addr)?;
+    let builder = security.server_builder()?;
+    let auth = security.server_auth("teacher");
     let served = runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(a.addr)
             .await
@@ -225,12 +232,12 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
             }
             eprintln!("descrl-teacher: stopping");
         };
-        tonic::transport::Server::builder()
-            .add_service(
-                descrl_proto::v1::teacher_server::TeacherServer::new(TeacherService::new(batcher))
-                    .max_decoding_message_size(64 << 20)
-                    .max_encoding_message_size(64 << 20),
-            )
+        let svc = descrl_proto::v1::teacher_server::TeacherServer::new(TeacherService::new(batcher))
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        let mut builder = builder;
+        builder
+            .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))
             .serve_with_incoming_shutdown(
                 tokio_stream::wrappers::TcpListenerStream::new(listener),
                 stop,

@@ -118,11 +118,18 @@ fn bad_segments_and_a_protocol_mismatch_are_refused_and_change_nothing() {
         let expected: Vec<(&str, &str)> = bad.iter().map(|(_, f, k)| (*f, *k)).collect();
         let mut stream: Vec<Segment> = bad.into_iter().map(|(s, _, _)| s).collect();
         stream.push(good);
-        let mut acks = client
-            .push_segments(tokio_stream_iter(stream))
-            .await
-            .unwrap()
-            .into_inner();
+        // The stream speaks for the registration (its session in the metadata).
+        let mut push = tonic::Request::new(tokio_stream_iter(stream));
+        let md = push.metadata_mut();
+        md.insert(
+            descrl_security::ACTOR_ID_KEY,
+            id.to_string().parse().unwrap(),
+        );
+        md.insert(
+            descrl_security::SESSION_KEY,
+            reg.session_key.parse().unwrap(),
+        );
+        let mut acks = client.push_segments(push).await.unwrap().into_inner();
         for (field, _) in &expected {
             let ack = acks.message().await.unwrap().expect("an ack per segment");
             assert!(!ack.accepted, "{ack:?}");

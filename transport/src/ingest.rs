@@ -178,6 +178,15 @@ impl Ingest {
     }
 
     /// An ack for a segment that could not even be decoded.
+    /// Refuses `seg` before it is looked at (counted under `kind`).
+    pub fn refuse(&self, seg: &Segment, kind: &'static str, reason: String) -> Ack {
+        self.ack(
+            seg.actor_id,
+            seg.segment_id,
+            Err(Rejection::invalid(kind, reason)),
+        )
+    }
+
     pub fn undecodable(&self, reason: String) -> Ack {
         self.ack(0, 0, Err(Rejection::invalid("undecodable", reason)))
     }

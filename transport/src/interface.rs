@@ -50,6 +50,8 @@ pub enum TransportError {
     Weights(#[from] WeightError),
     #[error("the {0} is closed (the other side went away)")]
     Closed(&'static str),
+    #[error("{0}")]
+    Security(String),
 }
 
 /// An actor's end of segment transport.

@@ -7,6 +7,7 @@
 //! shared-memory ingest refuse the same segments.
 
 use std::collections::HashMap;
+use std::net::IpAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
@@ -27,7 +28,12 @@ pub enum RegisterError {
     ProtocolMismatch { actor: u32, learner: u32 },
     #[error("num_envs: the actor asks for {got} envs; this learner accepts 1..={max}")]
     NumEnvs { got: u32, max: u32 },
+    #[error("{field}: {len} bytes; at most {MAX_NAME_BYTES} are allowed")]
+    TooLong { field: &'static str, len: usize },
 }
+
+/// Longest `actor_name`, `host` and `build` a `Register` may carry.
+pub const MAX_NAME_BYTES: usize = 256;
 
 impl From<RegisterError> for tonic::Status {
     fn from(e: RegisterError) -> Self {
@@ -35,7 +41,9 @@ impl From<RegisterError> for tonic::Status {
             RegisterError::ProtocolMismatch { .. } => {
                 tonic::Status::failed_precondition(e.to_string())
             }
-            RegisterError::NumEnvs { .. } => tonic::Status::invalid_argument(e.to_string()),
+            RegisterError::NumEnvs { .. } | RegisterError::TooLong { .. } => {
+                tonic::Status::invalid_argument(e.to_string())
+            }
         }
     }
 }
@@ -67,6 +75,45 @@ pub struct ActorInfo {
     pub name: String,
     pub host: String,
     pub num_envs: u32,
+    /// The registration's secret, handed out once in `RegisterResponse`.
+    pub session_key: String,
+    /// The address `Register` came from (None: not over a socket).
+    pub peer: Option<IpAddr>,
+}
+
+/// Why a gRPC stream's learner session was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SessionRefusal {
+    /// The call named no session (`x-descrl-actor-id`, `x-descrl-session`).
+    NoSession,
+    /// The actor id is not registered (or was forgotten).
+    UnregisteredActor,
+    /// The session key is not the one this actor id was given.
+    WrongSession,
+    /// The call comes from another host than the actor registered from.
+    WrongHost,
+}
+
+impl SessionRefusal {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SessionRefusal::NoSession => "no_session",
+            SessionRefusal::UnregisteredActor => "unregistered_actor",
+            SessionRefusal::WrongSession => "wrong_session",
+            SessionRefusal::WrongHost => "wrong_host",
+        }
+    }
+}
+
+impl std::fmt::Display for SessionRefusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SessionRefusal::NoSession => "no learner session: PushSegments and WatchWeights carry the actor id and session key Register gave (metadata x-descrl-actor-id, x-descrl-session)",
+            SessionRefusal::UnregisteredActor => "this actor id is not registered: call Register first",
+            SessionRefusal::WrongSession => "wrong session key for this actor id: it belongs to another registration",
+            SessionRefusal::WrongHost => "this actor id registered from another host",
+        })
+    }
 }
 
 /// The learner's actors and its newest policy version.
@@ -92,13 +139,35 @@ impl Registry {
         &self.info
     }
 
-    /// Checks the protocol version and N, and gives the actor its id.
+    /// Checks the protocol version and N, and gives the actor its id and session key.
     pub fn register(&self, req: &RegisterRequest) -> Result<RegisterResponse, RegisterError> {
+        self.register_from(req, None)
+    }
+
+    /// [`Registry::register`] for a call from `peer`: the actor's later streams must
+    /// come from the same address.
+    pub fn register_from(
+        &self,
+        req: &RegisterRequest,
+        peer: Option<IpAddr>,
+    ) -> Result<RegisterResponse, RegisterError> {
         if req.protocol_version != PROTOCOL_VERSION {
             return Err(RegisterError::ProtocolMismatch {
                 actor: req.protocol_version,
                 learner: PROTOCOL_VERSION,
             });
+        }
+        for (field, s) in [
+            ("actor_name", &req.actor_name),
+            ("host", &req.host),
+            ("build", &req.build),
+        ] {
+            if s.len() > MAX_NAME_BYTES {
+                return Err(RegisterError::TooLong {
+                    field,
+                    len: s.len(),
+                });
+            }
         }
         let num_envs = if req.num_envs == 0 {
             self.info.default_envs
@@ -116,7 +185,10 @@ impl Registry {
             name: req.actor_name.clone(),
             host: req.host.clone(),
             num_envs,
+            session_key: descrl_security::random_hex(16),
+            peer,
         };
+        let session_key = actor.session_key.clone();
         tracing::info!(actor_id, name = %actor.name, host = %actor.host, num_envs = actor.num_envs, "actor registered");
         self.lock().insert(actor_id, actor);
         Ok(RegisterResponse {
@@ -129,7 +201,27 @@ impl Registry {
             policy_version: self.policy_version(),
             shm_prefix: self.info.shm_prefix.clone(),
             num_envs,
+            session_key,
         })
+    }
+
+    /// Whether a call naming `session` (actor id, key) from `peer` speaks for that
+    /// registered actor.
+    pub fn check_session(
+        &self,
+        session: Option<(u64, String)>,
+        peer: Option<IpAddr>,
+    ) -> Result<u64, SessionRefusal> {
+        let (id, key) = session.ok_or(SessionRefusal::NoSession)?;
+        let actors = self.lock();
+        let actor = actors.get(&id).ok_or(SessionRefusal::UnregisteredActor)?;
+        if !descrl_security::constant_time_eq(actor.session_key.as_bytes(), key.as_bytes()) {
+            return Err(SessionRefusal::WrongSession);
+        }
+        match (actor.peer, peer) {
+            (Some(a), Some(b)) if a != b => Err(SessionRefusal::WrongHost),
+            _ => Ok(id),
+        }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<u64, ActorInfo>> {
@@ -251,6 +343,38 @@ mod tests {
             num_envs: envs,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_session_speaks_for_its_registration_only() {
+        let r = Registry::new(info());
+        let here: IpAddr = "10.0.0.5".parse().unwrap();
+        let a = r
+            .register_from(&req(PROTOCOL_VERSION, 2), Some(here))
+            .unwrap();
+        let b = r
+            .register_from(&req(PROTOCOL_VERSION, 2), Some(here))
+            .unwrap();
+        assert_eq!(a.session_key.len(), 32);
+        assert_ne!(a.session_key, b.session_key);
+        let ok = r.check_session(Some((a.actor_id, a.session_key.clone())), Some(here));
+        assert_eq!(ok, Ok(a.actor_id));
+        use SessionRefusal::*;
+        assert_eq!(r.check_session(None, Some(here)), Err(NoSession));
+        // b's key does not speak for a.
+        let stolen = Some((a.actor_id, b.session_key.clone()));
+        assert_eq!(r.check_session(stolen, Some(here)), Err(WrongSession));
+        let elsewhere = Some("10.0.0.6".parse().unwrap());
+        let moved = Some((a.actor_id, a.session_key.clone()));
+        assert_eq!(r.check_session(moved, elsewhere), Err(WrongHost));
+        r.remove(a.actor_id);
+        let gone = Some((a.actor_id, a.session_key.clone()));
+        assert_eq!(r.check_session(gone, Some(here)), Err(UnregisteredActor));
+        // Names longer than the cap are refused, the field named.
+        let mut long = req(PROTOCOL_VERSION, 2);
+        long.actor_name = "x".repeat(MAX_NAME_BYTES + 1);
+        let e = r.register(&long).unwrap_err().to_string();
+        assert!(e.contains("actor_name") && e.contains("256"), "{e}");
     }
 
     #[test]

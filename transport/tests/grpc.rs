@@ -6,11 +6,15 @@ use std::time::Duration;
 
 use bytes::Bytes;
 use descrl_proto::v1::learner_client::LearnerClient;
-use descrl_proto::v1::{AckCode, ConfigFormat, HealthRequest, RegisterRequest};
+use descrl_proto::v1::{
+    AckCode, ConfigFormat, HealthRequest, RegisterRequest, RegisterResponse, WatchRequest,
+};
 use descrl_proto::PROTOCOL_VERSION;
+use descrl_security::{Security, SecurityArgs};
 use descrl_transport::fixture::{segment_for, spec_of_size};
 use descrl_transport::grpc::{
-    self, GrpcLimits, GrpcSegmentSender, GrpcWeightSubscriber, LearnerService, WeightBroadcast,
+    self, Credentials, GrpcLimits, GrpcSegmentSender, GrpcWeightSubscriber, LearnerService,
+    WeightBroadcast,
 };
 use descrl_transport::spec::obs_spec_to_proto;
 use descrl_transport::tensor::from_f32;
@@ -30,6 +34,10 @@ struct Learner {
 }
 
 fn learner(limits: GrpcLimits) -> Learner {
+    learner_with(limits, Security::none())
+}
+
+fn learner_with(limits: GrpcLimits, security: Security) -> Learner {
     let rt = Runtime::new().expect("runtime");
     let spec = spec_of_size(64 << 10, 4, 2);
     let registry = Arc::new(Registry::new(RunInfo {
@@ -47,7 +55,11 @@ fn learner(limits: GrpcLimits) -> Learner {
     let weights = WeightBroadcast::new();
     let svc = LearnerService::new(registry, ingest, weights.clone(), limits);
     let (addr, stop) = rt
-        .block_on(grpc::spawn(svc, "127.0.0.1:0".parse().expect("addr")))
+        .block_on(grpc::spawn(
+            svc,
+            "127.0.0.1:0".parse().expect("addr"),
+            security,
+        ))
         .expect("server binds");
     Learner {
         rt,
@@ -63,11 +75,21 @@ fn url(addr: SocketAddr) -> String {
     format!("http://{addr}")
 }
 
-fn register(l: &Learner, version: u32) -> Result<u64, tonic::Status> {
+fn register(l: &Learner, version: u32) -> Result<RegisterResponse, tonic::Status> {
+    register_as(l, version, &url(l.addr), &Credentials::default())
+}
+
+/// Registers with `creds` (no session yet) at `endpoint`.
+fn register_as(
+    l: &Learner,
+    version: u32,
+    endpoint: &str,
+    creds: &Credentials,
+) -> Result<RegisterResponse, tonic::Status> {
     l.rt.block_on(async {
-        let mut c: LearnerClient<_> = grpc::connect(&url(l.addr), GrpcLimits::default())
+        let mut c: LearnerClient<_> = grpc::connect(endpoint, GrpcLimits::default(), creds)
             .await
-            .expect("connects");
+            .map_err(|e| tonic::Status::unavailable(e.to_string()))?;
         let r = c
             .register(RegisterRequest {
                 protocol_version: version,
@@ -77,7 +99,7 @@ fn register(l: &Learner, version: u32) -> Result<u64, tonic::Status> {
                 ..Default::default()
             })
             .await?;
-        Ok(r.into_inner().actor_id)
+        Ok(r.into_inner())
     })
 }
 
@@ -96,7 +118,7 @@ fn register_refuses_another_protocol_version() {
         "{msg}"
     );
     let health = l.rt.block_on(async {
-        let mut c = grpc::connect(&url(l.addr), GrpcLimits::default())
+        let mut c = grpc::connect(&url(l.addr), GrpcLimits::default(), &Credentials::default())
             .await
             .expect("connects");
         c.health(HealthRequest {})
@@ -110,9 +132,17 @@ fn register_refuses_another_protocol_version() {
 #[test]
 fn segments_stream_in_and_a_bad_one_is_refused_with_a_reason() {
     let l = learner(GrpcLimits::default());
-    let actor = register(&l, PROTOCOL_VERSION).expect("registers");
-    let mut tx = GrpcSegmentSender::connect(l.rt.handle(), &url(l.addr), GrpcLimits::default(), 4)
-        .expect("stream opens");
+    let reg = register(&l, PROTOCOL_VERSION).expect("registers");
+    let actor = reg.actor_id;
+    let creds = Credentials::default().for_actor(&reg);
+    let mut tx = GrpcSegmentSender::connect(
+        l.rt.handle(),
+        &url(l.addr),
+        GrpcLimits::default(),
+        &creds,
+        4,
+    )
+    .expect("stream opens");
     for id in 0..3 {
         tx.send(segment_for(&l.spec, actor, id).expect("fixture"))
             .expect("sent");
@@ -164,8 +194,11 @@ fn a_segment_over_the_limit_is_refused_not_cut() {
         ..GrpcLimits::default()
     };
     let l = learner(limits);
-    let actor = register(&l, PROTOCOL_VERSION).expect("registers");
-    let mut tx = GrpcSegmentSender::connect(l.rt.handle(), &url(l.addr), limits, 4).expect("opens");
+    let reg = register(&l, PROTOCOL_VERSION).expect("registers");
+    let actor = reg.actor_id;
+    let creds = Credentials::default().for_actor(&reg);
+    let mut tx =
+        GrpcSegmentSender::connect(l.rt.handle(), &url(l.addr), limits, &creds, 4).expect("opens");
     let err = tx
         .send(segment_for(&l.spec, actor, 0).expect("fixture"))
         .expect_err("too large");
@@ -188,8 +221,11 @@ fn weights_arrive_chunked_and_whole_even_for_a_late_subscriber() {
     };
     l.weights.publish(&v1).expect("published");
     // Subscribes after the publish: starts from the newest version.
+    let reg = register(&l, PROTOCOL_VERSION).expect("registers");
+    let creds = Credentials::default().for_actor(&reg);
     let mut sub =
-        GrpcWeightSubscriber::connect(l.rt.handle(), &url(l.addr), limits, 1, 0).expect("watch");
+        GrpcWeightSubscriber::connect(l.rt.handle(), &url(l.addr), limits, &creds, reg.actor_id, 0)
+            .expect("watch");
     let got = sub
         .latest(Duration::from_secs(10))
         .expect("ok")
@@ -211,4 +247,219 @@ fn weights_arrive_chunked_and_whole_even_for_a_late_subscriber() {
         .expect("ok")
         .is_none());
     drop(l.rx);
+}
+
+/// A self-signed set in a temporary directory, and the server's and a client's
+/// security from it (`mutual`: the server asks for client certificates).
+fn secure_pair(mutual: bool) -> (tempfile::TempDir, Security, SecurityArgs) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let set = descrl_security::self_signed(dir.path(), &[], 1).expect("certificates");
+    let server = Security::from_args(&SecurityArgs {
+        token_file: Some(set.token.clone()),
+        tls_cert: Some(set.server_cert.clone()),
+        tls_key: Some(set.server_key.clone()),
+        tls_ca: None,
+        tls_client_ca: mutual.then(|| set.ca.clone()),
+        allow_plaintext: false,
+    })
+    .expect("server security");
+    let client = SecurityArgs {
+        token_file: Some(set.token.clone()),
+        tls_cert: mutual.then(|| set.client_cert.clone()),
+        tls_key: mutual.then(|| set.client_key.clone()),
+        tls_ca: Some(set.ca.clone()),
+        tls_client_ca: None,
+        allow_plaintext: false,
+    };
+    (dir, server, client)
+}
+
+fn https(addr: SocketAddr) -> String {
+    format!("https://127.0.0.1:{}", addr.port())
+}
+
+fn creds(args: &SecurityArgs) -> Credentials {
+    Credentials::new(Security::from_args(args).expect("client security"))
+}
+
+#[test]
+fn over_tls_with_a_token_a_registered_actor_trains_and_everyone_else_is_refused() {
+    let (dir, server, client) = secure_pair(false);
+    let mut l = learner_with(GrpcLimits::default(), server);
+    let good = creds(&client);
+    let reg = register_as(&l, PROTOCOL_VERSION, &https(l.addr), &good).expect("registers");
+    // The actor's session pushes and watches.
+    let session = good.for_actor(&reg);
+    let mut tx = GrpcSegmentSender::connect(
+        l.rt.handle(),
+        &https(l.addr),
+        GrpcLimits::default(),
+        &session,
+        4,
+    )
+    .expect("stream opens");
+    tx.send(segment_for(&l.spec, reg.actor_id, 0).expect("fixture"))
+        .expect("sent");
+    let ack = tx
+        .recv_ack(Duration::from_secs(10))
+        .expect("ok")
+        .expect("ack");
+    assert!(ack.accepted, "{ack:?}");
+    assert_eq!(
+        l.rx.recv_timeout(Duration::from_secs(5))
+            .expect("queued")
+            .segment
+            .segment_id,
+        0
+    );
+    l.weights
+        .publish(&Weights {
+            version: 1,
+            format: "raw".into(),
+            bytes: Bytes::from_static(b"w1"),
+        })
+        .expect("published");
+    let mut sub = GrpcWeightSubscriber::connect(
+        l.rt.handle(),
+        &https(l.addr),
+        GrpcLimits::default(),
+        &session,
+        reg.actor_id,
+        0,
+    )
+    .expect("watch");
+    assert_eq!(
+        sub.latest(Duration::from_secs(10))
+            .unwrap()
+            .unwrap()
+            .version,
+        1
+    );
+
+    // No token, a wrong token: UNAUTHENTICATED at Register, the reason said.
+    let no_token = creds(&SecurityArgs {
+        token_file: None,
+        ..client.clone()
+    });
+    let e = register_as(&l, PROTOCOL_VERSION, &https(l.addr), &no_token).unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e}");
+    assert!(e.message().contains("no bearer token"), "{e}");
+    let wrong_file = dir.path().join("wrong-token");
+    std::fs::write(&wrong_file, "not-this-runs-token-0123\n").unwrap();
+    let wrong = creds(&SecurityArgs {
+        token_file: Some(wrong_file),
+        ..client.clone()
+    });
+    let e = register_as(&l, PROTOCOL_VERSION, &https(l.addr), &wrong).unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e}");
+    assert!(e.message().contains("wrong bearer token"), "{e}");
+    // Plaintext to a TLS server gets nowhere.
+    assert!(register_as(&l, PROTOCOL_VERSION, &url(l.addr), &good).is_err());
+
+    // The token alone does not make another actor: a second registration cannot
+    // speak for the first (its weights, its segments), and no session is no stream.
+    let other = register_as(&l, PROTOCOL_VERSION, &https(l.addr), &good).expect("registers");
+    let thief = good.for_actor(&other);
+    let status = l.rt.block_on(async {
+        let mut c = grpc::connect(&https(l.addr), GrpcLimits::default(), &thief)
+            .await
+            .expect("connects");
+        c.watch_weights(WatchRequest {
+            actor_id: reg.actor_id,
+            have_version: 0,
+        })
+        .await
+        .unwrap_err()
+    });
+    assert_eq!(status.code(), tonic::Code::PermissionDenied, "{status}");
+    let forged = Credentials {
+        session: Some((reg.actor_id, other.session_key.clone())),
+        ..good.clone()
+    };
+    for (who, c) in [("forged", forged), ("sessionless", good.clone())] {
+        let status = l.rt.block_on(async {
+            let mut c = grpc::connect(&https(l.addr), GrpcLimits::default(), &c)
+                .await
+                .expect("connects");
+            c.watch_weights(WatchRequest {
+                actor_id: reg.actor_id,
+                have_version: 0,
+            })
+            .await
+            .unwrap_err()
+        });
+        assert_eq!(
+            status.code(),
+            tonic::Code::Unauthenticated,
+            "{who}: {status}"
+        );
+    }
+    // A segment of the first actor on the second's stream is refused and not queued.
+    let mut tx2 = GrpcSegmentSender::connect(
+        l.rt.handle(),
+        &https(l.addr),
+        GrpcLimits::default(),
+        &thief,
+        4,
+    )
+    .expect("stream opens");
+    tx2.send(segment_for(&l.spec, reg.actor_id, 9).expect("fixture"))
+        .expect("sent");
+    let ack = tx2
+        .recv_ack(Duration::from_secs(10))
+        .expect("ok")
+        .expect("ack");
+    assert!(
+        !ack.accepted && ack.reason.contains("another actor's"),
+        "{ack:?}"
+    );
+    assert!(l.rx.recv_timeout(Duration::from_millis(100)).is_none());
+}
+
+#[test]
+fn with_mutual_tls_a_client_without_a_certificate_is_refused() {
+    let (_dir, server, client) = secure_pair(true);
+    let l = learner_with(GrpcLimits::default(), server);
+    register_as(&l, PROTOCOL_VERSION, &https(l.addr), &creds(&client)).expect("registers");
+    let no_cert = creds(&SecurityArgs {
+        tls_cert: None,
+        tls_key: None,
+        ..client
+    });
+    assert!(register_as(&l, PROTOCOL_VERSION, &https(l.addr), &no_cert).is_err());
+}
+
+#[test]
+fn plaintext_off_loopback_is_refused_at_bind() {
+    let rt = Runtime::new().expect("runtime");
+    let spec = spec_of_size(1 << 10, 4, 2);
+    let registry = Arc::new(Registry::new(RunInfo {
+        run_config: String::new(),
+        config_format: ConfigFormat::Toml,
+        obs_spec: obs_spec_to_proto(&spec.observations),
+        segment_steps: spec.steps,
+        max_envs: spec.max_envs,
+        default_envs: 0,
+        shm_prefix: String::new(),
+        max_policy_lag: None,
+    }));
+    let (ingest, _rx) = Ingest::new(spec, None, 4);
+    let svc = LearnerService::new(
+        registry,
+        ingest,
+        WeightBroadcast::new(),
+        GrpcLimits::default(),
+    );
+    let e = rt
+        .block_on(grpc::spawn(
+            svc,
+            "0.0.0.0:0".parse().unwrap(),
+            Security::none(),
+        ))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("refusing to serve plaintext") && e.contains("--allow-plaintext"),
+        "{e}"
+    );
 }

@@ -289,6 +289,10 @@ fn bench_grpc(args: &Args, spec: &SegmentSpec, seg: &Segment, count: usize) -> R
         .enable_all()
         .build()?;
     let (registry, id) = registry(spec)?;
+    let session = registry
+        .actor(id)
+        .map(|a| a.session_key)
+        .unwrap_or_default();
     // Segments carry the id this run's registry gave out.
     let seg = &Segment {
         actor_id: id,
@@ -298,9 +302,15 @@ fn bench_grpc(args: &Args, spec: &SegmentSpec, seg: &Segment, count: usize) -> R
     let (ingest, rx) = Ingest::new(spec.clone(), Some(gate), 8);
     let limits = GrpcLimits::default();
     let svc = LearnerService::new(registry, ingest, WeightBroadcast::new(), limits);
-    let (addr, stop) = rt.block_on(grpc::spawn(svc, "127.0.0.1:0".parse()?))?;
+    let none = descrl_security::Security::none();
+    let (addr, stop) = rt.block_on(grpc::spawn(svc, "127.0.0.1:0".parse()?, none.clone()))?;
     let consumer = consume(rx);
-    let mut tx = GrpcSegmentSender::connect(rt.handle(), &format!("http://{addr}"), limits, 8)?;
+    let creds = grpc::Credentials {
+        security: none,
+        session: Some((id, session)),
+    };
+    let mut tx =
+        GrpcSegmentSender::connect(rt.handle(), &format!("http://{addr}"), limits, &creds, 8)?;
     let warm = 8;
     push(&mut tx, seg, warm, 0)?;
     let mut secs = Vec::new();

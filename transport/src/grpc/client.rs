@@ -8,28 +8,33 @@ use std::time::Duration;
 
 use descrl_proto::v1::learner_client::LearnerClient;
 use descrl_proto::v1::{Ack, Segment, WatchRequest};
+use descrl_security::AuthChannel;
 use prost::Message;
 use tokio::runtime::Handle;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt;
-use tonic::transport::{Channel, Endpoint};
 
-use super::GrpcLimits;
+use super::{Credentials, GrpcLimits};
 use crate::interface::{SegmentSender, TransportError, WeightSubscriber};
 use crate::weights::{Assembler, Weights};
 
-/// Connects to a learner at `endpoint` (e.g. `http://10.0.0.2:50051`) with the
-/// limits raised as `limits` says.
+/// Connects to a learner at `endpoint` (`http://10.0.0.2:50051`, or `https://` for
+/// TLS) with the limits raised as `limits` says; every call carries what `creds`
+/// holds (the run's token, the actor's session).
 pub async fn connect(
     endpoint: &str,
     limits: GrpcLimits,
-) -> Result<LearnerClient<Channel>, TransportError> {
+    creds: &Credentials,
+) -> Result<LearnerClient<AuthChannel>, TransportError> {
     let err = |reason: String| TransportError::Connect {
         endpoint: endpoint.to_string(),
         reason,
     };
-    let channel = Endpoint::from_shared(endpoint.to_string())
+    let auth = creds.client_auth().map_err(|e| err(e.to_string()))?;
+    let channel = creds
+        .security
+        .endpoint(endpoint)
         .map_err(|e| err(e.to_string()))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
@@ -38,7 +43,7 @@ pub async fn connect(
         .connect()
         .await
         .map_err(|e| err(format!("{e} ({e:?})")))?;
-    Ok(LearnerClient::new(channel)
+    Ok(LearnerClient::with_interceptor(channel, auth)
         .max_decoding_message_size(limits.max_message_bytes)
         .max_encoding_message_size(limits.max_message_bytes))
 }
@@ -57,9 +62,10 @@ impl GrpcSegmentSender {
         runtime: &Handle,
         endpoint: &str,
         limits: GrpcLimits,
+        creds: &Credentials,
         window: usize,
     ) -> Result<Self, TransportError> {
-        let mut client = runtime.block_on(connect(endpoint, limits))?;
+        let mut client = runtime.block_on(connect(endpoint, limits, creds))?;
         let (seg_tx, seg_rx) = mpsc::channel::<Segment>(window.max(1));
         let (ack_tx, ack_rx) = flume::unbounded();
         runtime.spawn(async move {
@@ -137,10 +143,11 @@ impl GrpcWeightSubscriber {
         runtime: &Handle,
         endpoint: &str,
         limits: GrpcLimits,
+        creds: &Credentials,
         actor_id: u64,
         have_version: u64,
     ) -> Result<Self, TransportError> {
-        let mut client = runtime.block_on(connect(endpoint, limits))?;
+        let mut client = runtime.block_on(connect(endpoint, limits, creds))?;
         let (tx, rx) = flume::unbounded();
         runtime.spawn(async move {
             let req = WatchRequest {

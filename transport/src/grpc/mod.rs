@@ -12,6 +12,43 @@ mod server;
 pub use client::{connect, GrpcSegmentSender, GrpcWeightSubscriber};
 pub use server::{serve, spawn, LearnerService, WeightBroadcast};
 
+use descrl_security::{ClientAuth, Security, SecurityError};
+
+/// What a client of the learner shows: TLS and the run's token ([`Security`]), and,
+/// once registered, the actor's session (actor id and the key `Register` gave),
+/// which `PushSegments` and `WatchWeights` need.
+#[derive(Debug, Clone, Default)]
+pub struct Credentials {
+    pub security: Security,
+    pub session: Option<(u64, String)>,
+}
+
+impl Credentials {
+    pub fn new(security: Security) -> Self {
+        Credentials {
+            security,
+            session: None,
+        }
+    }
+
+    /// The same, speaking for the registration `reg` answered.
+    pub fn for_actor(&self, reg: &descrl_proto::v1::RegisterResponse) -> Self {
+        Credentials {
+            security: self.security.clone(),
+            session: Some((reg.actor_id, reg.session_key.clone())),
+        }
+    }
+
+    /// The interceptor that puts these on every call.
+    pub fn client_auth(&self) -> Result<ClientAuth, SecurityError> {
+        let auth = self.security.client_auth();
+        match &self.session {
+            Some((id, key)) => auth.with_session(*id, key),
+            None => Ok(auth),
+        }
+    }
+}
+
 /// Sizes that matter for big messages.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct GrpcLimits {

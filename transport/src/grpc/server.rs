@@ -15,6 +15,7 @@ use descrl_proto::v1::{
     WatchRequest, WeightChunk,
 };
 use descrl_proto::PROTOCOL_VERSION;
+use descrl_security::{session_of, Security};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt;
@@ -23,7 +24,7 @@ use tonic::{Request, Response, Status, Streaming};
 use super::GrpcLimits;
 use crate::ingest::{Ingest, Via};
 use crate::interface::{TransportError, WeightPublisher};
-use crate::registry::Registry;
+use crate::registry::{Registry, SessionRefusal};
 use crate::weights::{to_chunks, Weights};
 
 /// The newest weights, shared by every `WatchWeights` stream. The learner's
@@ -94,34 +95,50 @@ impl LearnerService {
     }
 }
 
-/// Serves the service on `listener` until `shutdown` resolves. Message size limits
-/// and HTTP/2 windows come from [`GrpcLimits`]: raised on purpose for big segments.
+/// Serves the service on `listener` until `shutdown` resolves, with TLS and the
+/// token check as `security` says (see `descrl_security`). Message size limits and
+/// HTTP/2 windows come from [`GrpcLimits`]: raised on purpose for big segments.
 pub async fn serve(
     service: LearnerService,
     listener: tokio::net::TcpListener,
+    security: &Security,
     shutdown: impl std::future::Future<Output = ()> + Send,
-) -> Result<(), tonic::transport::Error> {
+) -> Result<(), TransportError> {
     let limits = service.limits;
     let svc = LearnerServer::new(service)
         .max_decoding_message_size(limits.max_message_bytes)
         .max_encoding_message_size(limits.max_message_bytes);
+    let svc =
+        tonic::service::interceptor::InterceptedService::new(svc, security.server_auth("learner"));
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    tonic::transport::Server::builder()
+    security
+        .server_builder()
+        .map_err(|e| TransportError::Security(e.to_string()))?
         .initial_stream_window_size(limits.window_bytes)
         .initial_connection_window_size(limits.window_bytes)
         .max_frame_size(limits.max_frame_bytes)
         .add_service(svc)
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await
+        .map_err(|e| TransportError::Security(format!("the gRPC server stopped: {e}")))
 }
 
 /// Binds `addr` (port 0 for any), serves in a task on the current runtime, and
 /// returns the bound address and a handle that stops the server when dropped or
-/// sent to.
+/// sent to. Plaintext on a non-loopback address is refused unless `security`
+/// allows it.
 pub async fn spawn(
     service: LearnerService,
     addr: SocketAddr,
+    security: Security,
 ) -> std::io::Result<(SocketAddr, tokio::sync::oneshot::Sender<()>)> {
+    security
+        .check_bind("learner", addr)
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e.to_string()))?;
+    // The TLS config is checked here, before anything is served.
+    security
+        .server_builder()
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e.to_string()))?;
     let listener = tokio::net::TcpListener::bind(addr).await?;
     let bound = listener.local_addr()?;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -129,11 +146,31 @@ pub async fn spawn(
         let shutdown = async {
             let _ = stop_rx.await;
         };
-        if let Err(e) = serve(service, listener, shutdown).await {
+        if let Err(e) = serve(service, listener, &security, shutdown).await {
             tracing::error!(error = %e, "learner gRPC server stopped");
         }
     });
     Ok((bound, stop_tx))
+}
+
+fn refused_session(reason: &'static str) {
+    metrics::counter!("descrl_auth_refused_total", "service" => "learner", "reason" => reason)
+        .increment(1);
+}
+
+impl LearnerService {
+    /// The registered actor a stream's session (its metadata) speaks for, from the
+    /// host it registered from; refused as UNAUTHENTICATED (counted) otherwise.
+    fn session<T>(&self, request: &Request<T>, method: &str) -> Result<u64, Status> {
+        let peer = request.remote_addr().map(|a| a.ip());
+        self.registry
+            .check_session(session_of(request), peer)
+            .map_err(|r: SessionRefusal| {
+                refused_session(r.as_str());
+                tracing::warn!(method, reason = r.as_str(), peer = ?peer, "stream refused");
+                Status::unauthenticated(format!("{method}: {r}"))
+            })
+    }
 }
 
 #[tonic::async_trait]
@@ -142,7 +179,8 @@ impl Learner for LearnerService {
         &self,
         request: Request<RegisterRequest>,
     ) -> Result<Response<RegisterResponse>, Status> {
-        let resp = self.registry.register(request.get_ref())?;
+        let peer = request.remote_addr().map(|a| a.ip());
+        let resp = self.registry.register_from(request.get_ref(), peer)?;
         Ok(Response::new(resp))
     }
 
@@ -152,15 +190,27 @@ impl Learner for LearnerService {
         &self,
         request: Request<Streaming<Segment>>,
     ) -> Result<Response<Self::PushSegmentsStream>, Status> {
+        let actor = self.session(&request, "PushSegments")?;
         let mut segments = request.into_inner();
         let (tx, rx) = mpsc::channel(64);
         let ingest = self.ingest.clone();
+        let registry = self.registry.clone();
         tokio::spawn(async move {
             loop {
                 match segments.next().await {
                     None => break,
                     Some(Ok(seg)) => {
-                        let ack = ingest.offer(seg, Via::Grpc).await;
+                        // A stream speaks for the actor whose session opened it.
+                        let ack = if seg.actor_id != actor && registry.actor(seg.actor_id).is_some()
+                        {
+                            let why = format!(
+                                "segment {}: actor_id: {} is another actor's; this stream is actor {actor}'s",
+                                seg.segment_id, seg.actor_id
+                            );
+                            ingest.refuse(&seg, "another_actor", why)
+                        } else {
+                            ingest.offer(seg, Via::Grpc).await
+                        };
                         if tx.send(Ok(ack)).await.is_err() {
                             break;
                         }
@@ -184,6 +234,14 @@ impl Learner for LearnerService {
         &self,
         request: Request<WatchRequest>,
     ) -> Result<Response<Self::WatchWeightsStream>, Status> {
+        let actor = self.session(&request, "WatchWeights")?;
+        if request.get_ref().actor_id != actor {
+            refused_session("another_actor");
+            return Err(Status::permission_denied(format!(
+                "WatchWeights: actor_id {} is another actor's; this session is actor {actor}'s",
+                request.get_ref().actor_id
+            )));
+        }
         let mut have = request.get_ref().have_version;
         let mut watch = self.weights.subscribe();
         let chunk_bytes = self.limits.weight_chunk_bytes;
