@@ -19,7 +19,9 @@ use descrl_transport::grpc::{self, GrpcLimits, LearnerService, WeightBroadcast};
 use descrl_transport::ingest::SegmentReceiver;
 use descrl_transport::shm::{self, ShmConfig, ShmIngest, ShmWeightPublisher};
 use descrl_transport::spec::obs_spec_to_proto;
-use descrl_transport::{Ingest, Registry, RunInfo, SegmentGate, Via, WeightPublisher, Weights};
+use descrl_transport::{
+    Ingest, Registry, RegistryLimits, RunInfo, SegmentGate, Via, WeightPublisher, Weights,
+};
 use serde_json::json;
 
 use crate::report::{self, Progress};
@@ -173,7 +175,12 @@ impl Server {
             },
             max_policy_lag: Some(config.learner.max_policy_lag),
         };
-        let registry = Arc::new(Registry::new(info));
+        let limits = RegistryLimits {
+            max_actors: config.learner.max_actors,
+            expiry: std::time::Duration::from_secs_f64(config.learner.actor_expiry_s),
+            max_streams_per_actor: config.learner.max_streams_per_actor,
+        };
+        let registry = Arc::new(Registry::with_limits(info, limits));
         registry.set_policy_version(trainer.counters.policy_version);
         let gate: Arc<dyn SegmentGate> = registry.clone();
         let (ingest, receiver) = Ingest::new(spec, Some(gate), config.learner.queue_capacity);

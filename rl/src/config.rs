@@ -255,6 +255,15 @@ pub struct LearnerSection {
     /// this for `collapse_updates` updates in a row; 0 turns it off.
     pub collapse_stop_prob: f64,
     pub collapse_updates: u64,
+    /// Registered actors at most; past it `Register` forgets actors idle for
+    /// `actor_expiry_s` first, and refuses (RESOURCE_EXHAUSTED, counted) if none is.
+    pub max_actors: usize,
+    /// An actor with no open stream that sent no segment for this long (seconds) may
+    /// be forgotten to make room.
+    pub actor_expiry_s: f64,
+    /// gRPC streams (PushSegments + WatchWeights) one registered actor may hold open
+    /// at once (an actor uses 2).
+    pub max_streams_per_actor: usize,
 }
 
 /// Periodic evaluation (navigation tasks).
@@ -473,6 +482,9 @@ impl Default for LearnerSection {
             torch_threads: 1,
             collapse_stop_prob: 0.5,
             collapse_updates: 10,
+            max_actors: 64,
+            actor_expiry_s: 300.0,
+            max_streams_per_actor: 4,
         }
     }
 }
@@ -685,6 +697,23 @@ impl RunConfig {
         }
         if l.keep_checkpoints == 0 {
             return Err(bad("learner.keep_checkpoints", 0, "must be >= 1"));
+        }
+        if l.max_actors == 0 {
+            return Err(bad("learner.max_actors", 0, "must be >= 1"));
+        }
+        if !(l.actor_expiry_s.is_finite() && l.actor_expiry_s > 0.0) {
+            return Err(bad(
+                "learner.actor_expiry_s",
+                l.actor_expiry_s,
+                "must be a finite number of seconds > 0",
+            ));
+        }
+        if l.max_streams_per_actor < 2 {
+            return Err(bad(
+                "learner.max_streams_per_actor",
+                l.max_streams_per_actor,
+                "must be >= 2 (an actor pushes segments and watches weights)",
+            ));
         }
         if l.torch_threads < 1 {
             return Err(bad(
@@ -1011,6 +1040,12 @@ mod tests {
     fn bad_values_name_the_field() {
         for (text, field) in [
             ("[ppo]\ngamma = 1.5\n", "ppo.gamma"),
+            ("[learner]\nmax_actors = 0\n", "learner.max_actors"),
+            ("[learner]\nactor_expiry_s = -1.0\n", "learner.actor_expiry_s"),
+            (
+                "[learner]\nmax_streams_per_actor = 1\n",
+                "learner.max_streams_per_actor",
+            ),
             ("[ppo]\nlr_schedule = \"cosine\"\n", "ppo.lr_schedule"),
             (
                 "[ppo]\nentropy_schedule = \"step\"\n",

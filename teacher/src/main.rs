@@ -235,7 +235,13 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
         let svc = descrl_proto::v1::teacher_server::TeacherServer::new(TeacherService::new(batcher))
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20);
-        let mut builder = builder;
+        // Streams per connection bounded, and a peer that stops answering pings is
+        // dropped (its requests' slots come back).
+        let mut builder = builder
+            .max_concurrent_streams(Some(64))
+            .http2_keepalive_interval(Some(std::time::Duration::from_secs(20)))
+            .http2_keepalive_timeout(Some(std::time::Duration::from_secs(20)))
+            .tcp_keepalive(Some(std::time::Duration::from_secs(60)));
         builder
             .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))
             .serve_with_incoming_shutdown(

@@ -33,7 +33,7 @@ pub mod weights;
 
 pub use ingest::{Ingest, Received, Rejection, SegmentGate, SegmentReceiver, Via};
 pub use interface::{SegmentSender, TransportError, WeightPublisher, WeightSubscriber};
-pub use registry::{Registry, RunInfo};
+pub use registry::{Registry, RegistryLimits, RunInfo};
 pub use spec::{LabelSpec, SegmentSpec};
 pub use validate::{validate_segment, ValidationError};
 pub use weights::Weights;

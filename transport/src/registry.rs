@@ -9,7 +9,8 @@
 use std::collections::HashMap;
 use std::net::IpAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use descrl_proto::v1::{
     AckCode, ConfigFormat, ObsSpec, RegisterRequest, RegisterResponse, Segment,
@@ -30,6 +31,23 @@ pub enum RegisterError {
     NumEnvs { got: u32, max: u32 },
     #[error("{field}: {len} bytes; at most {MAX_NAME_BYTES} are allowed")]
     TooLong { field: &'static str, len: usize },
+    #[error(
+        "this learner has its {max} actors registered and none idle for {expiry_s} s \
+         (learner.max_actors, learner.actor_expiry_s): try again later"
+    )]
+    TooManyActors { max: usize, expiry_s: u64 },
+}
+
+impl RegisterError {
+    /// The label of `descrl_register_refused_total`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RegisterError::ProtocolMismatch { .. } => "protocol_version",
+            RegisterError::NumEnvs { .. } => "num_envs",
+            RegisterError::TooLong { .. } => "too_long",
+            RegisterError::TooManyActors { .. } => "too_many_actors",
+        }
+    }
 }
 
 /// Longest `actor_name`, `host` and `build` a `Register` may carry.
@@ -44,6 +62,7 @@ impl From<RegisterError> for tonic::Status {
             RegisterError::NumEnvs { .. } | RegisterError::TooLong { .. } => {
                 tonic::Status::invalid_argument(e.to_string())
             }
+            RegisterError::TooManyActors { .. } => tonic::Status::resource_exhausted(e.to_string()),
         }
     }
 }
@@ -79,6 +98,32 @@ pub struct ActorInfo {
     pub session_key: String,
     /// The address `Register` came from (None: not over a socket).
     pub peer: Option<IpAddr>,
+    /// When it registered or last sent a segment.
+    pub last_seen: Instant,
+    /// gRPC streams it holds open now.
+    pub streams: usize,
+}
+
+/// How many actors a learner keeps, and for how long.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RegistryLimits {
+    /// Registered actors at most (`learner.max_actors`).
+    pub max_actors: usize,
+    /// An actor with no open stream and no segment for this long may be forgotten
+    /// to make room (`learner.actor_expiry_s`).
+    pub expiry: Duration,
+    /// Streams one actor may hold open at once (`learner.max_streams_per_actor`).
+    pub max_streams_per_actor: usize,
+}
+
+impl Default for RegistryLimits {
+    fn default() -> Self {
+        RegistryLimits {
+            max_actors: 64,
+            expiry: Duration::from_secs(300),
+            max_streams_per_actor: 4,
+        }
+    }
 }
 
 /// Why a gRPC stream's learner session was refused.
@@ -92,6 +137,8 @@ pub enum SessionRefusal {
     WrongSession,
     /// The call comes from another host than the actor registered from.
     WrongHost,
+    /// The actor holds `learner.max_streams_per_actor` streams open already.
+    TooManyStreams,
 }
 
 impl SessionRefusal {
@@ -101,6 +148,7 @@ impl SessionRefusal {
             SessionRefusal::UnregisteredActor => "unregistered_actor",
             SessionRefusal::WrongSession => "wrong_session",
             SessionRefusal::WrongHost => "wrong_host",
+            SessionRefusal::TooManyStreams => "too_many_streams",
         }
     }
 }
@@ -112,6 +160,7 @@ impl std::fmt::Display for SessionRefusal {
             SessionRefusal::UnregisteredActor => "this actor id is not registered: call Register first",
             SessionRefusal::WrongSession => "wrong session key for this actor id: it belongs to another registration",
             SessionRefusal::WrongHost => "this actor id registered from another host",
+            SessionRefusal::TooManyStreams => "this actor holds learner.max_streams_per_actor streams open already",
         })
     }
 }
@@ -120,6 +169,7 @@ impl std::fmt::Display for SessionRefusal {
 #[derive(Debug)]
 pub struct Registry {
     info: RunInfo,
+    limits: RegistryLimits,
     actors: Mutex<HashMap<u64, ActorInfo>>,
     next_id: AtomicU64,
     policy_version: AtomicU64,
@@ -127,8 +177,13 @@ pub struct Registry {
 
 impl Registry {
     pub fn new(info: RunInfo) -> Self {
+        Registry::with_limits(info, RegistryLimits::default())
+    }
+
+    pub fn with_limits(info: RunInfo, limits: RegistryLimits) -> Self {
         Registry {
             info,
+            limits,
             actors: Mutex::new(HashMap::new()),
             next_id: AtomicU64::new(first_actor_id()),
             policy_version: AtomicU64::new(0),
@@ -180,6 +235,24 @@ impl Registry {
                 max: self.info.max_envs,
             });
         }
+        let mut actors = self.lock();
+        if actors.len() >= self.limits.max_actors {
+            // Make room: forget the actors that went quiet.
+            let expiry = self.limits.expiry;
+            let before = actors.len();
+            actors.retain(|_, a| a.streams > 0 || a.last_seen.elapsed() < expiry);
+            let expired = before - actors.len();
+            if expired > 0 {
+                metrics::counter!("descrl_actors_expired_total").increment(expired as u64);
+                tracing::info!(expired, "forgot actors idle for learner.actor_expiry_s");
+            }
+            if actors.len() >= self.limits.max_actors {
+                return Err(RegisterError::TooManyActors {
+                    max: self.limits.max_actors,
+                    expiry_s: expiry.as_secs(),
+                });
+            }
+        }
         let actor_id = self.next_id.fetch_add(1, Ordering::Relaxed);
         let actor = ActorInfo {
             name: req.actor_name.clone(),
@@ -187,10 +260,13 @@ impl Registry {
             num_envs,
             session_key: descrl_security::random_hex(16),
             peer,
+            last_seen: Instant::now(),
+            streams: 0,
         };
         let session_key = actor.session_key.clone();
         tracing::info!(actor_id, name = %actor.name, host = %actor.host, num_envs = actor.num_envs, "actor registered");
-        self.lock().insert(actor_id, actor);
+        actors.insert(actor_id, actor);
+        drop(actors);
         Ok(RegisterResponse {
             actor_id,
             run_config: self.info.run_config.clone(),
@@ -222,6 +298,23 @@ impl Registry {
             (Some(a), Some(b)) if a != b => Err(SessionRefusal::WrongHost),
             _ => Ok(id),
         }
+    }
+
+    /// Counts a stream `id` opens (until the guard drops); refused past
+    /// `max_streams_per_actor`.
+    pub fn open_stream(self: &Arc<Self>, id: u64) -> Result<StreamGuard, SessionRefusal> {
+        let mut actors = self.lock();
+        let actor = actors
+            .get_mut(&id)
+            .ok_or(SessionRefusal::UnregisteredActor)?;
+        if actor.streams >= self.limits.max_streams_per_actor {
+            return Err(SessionRefusal::TooManyStreams);
+        }
+        actor.streams += 1;
+        Ok(StreamGuard {
+            registry: self.clone(),
+            id,
+        })
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<u64, ActorInfo>> {
@@ -259,6 +352,21 @@ impl Registry {
     }
 }
 
+/// A stream an actor holds open; dropping it closes the count.
+pub struct StreamGuard {
+    registry: Arc<Registry>,
+    id: u64,
+}
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        if let Some(a) = self.registry.lock().get_mut(&self.id) {
+            a.streams = a.streams.saturating_sub(1);
+            a.last_seen = Instant::now();
+        }
+    }
+}
+
 /// Where this learner's actor ids start: from the clock, so that a restarted learner
 /// never hands out an id an actor of the previous one still uses (that actor's
 /// segments must be refused as unregistered, making it register again).
@@ -274,7 +382,11 @@ fn first_actor_id() -> u64 {
 impl SegmentGate for Registry {
     fn check(&self, seg: &Segment) -> Result<(), Rejection> {
         let ctx = format!("segment {} from actor {}", seg.segment_id, seg.actor_id);
-        let Some(actor) = self.actor(seg.actor_id) else {
+        let seen = self.lock().get_mut(&seg.actor_id).map(|a| {
+            a.last_seen = Instant::now();
+            a.clone()
+        });
+        let Some(actor) = seen else {
             return Err(Rejection::invalid(
                 "unregistered_actor",
                 format!(
@@ -375,6 +487,45 @@ mod tests {
         long.actor_name = "x".repeat(MAX_NAME_BYTES + 1);
         let e = r.register(&long).unwrap_err().to_string();
         assert!(e.contains("actor_name") && e.contains("256"), "{e}");
+    }
+
+    #[test]
+    fn the_actor_cap_forgets_idle_actors_first_and_refuses_when_none_is() {
+        let limits = RegistryLimits {
+            max_actors: 2,
+            expiry: Duration::from_secs(3600),
+            max_streams_per_actor: 2,
+        };
+        let r = Arc::new(Registry::with_limits(info(), limits));
+        let a = r.register(&req(PROTOCOL_VERSION, 2)).unwrap();
+        r.register(&req(PROTOCOL_VERSION, 2)).unwrap();
+        let e = r.register(&req(PROTOCOL_VERSION, 2)).unwrap_err();
+        assert_eq!(e.kind(), "too_many_actors");
+        assert!(e.to_string().contains("learner.max_actors"), "{e}");
+        assert_eq!(r.len(), 2);
+        // Streams per actor are capped, and given back when they end.
+        let s1 = r.open_stream(a.actor_id).unwrap();
+        let _s2 = r.open_stream(a.actor_id).unwrap();
+        assert_eq!(
+            r.open_stream(a.actor_id).err(),
+            Some(SessionRefusal::TooManyStreams)
+        );
+        drop(s1);
+        let _s3 = r.open_stream(a.actor_id).unwrap();
+        // With a zero expiry the idle actor makes room; the one holding streams stays.
+        let r2 = Arc::new(Registry::with_limits(
+            info(),
+            RegistryLimits {
+                expiry: Duration::ZERO,
+                ..limits
+            },
+        ));
+        let busy = r2.register(&req(PROTOCOL_VERSION, 2)).unwrap();
+        let idle = r2.register(&req(PROTOCOL_VERSION, 2)).unwrap();
+        let _held = r2.open_stream(busy.actor_id).unwrap();
+        let new = r2.register(&req(PROTOCOL_VERSION, 2)).unwrap();
+        assert!(r2.actor(busy.actor_id).is_some() && r2.actor(new.actor_id).is_some());
+        assert!(r2.actor(idle.actor_id).is_none());
     }
 
     #[test]

@@ -463,3 +463,68 @@ fn plaintext_off_loopback_is_refused_at_bind() {
         "{e}"
     );
 }
+
+#[test]
+fn registrations_past_the_cap_and_streams_past_the_per_actor_cap_are_refused() {
+    let l = learner(GrpcLimits::default());
+    let first = register(&l, PROTOCOL_VERSION).expect("registers");
+    // 1,000 registrations on one connection: 64 in all fit (the default cap), the
+    // rest are RESOURCE_EXHAUSTED, and the first actor still works.
+    let codes = l.rt.block_on(async {
+        let mut c = grpc::connect(&url(l.addr), GrpcLimits::default(), &Credentials::default())
+            .await
+            .expect("connects");
+        let mut codes = Vec::new();
+        for _ in 0..1000 {
+            let r = c
+                .register(RegisterRequest {
+                    protocol_version: PROTOCOL_VERSION,
+                    num_envs: 2,
+                    ..Default::default()
+                })
+                .await;
+            codes.push(r.map(|_| tonic::Code::Ok).unwrap_or_else(|s| s.code()));
+        }
+        codes
+    });
+    let ok = codes.iter().filter(|c| **c == tonic::Code::Ok).count();
+    assert_eq!(ok, 63, "64 actors in all");
+    assert!(codes[63..]
+        .iter()
+        .all(|c| *c == tonic::Code::ResourceExhausted));
+    let creds = Credentials::default().for_actor(&first);
+    // Streams per actor: 4 by default; the 5th is refused, and one that ends frees
+    // its place.
+    let open = |c: &Credentials| {
+        l.rt.block_on(async {
+            let mut client = grpc::connect(&url(l.addr), GrpcLimits::default(), c)
+                .await
+                .expect("connects");
+            client
+                .watch_weights(WatchRequest {
+                    actor_id: first.actor_id,
+                    have_version: 0,
+                })
+                .await
+        })
+    };
+    let mut held: Vec<_> = (0..4).map(|_| open(&creds).expect("opens")).collect();
+    let e = open(&creds).unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e}");
+    drop(held.pop());
+    assert!(
+        wait_for(|| open(&creds).is_ok()),
+        "a freed stream is usable again"
+    );
+}
+
+fn wait_for(mut f: impl FnMut() -> bool) -> bool {
+    let start = std::time::Instant::now();
+    while start.elapsed() < Duration::from_secs(5) {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    false
+}

@@ -60,6 +60,11 @@ pub struct GrpcLimits {
     pub window_bytes: u32,
     /// HTTP/2 frame size (16 KiB .. 16 MiB - 1).
     pub max_frame_bytes: u32,
+    /// Concurrent HTTP/2 streams one connection may open (the server's side).
+    pub max_concurrent_streams: u32,
+    /// HTTP/2 keep-alive ping interval and the wait for its answer: a peer that
+    /// stops answering is dropped and its streams end.
+    pub keepalive: std::time::Duration,
 }
 
 impl Default for GrpcLimits {
@@ -69,6 +74,8 @@ impl Default for GrpcLimits {
             weight_chunk_bytes: 1 << 20,
             window_bytes: 16 << 20,
             max_frame_bytes: (1 << 24) - 1,
+            max_concurrent_streams: 16,
+            keepalive: std::time::Duration::from_secs(20),
         }
     }
 }

@@ -24,7 +24,7 @@ use tonic::{Request, Response, Status, Streaming};
 use super::GrpcLimits;
 use crate::ingest::{Ingest, Via};
 use crate::interface::{TransportError, WeightPublisher};
-use crate::registry::{Registry, SessionRefusal};
+use crate::registry::{Registry, SessionRefusal, StreamGuard};
 use crate::weights::{to_chunks, Weights};
 
 /// The newest weights, shared by every `WatchWeights` stream. The learner's
@@ -117,6 +117,10 @@ pub async fn serve(
         .initial_stream_window_size(limits.window_bytes)
         .initial_connection_window_size(limits.window_bytes)
         .max_frame_size(limits.max_frame_bytes)
+        .max_concurrent_streams(limits.max_concurrent_streams)
+        .http2_keepalive_interval(Some(limits.keepalive))
+        .http2_keepalive_timeout(Some(limits.keepalive))
+        .tcp_keepalive(Some(std::time::Duration::from_secs(60)))
         .add_service(svc)
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await
@@ -160,15 +164,21 @@ fn refused_session(reason: &'static str) {
 
 impl LearnerService {
     /// The registered actor a stream's session (its metadata) speaks for, from the
-    /// host it registered from; refused as UNAUTHENTICATED (counted) otherwise.
-    fn session<T>(&self, request: &Request<T>, method: &str) -> Result<u64, Status> {
+    /// host it registered from, and the count of its open streams; refused as
+    /// UNAUTHENTICATED (or RESOURCE_EXHAUSTED past the stream cap), counted.
+    fn session<T>(&self, request: &Request<T>, method: &str) -> Result<(u64, StreamGuard), Status> {
         let peer = request.remote_addr().map(|a| a.ip());
         self.registry
             .check_session(session_of(request), peer)
+            .and_then(|id| Ok((id, self.registry.open_stream(id)?)))
             .map_err(|r: SessionRefusal| {
                 refused_session(r.as_str());
                 tracing::warn!(method, reason = r.as_str(), peer = ?peer, "stream refused");
-                Status::unauthenticated(format!("{method}: {r}"))
+                let msg = format!("{method}: {r}");
+                match r {
+                    SessionRefusal::TooManyStreams => Status::resource_exhausted(msg),
+                    _ => Status::unauthenticated(msg),
+                }
             })
     }
 }
@@ -180,7 +190,14 @@ impl Learner for LearnerService {
         request: Request<RegisterRequest>,
     ) -> Result<Response<RegisterResponse>, Status> {
         let peer = request.remote_addr().map(|a| a.ip());
-        let resp = self.registry.register_from(request.get_ref(), peer)?;
+        let resp = self
+            .registry
+            .register_from(request.get_ref(), peer)
+            .inspect_err(|e| {
+                metrics::counter!("descrl_register_refused_total", "reason" => e.kind())
+                    .increment(1);
+                tracing::warn!(peer = ?peer, error = %e, "Register refused");
+            })?;
         Ok(Response::new(resp))
     }
 
@@ -190,12 +207,13 @@ impl Learner for LearnerService {
         &self,
         request: Request<Streaming<Segment>>,
     ) -> Result<Response<Self::PushSegmentsStream>, Status> {
-        let actor = self.session(&request, "PushSegments")?;
+        let (actor, guard) = self.session(&request, "PushSegments")?;
         let mut segments = request.into_inner();
         let (tx, rx) = mpsc::channel(64);
         let ingest = self.ingest.clone();
         let registry = self.registry.clone();
         tokio::spawn(async move {
+            let _open = guard;
             loop {
                 match segments.next().await {
                     None => break,
@@ -234,7 +252,7 @@ impl Learner for LearnerService {
         &self,
         request: Request<WatchRequest>,
     ) -> Result<Response<Self::WatchWeightsStream>, Status> {
-        let actor = self.session(&request, "WatchWeights")?;
+        let (actor, guard) = self.session(&request, "WatchWeights")?;
         if request.get_ref().actor_id != actor {
             refused_session("another_actor");
             return Err(Status::permission_denied(format!(
@@ -248,6 +266,7 @@ impl Learner for LearnerService {
         // A few chunks in flight: a slow actor holds back only its own stream.
         let (tx, rx) = mpsc::channel(4);
         tokio::spawn(async move {
+            let _open = guard;
             loop {
                 let newest = watch.borrow_and_update().clone();
                 if let Some(w) = newest.filter(|w| w.version > have) {
@@ -258,8 +277,11 @@ impl Learner for LearnerService {
                     }
                     have = w.version;
                 }
-                if watch.changed().await.is_err() {
-                    return;
+                // A watcher that went away ends the task (and frees its stream)
+                // now, not at the next version.
+                tokio::select! {
+                    changed = watch.changed() => if changed.is_err() { return },
+                    _ = tx.closed() => return,
                 }
             }
         });
