@@ -134,9 +134,12 @@ pub fn save(root: &Path, trainer: &Trainer, keep: usize) -> Result<PathBuf, Chec
     }
     fs::rename(&tmp, &fin).map_err(|e| io(&fin, e))?;
     sync_dir(root)?;
-    let all = list(root);
-    if all.len() > keep {
-        for old in &all[..all.len() - keep] {
+    // The one just written is never pruned, whatever the others' names say (a
+    // directory with checkpoints of higher update numbers than this run's).
+    let others: Vec<PathBuf> = list(root).into_iter().filter(|p| *p != fin).collect();
+    let keep_others = keep.saturating_sub(1);
+    if others.len() > keep_others {
+        for old in &others[..others.len() - keep_others] {
             if let Err(e) = fs::remove_dir_all(old) {
                 tracing::warn!(path = %old.display(), error = %e, "cannot remove an old checkpoint");
             }
@@ -269,6 +272,25 @@ mod tests {
         .unwrap();
         let mut c = Collector::new(env, config.actor.segment_steps, 9, &t.agent);
         (0..n).map(|_| c.collect(&t.agent, 1, 0).unwrap()).collect()
+    }
+
+    #[test]
+    fn pruning_never_removes_the_checkpoint_just_written() {
+        let _torch = descrl_model::fixtures::torch_lock();
+        let config = RunConfig::default();
+        let dir = tempfile::tempdir().unwrap();
+        // Checkpoints of a longer run sort after this one's.
+        for n in [300, 400] {
+            std::fs::create_dir_all(dir.path().join(format!("ckpt-{n:08}"))).unwrap();
+        }
+        let t = trainer(&config);
+        let written = save(dir.path(), &t, 2).unwrap();
+        assert!(written.join(STATE).is_file());
+        let left = list(dir.path());
+        assert_eq!(left.len(), 2, "{left:?}");
+        assert!(left.contains(&written), "{left:?}");
+        let written = save(dir.path(), &t, 1).unwrap();
+        assert_eq!(list(dir.path()), vec![written]);
     }
 
     #[test]
