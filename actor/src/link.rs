@@ -77,6 +77,7 @@ pub fn connect(
     cli: &Cli,
     num_envs: u32,
     stop: &Arc<AtomicBool>,
+    ledger: &Arc<std::sync::Mutex<crate::ledger::Ledger>>,
 ) -> anyhow::Result<Link> {
     let reg = register(runtime, cli, num_envs)?;
     let learner_started = unix_s().saturating_sub(health_uptime(runtime, cli)?);
@@ -119,7 +120,7 @@ pub fn connect(
         reg,
         learner_started,
         registered: Instant::now(),
-        sender,
+        sender: Box::new(crate::ledger::Counted::new(sender, ledger.clone())),
         weights,
     })
 }

@@ -9,6 +9,7 @@
 
 mod credit;
 mod labels;
+mod ledger;
 mod link;
 mod teacher_link;
 
@@ -120,7 +121,9 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     }
     // The first Register gives the run config; envs and network are built once and
     // kept across reconnects.
-    let Some(mut link) = with_backoff(cli, &stop, || connect(&runtime, cli, 0, &stop))? else {
+    let ledger = Arc::new(std::sync::Mutex::new(ledger::Ledger::default()));
+    let Some(mut link) = with_backoff(cli, &stop, || connect(&runtime, cli, 0, &stop, &ledger))?
+    else {
         return Ok(());
     };
     let mut actor = Actor::build(cli, &runtime, &link)?;
@@ -142,7 +145,9 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                 // weights again rather than keep ours.
                 actor.version = None;
                 let num_envs = actor.collector.num_envs() as u32;
-                match with_backoff(cli, &stop, || connect(&runtime, cli, num_envs, &stop))? {
+                match with_backoff(cli, &stop, || {
+                    connect(&runtime, cli, num_envs, &stop, &ledger)
+                })? {
                     Some(l) => link = l,
                     None => break,
                 }
@@ -150,7 +155,10 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             }
         }
     }
-    actor.report(&cli.name, started);
+    // The last session's segments still in flight are booked as it closes.
+    drop(link);
+    let l = *ledger.lock().unwrap_or_else(|p| p.into_inner());
+    actor.report(&cli.name, started, l);
     Ok(())
 }
 
@@ -171,8 +179,6 @@ struct Actor {
     max_per_version: u32,
     /// The version of the weights loaded; None until the learner's arrive.
     version: Option<u64>,
-    /// Segments the learner refused.
-    refused: u64,
 }
 
 impl Actor {
@@ -209,7 +215,6 @@ impl Actor {
             labeler,
             max_per_version: config.actor.max_segments_per_version,
             version: None,
-            refused: 0,
         })
     }
 
@@ -325,7 +330,6 @@ impl Actor {
             if ack.accepted {
                 continue;
             }
-            self.refused += 1;
             let code = AckCode::try_from(ack.code).unwrap_or(AckCode::Unspecified);
             metrics::counter!("descrl_actor_segments_refused_total", "code" => code.as_str_name())
                 .increment(1);
@@ -338,12 +342,15 @@ impl Actor {
     }
 
     /// The closing lines on stderr: env steps, refusals, and the labeler's counts.
-    fn report(&self, name: &str, started: Instant) {
+    fn report(&self, name: &str, started: Instant, l: ledger::Ledger) {
         eprintln!(
-            "descrl-actor {name}: stopped after {} env steps in {:.1} s ({} segments refused)",
+            "descrl-actor {name}: stopped after {} env steps in {:.1} s; segments sent {} = accepted {} + refused {} + unacknowledged {} (in flight when a connection or the run ended)",
             self.collector.env_steps,
             started.elapsed().as_secs_f64(),
-            self.refused
+            l.sent,
+            l.accepted,
+            l.refused,
+            l.unacked
         );
         if let Some(l) = &self.labeler {
             let s = &l.stats;

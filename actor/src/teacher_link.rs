@@ -236,6 +236,9 @@ async fn open(
     let channel = security
         .endpoint(endpoint)?
         .connect_timeout(Duration::from_secs(2))
+        .http2_keep_alive_interval(Duration::from_secs(5))
+        .keep_alive_timeout(Duration::from_secs(5))
+        .keep_alive_while_idle(true)
         .connect()
         .await?;
     let mut client = TeacherClient::with_interceptor(channel, security.client_auth())

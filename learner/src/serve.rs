@@ -89,11 +89,13 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
             Ok(stats) => stats,
             Err(PpoError::Untrainable(why)) => {
                 report::refused_batch(&why, batch.len());
+                server.times.dropped_untrainable += batch.len() as u64;
                 batch.clear();
                 continue;
             }
             Err(e) => return Err(e.into()),
         };
+        server.times.trained += batch.len() as u64;
         batch.clear();
         server.publish(&trainer)?;
         let dt = t.elapsed().as_secs_f64();
@@ -102,9 +104,14 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
         progress.update(&trainer, &stats, server.update_line())?;
         schedule.after_update(&trainer, &run_dir, &mut progress)?;
     }
-    if !batch.is_empty() {
+    let mut leftover = batch.len() as u64;
+    while server.receiver.recv_timeout(Duration::ZERO).is_some() {
+        leftover += 1;
+    }
+    server.times.dropped_shutdown = leftover;
+    if leftover > 0 {
         metrics::counter!("descrl_segments_dropped_total", "reason" => "shutdown")
-            .increment(batch.len() as u64);
+            .increment(leftover);
     }
     schedule.at_end(&trainer, &run_dir, &mut progress)?;
     let summary = progress.summary(
@@ -124,6 +131,13 @@ struct Times {
     wait_s: f64,
     learn_s: f64,
     dropped_stale: u64,
+    /// Segments in batches the updates trained on.
+    trained: u64,
+    /// Segments in batches the update refused (`PpoError::Untrainable`).
+    dropped_untrainable: u64,
+    /// Accepted segments no update took: the batch being filled and the queue at the
+    /// end.
+    dropped_shutdown: u64,
 }
 
 /// The learner's serving side: the registry of actors, the receiving end of the one
@@ -304,6 +318,9 @@ impl Server {
             "segments_rejected_invalid": ingest.invalid.load(Ordering::Relaxed),
             "segments_rejected_stale": ingest.stale.load(Ordering::Relaxed),
             "segments_dropped_stale_in_queue": self.times.dropped_stale,
+            "segments_trained": self.times.trained,
+            "segments_dropped_untrainable": self.times.dropped_untrainable,
+            "segments_dropped_at_shutdown": self.times.dropped_shutdown,
             "max_rss_bytes": max_rss_bytes(),
         })
     }

@@ -38,6 +38,11 @@ pub async fn connect(
         .map_err(|e| err(e.to_string()))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
+        // A link that went dead is noticed in ~10 s (the stream fails, the actor
+        // reconnects and registers again), not after TCP's minutes of retries.
+        .http2_keep_alive_interval(Duration::from_secs(5))
+        .keep_alive_timeout(Duration::from_secs(5))
+        .keep_alive_while_idle(true)
         .initial_stream_window_size(limits.window_bytes)
         .initial_connection_window_size(limits.window_bytes)
         .connect()
