@@ -216,3 +216,44 @@ async fn labels_describe_and_refusals() {
     assert_eq!(a.description, b.description);
     server.abort();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_host_holds_at_most_max_streams_per_host_label_streams() {
+    use descrl_teacher::service::grpc::MAX_STREAMS_PER_HOST;
+    let dir = tempfile::tempdir().expect("tempdir");
+    trained_generator(dir.path());
+    let (endpoint, server) = serve(dir.path().to_path_buf()).await;
+    let mut client = TeacherClient::connect(endpoint).await.expect("connects");
+    let mut open = Vec::new();
+    for _ in 0..MAX_STREAMS_PER_HOST {
+        let (tx, rx) = tokio::sync::mpsc::channel::<LabelRequest>(1);
+        let resp = client
+            .label(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .expect("a stream within the cap opens");
+        open.push((tx, resp));
+    }
+    let (_tx, rx) = tokio::sync::mpsc::channel::<LabelRequest>(1);
+    let e = client
+        .label(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .expect_err("one past the cap");
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e}");
+    // A stream that ends gives its place back.
+    drop(open.pop());
+    let mut reopened = false;
+    for _ in 0..100 {
+        let (tx, rx) = tokio::sync::mpsc::channel::<LabelRequest>(1);
+        if let Ok(r) = client
+            .label(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+        {
+            open.push((tx, r));
+            reopened = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(reopened, "the freed place was not given back");
+    server.abort();
+}

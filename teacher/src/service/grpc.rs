@@ -4,7 +4,9 @@
 //! answered `ok = false` with the reason (`Label`) or `INVALID_ARGUMENT` (`Describe`);
 //! the stream and the service go on.
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::net::IpAddr;
+use std::sync::{Arc, Mutex};
 
 use descrl_model::decoding::DecodeStrategy;
 use descrl_proto::v1::teacher_server::Teacher;
@@ -19,16 +21,62 @@ use super::window;
 
 /// Requests of one `Label` stream in the batcher at once, at most.
 const IN_FLIGHT_PER_STREAM: usize = 256;
+/// `Label` streams one host may hold open at once: with [`IN_FLIGHT_PER_STREAM`],
+/// what one host can have in the batcher is bounded.
+pub const MAX_STREAMS_PER_HOST: usize = 16;
 /// Soft targets per token, at most.
 const MAX_SOFT_TOP_K: u32 = 64;
 
 pub struct TeacherService {
     batcher: Batcher,
+    streams: Arc<Mutex<HashMap<IpAddr, usize>>>,
 }
 
 impl TeacherService {
     pub fn new(batcher: Batcher) -> TeacherService {
-        TeacherService { batcher }
+        TeacherService {
+            batcher,
+            streams: Arc::default(),
+        }
+    }
+
+    /// Counts a `Label` stream of `peer` until the guard drops; refused past
+    /// [`MAX_STREAMS_PER_HOST`].
+    fn open_stream(&self, peer: Option<IpAddr>) -> Result<Option<HostStream>, Status> {
+        let Some(ip) = peer else {
+            return Ok(None);
+        };
+        let mut m = self.streams.lock().unwrap_or_else(|p| p.into_inner());
+        let n = m.entry(ip).or_insert(0);
+        if *n >= MAX_STREAMS_PER_HOST {
+            refuse("too_many_streams");
+            return Err(Status::resource_exhausted(format!(
+                "{ip} holds {MAX_STREAMS_PER_HOST} Label streams open already (the most one host may)"
+            )));
+        }
+        *n += 1;
+        Ok(Some(HostStream {
+            streams: self.streams.clone(),
+            ip,
+        }))
+    }
+}
+
+/// One open `Label` stream of a host.
+struct HostStream {
+    streams: Arc<Mutex<HashMap<IpAddr, usize>>>,
+    ip: IpAddr,
+}
+
+impl Drop for HostStream {
+    fn drop(&mut self) {
+        let mut m = self.streams.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = m.get_mut(&self.ip) {
+            *n -= 1;
+            if *n == 0 {
+                m.remove(&self.ip);
+            }
+        }
     }
 }
 
@@ -103,11 +151,13 @@ impl Teacher for TeacherService {
         &self,
         request: Request<Streaming<LabelRequest>>,
     ) -> Result<Response<Self::LabelStream>, Status> {
+        let host = self.open_stream(request.remote_addr().map(|a| a.ip()))?;
         let mut requests = request.into_inner();
         let (tx, rx) = mpsc::channel(IN_FLIGHT_PER_STREAM);
         let batcher = self.batcher.clone();
         let slots = Arc::new(Semaphore::new(IN_FLIGHT_PER_STREAM));
         tokio::spawn(async move {
+            let _host = host;
             while let Some(next) = requests.next().await {
                 let req = match next {
                     Ok(r) => r,
