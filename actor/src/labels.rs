@@ -42,6 +42,13 @@ pub struct LabelStats {
     pub timed_out: u64,
     /// Answers for segments already shipped.
     pub late: u64,
+    /// Sent, and still unanswered when the session with the learner ended (the
+    /// requests are forgotten with it).
+    pub reset: u64,
+    /// Segments that were waiting for labels when the session ended: never shipped
+    /// (they carry the old registration's id), counted
+    /// (`descrl_actor_segments_dropped_total{reason="reconnect"}`).
+    pub segments_dropped: u64,
     /// Seconds each segment waited for its labels after its last step.
     pub waits: Vec<f64>,
 }
@@ -286,6 +293,19 @@ impl Labeler {
     /// id is gone), windows start afresh.
     pub fn reset(&mut self, actor_id: u64) {
         self.actor_id = actor_id;
+        let (lost, dropped) = (self.in_flight.len() as u64, self.finished.len() as u64);
+        if lost + dropped > 0 {
+            self.stats.reset += lost;
+            self.stats.segments_dropped += dropped;
+            metrics::counter!("descrl_actor_labels_total", "outcome" => "reset").increment(lost);
+            metrics::counter!("descrl_actor_segments_dropped_total", "reason" => "reconnect")
+                .increment(dropped);
+            tracing::warn!(
+                requests = lost,
+                segments = dropped,
+                "a new session: label requests in flight forgotten, segments waiting for labels dropped"
+            );
+        }
         self.in_flight.clear();
         self.slots.clear();
         self.finished.clear();

@@ -356,8 +356,8 @@ impl Actor {
             let s = &l.stats;
             let (p50, p99) = s.wait_percentiles_ms();
             eprintln!(
-                "descrl-actor {name}: labels requested {} labelled {} failed {} unavailable {} busy {} timed_out {} late {}; segment wait for labels p50 {p50:.1} ms p99 {p99:.1} ms over {} segments",
-                s.requested, s.labelled, s.failed, s.unavailable, s.busy, s.timed_out, s.late, s.waits.len()
+                "descrl-actor {name}: labels requested {} labelled {} failed {} unavailable {} busy {} timed_out {} late {} reset {}; segments dropped unsent at a reconnect {}; segment wait for labels p50 {p50:.1} ms p99 {p99:.1} ms over {} segments",
+                s.requested, s.labelled, s.failed, s.unavailable, s.busy, s.timed_out, s.late, s.reset, s.segments_dropped, s.waits.len()
             );
         }
     }

@@ -508,9 +508,19 @@ fn registrations_past_the_cap_and_streams_past_the_per_actor_cap_are_refused() {
                 .await
         })
     };
-    let mut held: Vec<_> = (0..4).map(|_| open(&creds).expect("opens")).collect();
-    let e = open(&creds).unwrap_err();
-    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e}");
+    // 1,000 streams asked for: 4 open, 996 refused, each RESOURCE_EXHAUSTED.
+    let mut held = Vec::new();
+    let mut refused = 0;
+    for _ in 0..1000 {
+        match open(&creds) {
+            Ok(s) => held.push(s),
+            Err(e) => {
+                assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e}");
+                refused += 1;
+            }
+        }
+    }
+    assert_eq!((held.len(), refused), (4, 996));
     drop(held.pop());
     assert!(
         wait_for(|| open(&creds).is_ok()),
