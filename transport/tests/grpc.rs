@@ -538,3 +538,38 @@ fn wait_for(mut f: impl FnMut() -> bool) -> bool {
     }
     false
 }
+
+#[test]
+fn a_big_message_where_a_small_one_belongs_is_refused_and_the_learner_serves_on() {
+    let l = learner(GrpcLimits::default());
+    let (big, after) = l.rt.block_on(async {
+        let mut c = grpc::connect(&url(l.addr), GrpcLimits::default(), &Credentials::default())
+            .await
+            .expect("connects");
+        // 1 MiB in Register (its body limit is 64 KiB; segments may be 256 MiB).
+        let big = c
+            .register(RegisterRequest {
+                protocol_version: PROTOCOL_VERSION,
+                actor_name: "x".repeat(1 << 20),
+                num_envs: 2,
+                ..Default::default()
+            })
+            .await;
+        let mut c = grpc::connect(&url(l.addr), GrpcLimits::default(), &Credentials::default())
+            .await
+            .expect("connects again");
+        let after = c
+            .register(RegisterRequest {
+                protocol_version: PROTOCOL_VERSION,
+                num_envs: 2,
+                ..Default::default()
+            })
+            .await;
+        (big, after)
+    });
+    let e = big.expect_err("refused");
+    // Refused by the body limit, before the registry's name check could run.
+    assert_ne!(e.code(), tonic::Code::InvalidArgument, "{e}");
+    assert!(e.message().contains("length limit"), "{e}");
+    assert!(after.is_ok(), "{after:?}");
+}

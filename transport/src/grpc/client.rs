@@ -152,7 +152,10 @@ impl GrpcWeightSubscriber {
         actor_id: u64,
         have_version: u64,
     ) -> Result<Self, TransportError> {
-        let mut client = runtime.block_on(connect(endpoint, limits, creds))?;
+        // A weight chunk is not a segment: its stream takes chunk-sized messages only.
+        let mut client = runtime
+            .block_on(connect(endpoint, limits, creds))?
+            .max_decoding_message_size(limits.weight_chunk_bytes + (64 << 10));
         let (tx, rx) = flume::unbounded();
         runtime.spawn(async move {
             let req = WatchRequest {

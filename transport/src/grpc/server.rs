@@ -95,6 +95,50 @@ impl LearnerService {
     }
 }
 
+/// Largest request body of the learner's small methods (`Register`, `Health`,
+/// `WatchWeights`): a peer cannot make the learner read a big message where a small
+/// one belongs. `PushSegments` keeps [`GrpcLimits::max_message_bytes`].
+pub const SMALL_REQUEST_BYTES: usize = 64 << 10;
+
+/// Limits the request body of every method but `PushSegments` to `small` bytes
+/// before tonic decodes it (tonic's own limit is one per service).
+#[derive(Clone)]
+struct PerMethodLimit<S> {
+    inner: S,
+    small: usize,
+}
+
+type HttpRequest = tonic::codegen::http::Request<tonic::body::Body>;
+
+impl<S: tonic::codegen::Service<HttpRequest>> tonic::codegen::Service<HttpRequest>
+    for PerMethodLimit<S>
+{
+    type Response = S::Response;
+    type Error = S::Error;
+    type Future = S::Future;
+
+    fn poll_ready(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: HttpRequest) -> Self::Future {
+        let small = self.small;
+        let req = if req.uri().path().ends_with("/PushSegments") {
+            req
+        } else {
+            req.map(|b| tonic::body::Body::new(http_body_util::Limited::new(b, small)))
+        };
+        self.inner.call(req)
+    }
+}
+
+impl<S: tonic::server::NamedService> tonic::server::NamedService for PerMethodLimit<S> {
+    const NAME: &'static str = S::NAME;
+}
+
 /// Serves the service on `listener` until `shutdown` resolves, with TLS and the
 /// token check as `security` says (see `descrl_security`). Message size limits and
 /// HTTP/2 windows come from [`GrpcLimits`]: raised on purpose for big segments.
@@ -108,8 +152,13 @@ pub async fn serve(
     let svc = LearnerServer::new(service)
         .max_decoding_message_size(limits.max_message_bytes)
         .max_encoding_message_size(limits.max_message_bytes);
-    let svc =
-        tonic::service::interceptor::InterceptedService::new(svc, security.server_auth("learner"));
+    let svc = PerMethodLimit {
+        inner: tonic::service::interceptor::InterceptedService::new(
+            svc,
+            security.server_auth("learner"),
+        ),
+        small: SMALL_REQUEST_BYTES,
+    };
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     security
         .server_builder()
