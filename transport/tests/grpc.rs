@@ -573,3 +573,34 @@ fn a_big_message_where_a_small_one_belongs_is_refused_and_the_learner_serves_on(
     assert!(e.message().contains("length limit"), "{e}");
     assert!(after.is_ok(), "{after:?}");
 }
+
+#[test]
+fn a_register_whose_request_never_completes_times_out_and_the_learner_serves_on() {
+    let l = learner(GrpcLimits::default());
+    let (slow, took) = l.rt.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(url(l.addr))
+            .unwrap()
+            .connect()
+            .await
+            .expect("connects");
+        let mut grpc = tonic::client::Grpc::new(channel);
+        grpc.ready().await.expect("ready");
+        // The request's body stays open and never carries a message.
+        let (_keep, rx) = tokio::sync::mpsc::channel::<RegisterRequest>(1);
+        let t = std::time::Instant::now();
+        let slow = grpc
+            .client_streaming::<_, RegisterRequest, RegisterResponse, _>(
+                tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(rx)),
+                "/descrl.v1.Learner/Register".parse().unwrap(),
+                tonic_prost::ProstCodec::default(),
+            )
+            .await
+            .map(|_| ());
+        (slow, t.elapsed())
+    });
+    let after = register(&l, PROTOCOL_VERSION).map(|_| ());
+    let e = slow.expect_err("timed out");
+    assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "{e}");
+    assert!(took >= grpc::UNARY_TIMEOUT, "{took:?}");
+    assert!(after.is_ok(), "{after:?}");
+}

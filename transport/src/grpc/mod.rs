@@ -10,7 +10,9 @@ mod client;
 mod server;
 
 pub use client::{connect, GrpcSegmentSender, GrpcWeightSubscriber};
-pub use server::{serve, spawn, LearnerService, WeightBroadcast};
+pub use server::{
+    serve, spawn, LearnerService, WeightBroadcast, SMALL_REQUEST_BYTES, UNARY_TIMEOUT,
+};
 
 use descrl_security::{ClientAuth, Security, SecurityError};
 

@@ -100,8 +100,14 @@ impl LearnerService {
 /// one belongs. `PushSegments` keeps [`GrpcLimits::max_message_bytes`].
 pub const SMALL_REQUEST_BYTES: usize = 64 << 10;
 
+/// Longest a `Register` or `Health` call may take (a peer that sends its request
+/// slowly holds a stream no longer than this).
+pub const UNARY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
 /// Limits the request body of every method but `PushSegments` to `small` bytes
-/// before tonic decodes it (tonic's own limit is one per service).
+/// before tonic decodes it (tonic's own limit is one per service), and gives the
+/// unary methods [`UNARY_TIMEOUT`] (`DEADLINE_EXCEEDED`; a server-wide timeout would
+/// cut the long streams).
 #[derive(Clone)]
 struct PerMethodLimit<S> {
     inner: S,
@@ -109,13 +115,16 @@ struct PerMethodLimit<S> {
 }
 
 type HttpRequest = tonic::codegen::http::Request<tonic::body::Body>;
+type HttpResponse = tonic::codegen::http::Response<tonic::body::Body>;
 
-impl<S: tonic::codegen::Service<HttpRequest>> tonic::codegen::Service<HttpRequest>
-    for PerMethodLimit<S>
+impl<S> tonic::codegen::Service<HttpRequest> for PerMethodLimit<S>
+where
+    S: tonic::codegen::Service<HttpRequest, Response = HttpResponse>,
+    S::Future: Send + 'static,
 {
-    type Response = S::Response;
+    type Response = HttpResponse;
     type Error = S::Error;
-    type Future = S::Future;
+    type Future = tonic::codegen::BoxFuture<HttpResponse, S::Error>;
 
     fn poll_ready(
         &mut self,
@@ -126,12 +135,31 @@ impl<S: tonic::codegen::Service<HttpRequest>> tonic::codegen::Service<HttpReques
 
     fn call(&mut self, req: HttpRequest) -> Self::Future {
         let small = self.small;
-        let req = if req.uri().path().ends_with("/PushSegments") {
+        let path = req.uri().path().to_string();
+        let req = if path.ends_with("/PushSegments") {
             req
         } else {
             req.map(|b| tonic::body::Body::new(http_body_util::Limited::new(b, small)))
         };
-        self.inner.call(req)
+        let fut = self.inner.call(req);
+        if path.ends_with("/Register") || path.ends_with("/Health") {
+            Box::pin(async move {
+                match tokio::time::timeout(UNARY_TIMEOUT, fut).await {
+                    Ok(r) => r,
+                    Err(_) => {
+                        metrics::counter!("descrl_auth_refused_total", "service" => "learner", "reason" => "timeout")
+                            .increment(1);
+                        Ok(Status::deadline_exceeded(format!(
+                            "{path}: no whole request within {} s",
+                            UNARY_TIMEOUT.as_secs()
+                        ))
+                        .into_http())
+                    }
+                }
+            })
+        } else {
+            Box::pin(fut)
+        }
     }
 }
 
@@ -152,13 +180,13 @@ pub async fn serve(
     let svc = LearnerServer::new(service)
         .max_decoding_message_size(limits.max_message_bytes)
         .max_encoding_message_size(limits.max_message_bytes);
-    let svc = PerMethodLimit {
-        inner: tonic::service::interceptor::InterceptedService::new(
-            svc,
-            security.server_auth("learner"),
-        ),
-        small: SMALL_REQUEST_BYTES,
-    };
+    let svc = tonic::service::interceptor::InterceptedService::new(
+        PerMethodLimit {
+            inner: svc,
+            small: SMALL_REQUEST_BYTES,
+        },
+        security.server_auth("learner"),
+    );
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     security
         .server_builder()
