@@ -206,7 +206,15 @@ impl Server {
             registry.clone(),
             ingest.clone(),
             broadcast.clone(),
-            GrpcLimits::default(),
+            GrpcLimits {
+                max_concurrent_streams: config.learner.grpc_max_streams_per_connection,
+                keepalive: std::time::Duration::from_secs_f64(config.learner.grpc_keepalive_s),
+                small_request_bytes: config.learner.grpc_small_request_bytes,
+                unary_timeout: std::time::Duration::from_secs_f64(
+                    config.learner.grpc_unary_timeout_s,
+                ),
+                ..GrpcLimits::default()
+            },
         );
         let updates = service.updates();
         updates.store(trainer.counters.updates, Ordering::Relaxed);

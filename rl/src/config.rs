@@ -264,6 +264,15 @@ pub struct LearnerSection {
     /// gRPC streams (PushSegments + WatchWeights) one registered actor may hold open
     /// at once (an actor uses 2).
     pub max_streams_per_actor: usize,
+    /// HTTP/2 streams one connection may open at once.
+    pub grpc_max_streams_per_connection: u32,
+    /// Largest request of `Register`, `Health` and `WatchWeights`, bytes (segments:
+    /// 256 MiB).
+    pub grpc_small_request_bytes: usize,
+    /// Longest a `Register` or `Health` request may take to arrive, seconds.
+    pub grpc_unary_timeout_s: f64,
+    /// HTTP/2 keep-alive: ping interval and the wait for its answer, seconds.
+    pub grpc_keepalive_s: f64,
 }
 
 /// Periodic evaluation (navigation tasks).
@@ -485,6 +494,10 @@ impl Default for LearnerSection {
             max_actors: 64,
             actor_expiry_s: 300.0,
             max_streams_per_actor: 4,
+            grpc_max_streams_per_connection: 16,
+            grpc_small_request_bytes: 64 << 10,
+            grpc_unary_timeout_s: 10.0,
+            grpc_keepalive_s: 20.0,
         }
     }
 }
@@ -706,6 +719,28 @@ impl RunConfig {
                 "learner.actor_expiry_s",
                 l.actor_expiry_s,
                 "must be a finite number of seconds > 0",
+            ));
+        }
+        for (field, v) in [
+            ("learner.grpc_unary_timeout_s", l.grpc_unary_timeout_s),
+            ("learner.grpc_keepalive_s", l.grpc_keepalive_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(field, v, "must be a finite number of seconds > 0"));
+            }
+        }
+        if l.grpc_max_streams_per_connection < 2 {
+            return Err(bad(
+                "learner.grpc_max_streams_per_connection",
+                l.grpc_max_streams_per_connection,
+                "must be >= 2",
+            ));
+        }
+        if l.grpc_small_request_bytes < 1024 {
+            return Err(bad(
+                "learner.grpc_small_request_bytes",
+                l.grpc_small_request_bytes,
+                "must be >= 1024 (a Register request is up to ~1 KiB)",
             ));
         }
         if l.max_streams_per_actor < 2 {
@@ -1041,6 +1076,14 @@ mod tests {
         for (text, field) in [
             ("[ppo]\ngamma = 1.5\n", "ppo.gamma"),
             ("[learner]\nmax_actors = 0\n", "learner.max_actors"),
+            (
+                "[learner]\ngrpc_unary_timeout_s = 0.0\n",
+                "learner.grpc_unary_timeout_s",
+            ),
+            (
+                "[learner]\ngrpc_small_request_bytes = 10\n",
+                "learner.grpc_small_request_bytes",
+            ),
             ("[learner]\nactor_expiry_s = -1.0\n", "learner.actor_expiry_s"),
             (
                 "[learner]\nmax_streams_per_actor = 1\n",

@@ -103,6 +103,12 @@ struct ServeArgs {
     addr: std::net::SocketAddr,
     #[command(flatten)]
     security: descrl_security::SecurityArgs,
+    /// `Label` streams one host may hold open at once (each holds up to 256 requests).
+    #[arg(long, default_value_t = descrl_teacher::service::grpc::MAX_STREAMS_PER_HOST)]
+    max_streams_per_host: usize,
+    /// HTTP/2 streams one connection may open at once.
+    #[arg(long, default_value_t = 64)]
+    max_streams_per_connection: u32,
     /// Also serve label requests over iceoryx2 under this prefix, for actors on this
     /// host (`--teacher shm://PREFIX`).
     #[arg(long)]
@@ -209,6 +215,10 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     };
     let security = descrl_security::Security::from_args(&a.security)?;
     security.check_bind("descrl-teacher", a.addr)?;
+    anyhow::ensure!(
+        a.max_streams_per_host >= 1 && a.max_streams_per_connection >= 1,
+        "--max-streams-per-host and --max-streams-per-connection must be >= 1"
+    );
     let builder = security.server_builder()?;
     let auth = security.server_auth("teacher");
     let served = runtime.block_on(async move {
@@ -232,13 +242,15 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
             }
             eprintln!("descrl-teacher: stopping");
         };
-        let svc = descrl_proto::v1::teacher_server::TeacherServer::new(TeacherService::new(batcher))
+        let svc = descrl_proto::v1::teacher_server::TeacherServer::new(
+            TeacherService::new(batcher).with_max_streams_per_host(a.max_streams_per_host),
+        )
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20);
         // Streams per connection bounded, and a peer that stops answering pings is
         // dropped (its requests' slots come back).
         let mut builder = builder
-            .max_concurrent_streams(Some(64))
+            .max_concurrent_streams(Some(a.max_streams_per_connection))
             .http2_keepalive_interval(Some(std::time::Duration::from_secs(20)))
             .http2_keepalive_timeout(Some(std::time::Duration::from_secs(20)))
             .tcp_keepalive(Some(std::time::Duration::from_secs(60)));

@@ -468,14 +468,14 @@ fn plaintext_off_loopback_is_refused_at_bind() {
 fn registrations_past_the_cap_and_streams_past_the_per_actor_cap_are_refused() {
     let l = learner(GrpcLimits::default());
     let first = register(&l, PROTOCOL_VERSION).expect("registers");
-    // 1,000 registrations on one connection: 64 in all fit (the default cap), the
+    // 10,000 registrations on one connection: 64 in all fit (the default cap), the
     // rest are RESOURCE_EXHAUSTED, and the first actor still works.
     let codes = l.rt.block_on(async {
         let mut c = grpc::connect(&url(l.addr), GrpcLimits::default(), &Credentials::default())
             .await
             .expect("connects");
         let mut codes = Vec::new();
-        for _ in 0..1000 {
+        for _ in 0..10_000 {
             let r = c
                 .register(RegisterRequest {
                     protocol_version: PROTOCOL_VERSION,
@@ -546,11 +546,12 @@ fn a_big_message_where_a_small_one_belongs_is_refused_and_the_learner_serves_on(
         let mut c = grpc::connect(&url(l.addr), GrpcLimits::default(), &Credentials::default())
             .await
             .expect("connects");
-        // 1 MiB in Register (its body limit is 64 KiB; segments may be 256 MiB).
+        // A 100 MB name in Register (its body limit is 64 KiB; segments may be
+        // 256 MiB).
         let big = c
             .register(RegisterRequest {
                 protocol_version: PROTOCOL_VERSION,
-                actor_name: "x".repeat(1 << 20),
+                actor_name: "x".repeat(100_000_000),
                 num_envs: 2,
                 ..Default::default()
             })

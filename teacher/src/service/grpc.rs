@@ -21,8 +21,8 @@ use super::window;
 
 /// Requests of one `Label` stream in the batcher at once, at most.
 const IN_FLIGHT_PER_STREAM: usize = 256;
-/// `Label` streams one host may hold open at once: with [`IN_FLIGHT_PER_STREAM`],
-/// what one host can have in the batcher is bounded.
+/// `Label` streams one host may hold open at once by default (`--max-streams-per-host`):
+/// with [`IN_FLIGHT_PER_STREAM`], what one host can have in the batcher is bounded.
 pub const MAX_STREAMS_PER_HOST: usize = 16;
 /// Soft targets per token, at most.
 const MAX_SOFT_TOP_K: u32 = 64;
@@ -30,6 +30,7 @@ const MAX_SOFT_TOP_K: u32 = 64;
 pub struct TeacherService {
     batcher: Batcher,
     streams: Arc<Mutex<HashMap<IpAddr, usize>>>,
+    max_streams_per_host: usize,
 }
 
 impl TeacherService {
@@ -37,7 +38,14 @@ impl TeacherService {
         TeacherService {
             batcher,
             streams: Arc::default(),
+            max_streams_per_host: MAX_STREAMS_PER_HOST,
         }
+    }
+
+    /// The same, with another cap on a host's `Label` streams.
+    pub fn with_max_streams_per_host(mut self, n: usize) -> TeacherService {
+        self.max_streams_per_host = n;
+        self
     }
 
     /// Counts a `Label` stream of `peer` until the guard drops; refused past
@@ -48,10 +56,11 @@ impl TeacherService {
         };
         let mut m = self.streams.lock().unwrap_or_else(|p| p.into_inner());
         let n = m.entry(ip).or_insert(0);
-        if *n >= MAX_STREAMS_PER_HOST {
+        let max = self.max_streams_per_host;
+        if *n >= max {
             refuse("too_many_streams");
             return Err(Status::resource_exhausted(format!(
-                "{ip} holds {MAX_STREAMS_PER_HOST} Label streams open already (the most one host may)"
+                "{ip} holds {max} Label streams open already (the most one host may: --max-streams-per-host)"
             )));
         }
         *n += 1;

@@ -67,6 +67,11 @@ pub struct GrpcLimits {
     /// HTTP/2 keep-alive ping interval and the wait for its answer: a peer that
     /// stops answering is dropped and its streams end.
     pub keepalive: std::time::Duration,
+    /// Largest request body of the small methods (`Register`, `Health`,
+    /// `WatchWeights`; the server's side).
+    pub small_request_bytes: usize,
+    /// Longest a `Register` or `Health` call may take to arrive (the server's side).
+    pub unary_timeout: std::time::Duration,
 }
 
 impl Default for GrpcLimits {
@@ -78,6 +83,8 @@ impl Default for GrpcLimits {
             max_frame_bytes: (1 << 24) - 1,
             max_concurrent_streams: 16,
             keepalive: std::time::Duration::from_secs(20),
+            small_request_bytes: SMALL_REQUEST_BYTES,
+            unary_timeout: UNARY_TIMEOUT,
         }
     }
 }

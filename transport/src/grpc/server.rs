@@ -95,23 +95,24 @@ impl LearnerService {
     }
 }
 
-/// Largest request body of the learner's small methods (`Register`, `Health`,
+/// Default largest request body of the learner's small methods (`Register`, `Health`,
 /// `WatchWeights`): a peer cannot make the learner read a big message where a small
 /// one belongs. `PushSegments` keeps [`GrpcLimits::max_message_bytes`].
 pub const SMALL_REQUEST_BYTES: usize = 64 << 10;
 
-/// Longest a `Register` or `Health` call may take (a peer that sends its request
+/// Default longest a `Register` or `Health` call may take (a peer that sends its request
 /// slowly holds a stream no longer than this).
 pub const UNARY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Limits the request body of every method but `PushSegments` to `small` bytes
 /// before tonic decodes it (tonic's own limit is one per service), and gives the
-/// unary methods [`UNARY_TIMEOUT`] (`DEADLINE_EXCEEDED`; a server-wide timeout would
-/// cut the long streams).
+/// unary methods `timeout` (`DEADLINE_EXCEEDED`; a server-wide timeout would cut the
+/// long streams).
 #[derive(Clone)]
 struct PerMethodLimit<S> {
     inner: S,
     small: usize,
+    timeout: std::time::Duration,
 }
 
 type HttpRequest = tonic::codegen::http::Request<tonic::body::Body>;
@@ -142,16 +143,17 @@ where
             req.map(|b| tonic::body::Body::new(http_body_util::Limited::new(b, small)))
         };
         let fut = self.inner.call(req);
+        let timeout = self.timeout;
         if path.ends_with("/Register") || path.ends_with("/Health") {
             Box::pin(async move {
-                match tokio::time::timeout(UNARY_TIMEOUT, fut).await {
+                match tokio::time::timeout(timeout, fut).await {
                     Ok(r) => r,
                     Err(_) => {
                         metrics::counter!("descrl_auth_refused_total", "service" => "learner", "reason" => "timeout")
                             .increment(1);
                         Ok(Status::deadline_exceeded(format!(
-                            "{path}: no whole request within {} s",
-                            UNARY_TIMEOUT.as_secs()
+                            "{path}: no whole request within {:.1} s",
+                            timeout.as_secs_f64()
                         ))
                         .into_http())
                     }
@@ -183,7 +185,8 @@ pub async fn serve(
     let svc = tonic::service::interceptor::InterceptedService::new(
         PerMethodLimit {
             inner: svc,
-            small: SMALL_REQUEST_BYTES,
+            small: limits.small_request_bytes,
+            timeout: limits.unary_timeout,
         },
         security.server_auth("learner"),
     );
