@@ -9,16 +9,7 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 here="$root/deploy/k8s"
-cache="${DESCRL_CACHE:-$HOME/.cache/descrl}"
-pin="kubernetes-validate==1.37.0"
-venv="$cache/k8s-validate-$(echo "$pin" | sha256sum | cut -c1-12)"
-if [[ ! -f "$venv/.complete" ]]; then
-  rm -rf "$venv"
-  mkdir -p "$cache"
-  "${PYTHON:-python3}" -m venv "$venv" >&2
-  "$venv/bin/pip" install --quiet --disable-pip-version-check "$pin" >&2
-  touch "$venv/.complete"
-fi
+venv="$("$root/scripts/cached-venv.sh" k8s-validate "kubernetes-validate==1.37.0")"
 "$venv/bin/kubernetes-validate" --strict --quiet -k 1.30.0 \
   "$here/learner.yaml" "$here/teacher.yaml" "$here/actors.yaml"
 "$venv/bin/python" -c 'import sys, yaml; [list(yaml.safe_load_all(open(f))) for f in sys.argv[1:]]' \

@@ -127,15 +127,20 @@ pub fn wait_port(port: u16, timeout: Duration) -> bool {
     false
 }
 
-/// GET /metrics from a Prometheus endpoint.
+/// GET /metrics from a Prometheus endpoint on loopback.
 pub fn scrape(port: u16) -> String {
-    let Ok(mut s) = TcpStream::connect(("127.0.0.1", port)) else {
+    scrape_at(([127, 0, 0, 1], port).into())
+}
+
+/// GET /metrics from a Prometheus endpoint at `addr` (empty when unreachable).
+pub fn scrape_at(addr: std::net::SocketAddr) -> String {
+    let Ok(mut s) = TcpStream::connect_timeout(&addr, Duration::from_secs(2)) else {
         return String::new();
     };
     let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
     let _ = write!(
         s,
-        "GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+        "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
     );
     let mut body = String::new();
     let _ = s.read_to_string(&mut body);

@@ -8,13 +8,12 @@
 //! Needs root and iproute2 (`ip netns`), which CI has; the namespaces, links and the
 //! bridge are named after this process and removed at the end.
 
-use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use descrl_e2e::{bin, metric_value, repo_root, wait_until, Service};
+use descrl_e2e::{bin, metric_value, repo_root, scrape_at, wait_until, Service};
 
 /// The hosts, in address order: 10.77.0.1 is the learner, .2 the teacher, ...
 const HOSTS: [&str; 5] = ["learner", "teacher", "a0", "a1", "stranger"];
@@ -123,20 +122,6 @@ impl Drop for Net {
             .args(["link", "del", &self.bridge()])
             .status();
     }
-}
-
-fn scrape(addr: SocketAddr) -> String {
-    let Ok(mut s) = TcpStream::connect_timeout(&addr, Duration::from_secs(2)) else {
-        return String::new();
-    };
-    let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
-    let _ = write!(
-        s,
-        "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
-    );
-    let mut body = String::new();
-    let _ = s.read_to_string(&mut body);
-    body
 }
 
 fn wait_listening(addr: SocketAddr, s: &mut Service) {
@@ -267,7 +252,7 @@ impl Run<'_> {
     }
 
     fn metrics(&self) -> String {
-        scrape(
+        scrape_at(
             format!("{}:{}", self.net.addr(0), self.mport)
                 .parse()
                 .unwrap(),
@@ -439,10 +424,9 @@ fn across_namespaces_with_tls_it_trains_refuses_a_stranger_survives_a_cut_link_a
     let _ = learner.wait_timeout(Duration::from_secs(10));
     let mut learner = run.learner(&run_b, &["--resume"]);
     assert!(
-        learner.log_text().contains("resumed from")
-            || wait_until(Duration::from_secs(10), || learner
-                .log_text()
-                .contains("resumed from")),
+        wait_until(Duration::from_secs(10), || learner
+            .log_text()
+            .contains("resumed from")),
         "{}",
         learner.log_text()
     );

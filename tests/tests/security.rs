@@ -172,16 +172,14 @@ fn the_teacher_and_the_simulator_want_the_token_and_refuse_plaintext_off_loopbac
         ..Default::default()
     })
     .unwrap();
+    async fn channel(sec: &Security, port: u16) -> tonic::transport::Channel {
+        let endpoint = sec.endpoint(&format!("https://127.0.0.1:{port}")).unwrap();
+        endpoint.connect().await.unwrap()
+    }
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         for (sec, authed) in [(&with_token, true), (&without, false)] {
-            let ch = sec
-                .endpoint(&format!("https://127.0.0.1:{sp}"))
-                .unwrap()
-                .connect()
-                .await
-                .unwrap();
-            let got = SimulatorClient::with_interceptor(ch, sec.client_auth())
+            let got = SimulatorClient::with_interceptor(channel(sec, sp).await, sec.client_auth())
                 .get_spec(SpecRequest::default())
                 .await;
             match (authed, got) {
@@ -189,13 +187,7 @@ fn the_teacher_and_the_simulator_want_the_token_and_refuse_plaintext_off_loopbac
                 (false, Err(s)) => assert_eq!(s.code(), tonic::Code::Unauthenticated, "{s}"),
                 (a, r) => panic!("simulator, token {a}: {r:?}"),
             }
-            let ch = sec
-                .endpoint(&format!("https://127.0.0.1:{tp}"))
-                .unwrap()
-                .connect()
-                .await
-                .unwrap();
-            let got = TeacherClient::with_interceptor(ch, sec.client_auth())
+            let got = TeacherClient::with_interceptor(channel(sec, tp).await, sec.client_auth())
                 .describe(DescribeRequest::default())
                 .await;
             // An empty request is refused by the service itself once let in.

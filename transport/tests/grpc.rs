@@ -7,7 +7,8 @@ use std::time::Duration;
 use bytes::Bytes;
 use descrl_proto::v1::learner_client::LearnerClient;
 use descrl_proto::v1::{
-    AckCode, ConfigFormat, HealthRequest, RegisterRequest, RegisterResponse, WatchRequest,
+    Ack, AckCode, ConfigFormat, HealthRequest, RegisterRequest, RegisterResponse, Segment,
+    WatchRequest, WeightChunk,
 };
 use descrl_proto::PROTOCOL_VERSION;
 use descrl_security::{Security, SecurityArgs};
@@ -282,6 +283,37 @@ fn creds(args: &SecurityArgs) -> Credentials {
     Credentials::new(Security::from_args(args).expect("client security"))
 }
 
+/// Sends `seg` on a new `PushSegments` stream with `creds`; its ack.
+fn push_one(l: &Learner, endpoint: &str, creds: &Credentials, seg: Segment) -> Ack {
+    let mut tx =
+        GrpcSegmentSender::connect(l.rt.handle(), endpoint, GrpcLimits::default(), creds, 4)
+            .expect("stream opens");
+    tx.send(seg).expect("sent");
+    tx.recv_ack(Duration::from_secs(10))
+        .expect("ok")
+        .expect("ack")
+}
+
+/// `WatchWeights` for `actor_id` with `creds`: the stream, or why not.
+fn watch(
+    l: &Learner,
+    endpoint: &str,
+    creds: &Credentials,
+    actor_id: u64,
+) -> Result<tonic::Streaming<WeightChunk>, tonic::Status> {
+    l.rt.block_on(async {
+        let mut c = grpc::connect(endpoint, GrpcLimits::default(), creds)
+            .await
+            .expect("connects");
+        c.watch_weights(WatchRequest {
+            actor_id,
+            have_version: 0,
+        })
+        .await
+        .map(|r| r.into_inner())
+    })
+}
+
 #[test]
 fn over_tls_with_a_token_a_registered_actor_trains_and_everyone_else_is_refused() {
     let (dir, server, client) = secure_pair(false);
@@ -290,20 +322,8 @@ fn over_tls_with_a_token_a_registered_actor_trains_and_everyone_else_is_refused(
     let reg = register_as(&l, PROTOCOL_VERSION, &https(l.addr), &good).expect("registers");
     // The actor's session pushes and watches.
     let session = good.for_actor(&reg);
-    let mut tx = GrpcSegmentSender::connect(
-        l.rt.handle(),
-        &https(l.addr),
-        GrpcLimits::default(),
-        &session,
-        4,
-    )
-    .expect("stream opens");
-    tx.send(segment_for(&l.spec, reg.actor_id, 0).expect("fixture"))
-        .expect("sent");
-    let ack = tx
-        .recv_ack(Duration::from_secs(10))
-        .expect("ok")
-        .expect("ack");
+    let seg = segment_for(&l.spec, reg.actor_id, 0).expect("fixture");
+    let ack = push_one(&l, &https(l.addr), &session, seg);
     assert!(ack.accepted, "{ack:?}");
     assert_eq!(
         l.rx.recv_timeout(Duration::from_secs(5))
@@ -360,34 +380,14 @@ fn over_tls_with_a_token_a_registered_actor_trains_and_everyone_else_is_refused(
     // speak for the first (its weights, its segments), and no session is no stream.
     let other = register_as(&l, PROTOCOL_VERSION, &https(l.addr), &good).expect("registers");
     let thief = good.for_actor(&other);
-    let status = l.rt.block_on(async {
-        let mut c = grpc::connect(&https(l.addr), GrpcLimits::default(), &thief)
-            .await
-            .expect("connects");
-        c.watch_weights(WatchRequest {
-            actor_id: reg.actor_id,
-            have_version: 0,
-        })
-        .await
-        .unwrap_err()
-    });
+    let status = watch(&l, &https(l.addr), &thief, reg.actor_id).unwrap_err();
     assert_eq!(status.code(), tonic::Code::PermissionDenied, "{status}");
     let forged = Credentials {
         session: Some((reg.actor_id, other.session_key.clone())),
         ..good.clone()
     };
     for (who, c) in [("forged", forged), ("sessionless", good.clone())] {
-        let status = l.rt.block_on(async {
-            let mut c = grpc::connect(&https(l.addr), GrpcLimits::default(), &c)
-                .await
-                .expect("connects");
-            c.watch_weights(WatchRequest {
-                actor_id: reg.actor_id,
-                have_version: 0,
-            })
-            .await
-            .unwrap_err()
-        });
+        let status = watch(&l, &https(l.addr), &c, reg.actor_id).unwrap_err();
         assert_eq!(
             status.code(),
             tonic::Code::Unauthenticated,
@@ -395,20 +395,8 @@ fn over_tls_with_a_token_a_registered_actor_trains_and_everyone_else_is_refused(
         );
     }
     // A segment of the first actor on the second's stream is refused and not queued.
-    let mut tx2 = GrpcSegmentSender::connect(
-        l.rt.handle(),
-        &https(l.addr),
-        GrpcLimits::default(),
-        &thief,
-        4,
-    )
-    .expect("stream opens");
-    tx2.send(segment_for(&l.spec, reg.actor_id, 9).expect("fixture"))
-        .expect("sent");
-    let ack = tx2
-        .recv_ack(Duration::from_secs(10))
-        .expect("ok")
-        .expect("ack");
+    let seg = segment_for(&l.spec, reg.actor_id, 9).expect("fixture");
+    let ack = push_one(&l, &https(l.addr), &thief, seg);
     assert!(
         !ack.accepted && ack.reason.contains("another actor's"),
         "{ack:?}"
@@ -495,19 +483,7 @@ fn registrations_past_the_cap_and_streams_past_the_per_actor_cap_are_refused() {
     let creds = Credentials::default().for_actor(&first);
     // Streams per actor: 4 by default; the 5th is refused, and one that ends frees
     // its place.
-    let open = |c: &Credentials| {
-        l.rt.block_on(async {
-            let mut client = grpc::connect(&url(l.addr), GrpcLimits::default(), c)
-                .await
-                .expect("connects");
-            client
-                .watch_weights(WatchRequest {
-                    actor_id: first.actor_id,
-                    have_version: 0,
-                })
-                .await
-        })
-    };
+    let open = |c: &Credentials| watch(&l, &url(l.addr), c, first.actor_id);
     // 1,000 streams asked for: 4 open, 996 refused, each RESOURCE_EXHAUSTED.
     let mut held = Vec::new();
     let mut refused = 0;
