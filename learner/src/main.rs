@@ -13,6 +13,7 @@ mod experiment;
 mod metrics_export;
 mod plot;
 mod pretrain;
+mod probe;
 mod report;
 mod run_dir;
 mod schedule;
@@ -129,6 +130,14 @@ enum Command {
         #[command(flatten)]
         args: pretrain::PretrainArgs,
     },
+    /// Run a checkpoint's network (or a pretrain output's) on two segments of its
+    /// embedded env and write the second one's observations, start state, logits,
+    /// values and action probabilities (OUT/probe.safetensors) and what network it is
+    /// (OUT/model.json): the reference a reader outside Rust checks itself against.
+    Probe {
+        #[command(flatten)]
+        args: probe::ProbeArgs,
+    },
     /// One of the paper's tables as a file: train every row × seed with the real
     /// services, then report means with 95 % bootstrap intervals over seeds.
     Experiment {
@@ -146,7 +155,6 @@ enum Command {
         #[command(flatten)]
         args: bench::BenchArgs,
     },
-    /// Check a config file and print it with every default filled in.
     /// Write a self-signed CA, server and client certificates and a token for one run
     /// (tests and small clusters): give the learner and teacher `--tls-cert
     /// DIR/server.pem --tls-key DIR/server.key`, every client `--tls-ca DIR/ca.pem`,
@@ -165,9 +173,12 @@ enum Command {
         #[arg(long, default_value_t = 365)]
         days: u32,
     },
+    /// Check a config file and print it with every default filled in.
     CheckConfig {
+        /// The run config (TOML).
         #[arg(long)]
         config: PathBuf,
+        /// Overrides, `KEY=VALUE` with a TOML value (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         overrides: Vec<String>,
     },
@@ -224,6 +235,7 @@ fn main() {
         Command::Plot { args } => plot::command(&args),
         Command::Bench { args } => bench::command(&args),
         Command::Pretrain { args } => pretrain::command(&args),
+        Command::Probe { args } => probe::command(&args),
         Command::CheckConfig { config, overrides } => RunConfig::load(&config, &overrides)
             .map(|c| print!("{}", c.to_toml()))
             .with_context(|| format!("config {}", config.display())),

@@ -18,6 +18,9 @@
 //! its dotted name, so a Python reader sees the same names.
 
 use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::Context;
 
 use descrl_model::aux_heads::AuxTask;
 use descrl_model::memory::MemoryKind;
@@ -618,6 +621,65 @@ fn smt_over_segment(
     );
     out.hidden = Some(seq.narrow(0, t, m - 1).detach() * keep.to_kind(Kind::Float).unsqueeze(-1));
     Ok(out)
+}
+
+/// The file beside a checkpoint's weights that says what network they are for.
+pub const MODEL_JSON: &str = "model.json";
+/// `model.json`'s `format`.
+pub const MODEL_FORMAT: &str = "descrl-model/1";
+
+/// What a reader outside Rust needs to rebuild the network of `agent` (the run
+/// `config`'s) from its safetensors: the kind, the action count, the observation spec
+/// (the privileged fields are marked; the policy never reads them), the per-env state
+/// the forward pass starts from, and the resolved network config (`mlp`: input field,
+/// hidden widths, tanh; `policy`: the [`PolicyConfig`] with every preset filled in).
+pub fn model_json(config: &RunConfig, agent: &Agent) -> Result<serde_json::Value> {
+    let spec = crate::obs_spec(config);
+    let fields = |f: &[FieldSpec]| -> Vec<serde_json::Value> {
+        f.iter()
+            .map(|f| {
+                serde_json::json!({
+                    "name": f.name,
+                    "shape": f.shape,
+                    "dtype": f.dtype,
+                    "privileged": f.privileged,
+                })
+            })
+            .collect()
+    };
+    let mut out = serde_json::json!({
+        "format": MODEL_FORMAT,
+        "num_actions": agent.num_actions,
+        "obs_spec": fields(&spec.fields),
+        "state": fields(&agent.state_spec()),
+    });
+    match &agent.net {
+        Net::Mlp { input, .. } => {
+            out["kind"] = "mlp".into();
+            out["mlp"] = serde_json::json!({
+                "input": input,
+                "hidden": config.model.hidden,
+                "activation": "tanh",
+            });
+        }
+        Net::Nav(p) => {
+            out["kind"] = "policy".into();
+            out["policy"] = serde_json::to_value(&p.config).map_err(|e| AgentError::Config {
+                field: "model".into(),
+                reason: format!("cannot write the policy config as JSON: {e}"),
+            })?;
+        }
+    }
+    Ok(out)
+}
+
+/// Writes [`model_json`] to `dir/model.json` (through a temporary file and a rename).
+pub fn write_model_json(dir: &Path, config: &RunConfig, agent: &Agent) -> anyhow::Result<()> {
+    let json = serde_json::to_vec_pretty(&model_json(config, agent)?)?;
+    let path = dir.join(MODEL_JSON);
+    let tmp = dir.join(format!(".{MODEL_JSON}.tmp"));
+    std::fs::write(&tmp, json).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Linear layers with tanh between, orthogonal init (gain √2), last layer gain `head`.

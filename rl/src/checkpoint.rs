@@ -2,8 +2,10 @@
 //!
 //! A checkpoint is a directory `ckpt-<updates, 8 digits>/` under the run's
 //! `checkpoints/` holding `model.safetensors` (every variable by name),
-//! `optimizer.safetensors` (Adam's `m.<name>` / `v.<name>`) and `state.json`
-//! (counters, Adam's step, the run config as TOML, a CRC-32 of each file). It is
+//! `optimizer.safetensors` (Adam's `m.<name>` / `v.<name>`), `state.json`
+//! (counters, Adam's step, the run config as TOML, a CRC-32 of each file) and
+//! `model.json` (what network the weights are for, resolved: for readers outside Rust,
+//! e.g. the Python package's `descrl.checkpoint`). It is
 //! written under a temporary name, every file fsynced, then renamed into place and the
 //! parent fsynced: a crash leaves either the whole checkpoint or none. Loading checks
 //! the CRCs; a corrupt or unreadable checkpoint is refused with a message saying what
@@ -128,6 +130,15 @@ pub fn save(root: &Path, trainer: &Trainer, keep: usize) -> Result<PathBuf, Chec
     write_synced(&tmp.join(OPTIM), &optim)?;
     let json = serde_json::to_vec_pretty(&state).map_err(|e| io(&tmp.join(STATE), e))?;
     write_synced(&tmp.join(STATE), &json)?;
+    let described = crate::agent::model_json(&trainer.config, &trainer.agent)
+        .and_then(|v| {
+            serde_json::to_vec_pretty(&v).map_err(|e| crate::agent::AgentError::Config {
+                field: "model".into(),
+                reason: e.to_string(),
+            })
+        })
+        .map_err(|e| io(&tmp.join(crate::agent::MODEL_JSON), e))?;
+    write_synced(&tmp.join(crate::agent::MODEL_JSON), &described)?;
     sync_dir(&tmp)?;
     if fin.exists() {
         fs::remove_dir_all(&fin).map_err(|e| io(&fin, e))?;

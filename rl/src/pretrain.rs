@@ -317,6 +317,12 @@ pub fn save(out: &Path, agent: &Agent, mut report: PretrainReport) -> anyhow::Re
     let model = agent.weights_bytes()?;
     report.model_crc32 = crc32fast::hash(&model);
     write_synced(&out.join(MODEL), &model)?;
+    let config = RunConfig::from_toml(&report.config)?;
+    let described = crate::agent::model_json(&config, agent)?;
+    write_synced(
+        &out.join(crate::agent::MODEL_JSON),
+        serde_json::to_string_pretty(&described)?.as_bytes(),
+    )?;
     write_synced(
         &out.join(REPORT),
         serde_json::to_string_pretty(&report)?.as_bytes(),
