@@ -18,10 +18,7 @@ use std::time::{Duration, Instant};
 use descrl_proto::v1::{LabelRequest, LabelResponse, LabelSlots, Segment, WindowMode};
 use descrl_rl::config::{DescrlSection, Variant};
 use descrl_rl::rollout::StepHook;
-use descrl_sim::graph::Action;
 use descrl_sim::obs::{names, Buffer, ObsSpec};
-use descrl_sim::oracle::lookahead;
-use descrl_sim::render::ViewMut;
 use descrl_sim::vec_env::BatchEnv;
 use descrl_transport::tensor::{from_f32, from_i64, from_u8, observation_window, to_f32, to_i64};
 
@@ -482,14 +479,23 @@ impl Labeler {
                 self.rings[env].copy_into(&mut frames);
                 WindowMode::Past
             }
-            Variant::Future => {
-                self.future_into(env, vec, &mut frames, false)?;
-                WindowMode::Future
-            }
-            Variant::PastFuture => {
-                self.rings[env].copy_into(&mut frames);
-                self.future_into(env, vec, &mut frames, true)?;
-                WindowMode::PastFuture
+            Variant::Future | Variant::PastFuture => {
+                let past_too = self.variant == Variant::PastFuture;
+                if past_too {
+                    self.rings[env].copy_into(&mut frames);
+                }
+                // A remote server that went away mid-run fails this label only; the
+                // step that follows notices the fault and recovers its envs.
+                if let Err(why) = self.future_into(env, vec, &mut frames, past_too) {
+                    self.scratch = frames;
+                    self.fail(&format!("look-ahead: {why}"));
+                    return Ok(());
+                }
+                if past_too {
+                    WindowMode::PastFuture
+                } else {
+                    WindowMode::Future
+                }
             }
             Variant::None => return Ok(()),
         };
@@ -538,7 +544,8 @@ impl Labeler {
     }
 
     /// Appends V_t (unless `after_now`) and the next frames along the oracle's path,
-    /// k+1 frames in all (fewer when the path ends), with the oracle's actions.
+    /// k+1 frames in all (fewer when the path ends), with the oracle's actions: rendered
+    /// by the embedded env, or asked of the `Simulator` server behind a remote one.
     fn future_into(
         &self,
         env: usize,
@@ -546,42 +553,33 @@ impl Labeler {
         out: &mut Frames,
         after_now: bool,
     ) -> Result<(), String> {
-        let nav = vec
-            .nav_env(env)
-            .ok_or("descrl.variant future needs a navigation task")?;
-        let sensors = nav
-            .sensors()
-            .ok_or("descrl.variant future needs the camera sensors on")?;
-        let now = nav.state();
-        let path = lookahead(&nav.scene().graph, nav.distances(), now, self.k);
-        // (state, action taken there): now with the first move, then each state
-        // reached with the move after it; the last one STOP or the window's end.
-        let mut states = vec![now];
-        states.extend(path.iter().map(|(_, s)| *s));
-        let mut actions: Vec<i64> = path.iter().map(|(a, _)| *a as i64).collect();
-        actions.push(Action::Stop as i64);
-        let px = self.fields.resolution * self.fields.resolution;
-        let skip = usize::from(after_now);
-        for (s, a) in states.iter().zip(&actions).take(self.k + 1).skip(skip) {
-            let (r0, d0, s0) = (out.rgb.len(), out.depth.len(), out.semantic.len());
-            out.rgb.resize(r0 + px * 3, 0);
-            out.depth.resize(d0 + px, 0.0);
-            out.semantic.resize(s0 + px, 0);
-            sensors
-                .view(
-                    nav.scene(),
-                    *s,
-                    ViewMut {
-                        rgb: Some(&mut out.rgb[r0..]),
-                        depth: Some(&mut out.depth[d0..]),
-                        semantic: Some(&mut out.semantic[s0..]),
-                    },
-                )
-                .map_err(|e| e.to_string())?;
-            out.actions.push(*a);
+        let l = vec
+            .look_ahead(env, self.k, after_now)
+            .map_err(|e| e.to_string())?;
+        if l.resolution != self.fields.resolution {
+            return Err(format!(
+                "the look-ahead's frames are {0}x{0}, the run's camera {1}x{1}",
+                l.resolution, self.fields.resolution
+            ));
         }
+        out.rgb.extend_from_slice(&l.rgb);
+        out.depth.extend_from_slice(&l.depth);
+        out.semantic.extend_from_slice(&l.semantic);
+        out.actions.extend_from_slice(&l.actions);
         Ok(())
     }
+}
+
+/// F- and PF-DescRL need the oracle's look-ahead of `env` (`what` names it): refused
+/// at start, with what to do, where it is not offered.
+pub fn check_look_ahead(variant: Variant, env: &dyn BatchEnv, what: &str) -> Result<(), String> {
+    if variant.uses_future() && !env.offers_look_ahead() {
+        return Err(format!(
+            "descrl.variant = \"{}\" needs the oracle's look-ahead, which {what} do not offer (SpecResponse.look_ahead: descrl-sim serve offers it for navigation tasks with camera sensors): use descrl.variant = \"past\" or \"none\", or servers that offer it",
+            variant.name()
+        ));
+    }
+    Ok(())
 }
 
 impl StepHook for Labeler {
@@ -645,6 +643,31 @@ impl StepHook for Labeler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn future_windows_are_refused_where_the_envs_offer_no_look_ahead() {
+        let envs = |camera: bool| {
+            let mut t = descrl_simserver::server::EnvTable::default();
+            t.task = descrl_sim::task::TaskKind::SavNav;
+            t.num_scenes = 2;
+            t.obs.sensors.depth = camera;
+            t.obs.sensors.camera.resolution = 8;
+            t.vec_env(2, 1, 1, descrl_sim::split::Split::Train, true)
+                .unwrap()
+        };
+        let (blind, seeing) = (envs(false), envs(true));
+        for v in [Variant::Future, Variant::PastFuture] {
+            let e = check_look_ahead(v, &blind, "the servers").unwrap_err();
+            assert!(
+                e.contains(v.name()) && e.contains("the servers do not offer"),
+                "{e}"
+            );
+            check_look_ahead(v, &seeing, "the servers").unwrap();
+        }
+        for v in [Variant::None, Variant::Past] {
+            check_look_ahead(v, &blind, "the servers").unwrap();
+        }
+    }
 
     #[test]
     fn ring_keeps_the_last_w_frames_oldest_first() {

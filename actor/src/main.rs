@@ -416,6 +416,12 @@ fn envs(cli: &Cli, config: &RunConfig, num_envs: usize) -> anyhow::Result<Box<dy
                     names(&expected)
                 )));
             }
+            labels::check_look_ahead(
+                config.descrl.variant,
+                &env,
+                &format!("the Simulator servers {addrs:?}"),
+            )
+            .map_err(fatal)?;
             if env.num_envs() > num_envs {
                 return Err(fatal(format!(
                     "the Simulator servers {addrs:?} have {} envs, the learner takes at most {num_envs} per actor (actor.num_envs): raise it or serve fewer",

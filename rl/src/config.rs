@@ -854,15 +854,6 @@ impl RunConfig {
                 "each entry must be a host:port of 1 to 256 characters",
             ));
         }
-        if self.env.backend == EnvBackend::Remote && self.descrl.variant.uses_future() {
-            return Err(bad(
-                "descrl.variant",
-                self.descrl.variant.name(),
-                "future windows need the oracle's look-ahead, which remote envs do not offer: \
-                 use descrl.variant = \"past\" or \"none\" with env.backend = \"remote\", \
-                 or env.backend = \"embedded\"",
-            ));
-        }
         Ok(())
     }
 
@@ -1126,26 +1117,16 @@ mod tests {
     }
 
     #[test]
-    fn remote_envs_take_past_windows_only() {
+    fn remote_envs_take_every_variant() {
+        // Whether the servers offer F-DescRL's look-ahead is the actor's check at start
+        // (SpecResponse.look_ahead), not the config's.
         let text =
             "[env]\ntask = \"savnav\"\nbackend = \"remote\"\nremote = [\"127.0.0.1:50071\"]\n";
-        for (variant, ok) in [("none", true), ("future", false), ("past_future", false)] {
+        for variant in ["none", "past", "future", "past_future"] {
             let t = format!("{text}[descrl]\nvariant = \"{variant}\"\n");
-            match RunConfig::from_toml(&t) {
-                Ok(c) => {
-                    assert!(ok, "{variant} accepted");
-                    assert_eq!(c.env.backend, EnvBackend::Remote);
-                    assert_eq!(c.env.remote, ["127.0.0.1:50071"]);
-                }
-                Err(e) => {
-                    let m = e.to_string();
-                    assert!(!ok, "{variant}: {m}");
-                    assert!(
-                        m.contains("descrl.variant") && m.contains("look-ahead"),
-                        "{m}"
-                    );
-                }
-            }
+            let c = RunConfig::from_toml(&t).unwrap_or_else(|e| panic!("{variant}: {e}"));
+            assert_eq!(c.env.backend, EnvBackend::Remote);
+            assert_eq!(c.env.remote, ["127.0.0.1:50071"]);
         }
     }
 

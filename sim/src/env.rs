@@ -216,6 +216,28 @@ pub struct StepOutcome {
     pub truncated: bool,
 }
 
+/// The frames of a look-ahead ([`NavEnv::look_ahead`]): W views of `resolution`²
+/// pixels, row-major, frame after frame, and the action at each.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LookAhead {
+    pub resolution: usize,
+    /// `[W, r, r, 3]`.
+    pub rgb: Vec<u8>,
+    /// `[W, r, r]` (one channel), metres.
+    pub depth: Vec<f32>,
+    /// `[W, r, r]` semantic ids.
+    pub semantic: Vec<u8>,
+    /// `[W]`: the oracle's move at each frame, STOP at the path's end.
+    pub actions: Vec<i64>,
+}
+
+impl LookAhead {
+    /// W, the number of frames.
+    pub fn frames(&self) -> usize {
+        self.actions.len()
+    }
+}
+
 /// A navigation env playing one episode.
 #[derive(Debug, Clone)]
 pub struct NavEnv {
@@ -327,6 +349,53 @@ impl NavEnv {
     }
     pub fn distances(&self) -> &GoalDistances {
         &self.dist
+    }
+
+    /// F-DescRL's look-ahead from the current state: the view now (unless
+    /// `after_now`) and the views along the oracle's shortest path, `k + 1` frames in
+    /// all (fewer when the path ends sooner), each with the action taken there (the
+    /// oracle's next move; STOP at the path's end). The episode is not touched.
+    pub fn look_ahead(&self, k: usize, after_now: bool) -> Result<LookAhead> {
+        let Some(renderer) = self.sensors.as_ref().and_then(|s| s.renderer.as_ref()) else {
+            return Err(SimError::config(
+                "env.obs.sensors",
+                "no camera",
+                "the look-ahead renders views: turn on rgb, depth or semantic",
+            ));
+        };
+        let sensors = self.sensors.as_ref().expect("checked above");
+        let now = self.state;
+        let path = oracle::lookahead(&self.scene.graph, &self.dist, now, k);
+        // (state, action taken there): now with the first move, then each state
+        // reached with the move after it; the last one STOP or the window's end.
+        let mut states = vec![now];
+        states.extend(path.iter().map(|(_, s)| *s));
+        let mut actions: Vec<i64> = path.iter().map(|(a, _)| *a as i64).collect();
+        actions.push(Action::Stop as i64);
+        let r = renderer.camera().resolution as usize;
+        let px = r * r;
+        let mut out = LookAhead {
+            resolution: r,
+            ..LookAhead::default()
+        };
+        let skip = usize::from(after_now);
+        for (s, a) in states.iter().zip(&actions).take(k + 1).skip(skip) {
+            let (r0, d0, s0) = (out.rgb.len(), out.depth.len(), out.semantic.len());
+            out.rgb.resize(r0 + px * 3, 0);
+            out.depth.resize(d0 + px, 0.0);
+            out.semantic.resize(s0 + px, 0);
+            sensors.view(
+                &self.scene,
+                *s,
+                ViewMut {
+                    rgb: Some(&mut out.rgb[r0..]),
+                    depth: Some(&mut out.depth[d0..]),
+                    semantic: Some(&mut out.semantic[s0..]),
+                },
+            )?;
+            out.actions.push(*a);
+        }
+        Ok(out)
     }
 
     /// Whether the goal sound has stopped (observation after `t` actions).

@@ -14,7 +14,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::cartpole::{CartPoleConfig, CARTPOLE_NUM_ACTIONS};
-use crate::env::{nav_spec, CartPoleEnv, EpisodeReport, NavEnv, NavLayout, ObsConfig, StepOutcome};
+use crate::env::{
+    nav_spec, CartPoleEnv, EpisodeReport, LookAhead, NavEnv, NavLayout, ObsConfig, StepOutcome,
+};
 use crate::episode::{generate_episode, EpisodeSet};
 use crate::graph::Action;
 use crate::house::HouseConfig;
@@ -152,6 +154,27 @@ pub trait BatchEnv: Send {
     /// F-DescRL oracle look-ahead renders from it); None for remote envs.
     fn nav_env(&self, _index: usize) -> Option<&NavEnv> {
         None
+    }
+    /// Whether [`BatchEnv::look_ahead`] works here (F-DescRL needs it).
+    fn offers_look_ahead(&self) -> bool {
+        self.num_envs() > 0
+            && self
+                .nav_env(0)
+                .and_then(|e| e.sensors())
+                .is_some_and(|s| s.renderer.is_some())
+    }
+    /// F-DescRL's oracle look-ahead from env `index`'s current state
+    /// ([`NavEnv::look_ahead`]): rendered here for embedded envs, asked of the server
+    /// for remote ones.
+    fn look_ahead(&self, index: usize, k: usize, after_now: bool) -> Result<LookAhead> {
+        match self.nav_env(index) {
+            Some(e) => e.look_ahead(k, after_now),
+            None => Err(SimError::config(
+                "descrl.variant",
+                "future",
+                "the look-ahead needs a navigation task (and, for remote envs, a server that offers it)",
+            )),
+        }
     }
 }
 

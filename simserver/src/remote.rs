@@ -18,13 +18,14 @@
 use std::time::{Duration, Instant};
 
 use descrl_proto::spec::obs_spec_from_proto;
-use descrl_proto::tensor::{from_i64, to_buffer, to_f32, to_u8};
+use descrl_proto::tensor::{from_i64, to_buffer, to_f32, to_i64, to_u8};
 use descrl_proto::v1::simulator_client::SimulatorClient;
 use descrl_proto::v1::{
-    NamedTensor, ResetRequest, SpecRequest, SpecResponse, StepRequest, StepResponse,
+    LookAheadRequest, LookAheadResponse, NamedTensor, ResetRequest, SpecRequest, SpecResponse,
+    StepRequest, StepResponse,
 };
 use descrl_security::{AuthChannel, Security};
-use descrl_sim::env::EpisodeReport;
+use descrl_sim::env::{EpisodeReport, LookAhead};
 use descrl_sim::obs::{Buffer, ObsBatch, ObsSpec};
 use descrl_sim::rng::mix_seed;
 use descrl_sim::task::TaskKind;
@@ -223,6 +224,54 @@ fn write_obs(
         }
     }
     Ok(())
+}
+
+/// The frames of a server's LookAhead answer, checked: rgb `[W, R, R, 3]` u8, depth
+/// `[W, R, R]` f32, semantic `[W, R, R]` u8 and actions `[W]` i64, W ≤ `max_frames`.
+fn look_ahead_of(r: &LookAheadResponse, max_frames: usize, addr: &str) -> Result<LookAhead> {
+    let actions = r
+        .actions
+        .as_ref()
+        .ok_or_else(|| remote(addr, "LookAhead answered no actions"))?;
+    let actions = to_i64(actions, "actions").map_err(|e| remote(addr, e.to_string()))?;
+    let w = actions.len();
+    if w == 0 || w > max_frames {
+        return Err(remote(
+            addr,
+            format!("LookAhead answered {w} frames, asked for 1..={max_frames}"),
+        ));
+    }
+    let mut out = LookAhead {
+        actions,
+        ..LookAhead::default()
+    };
+    for name in ["rgb", "depth", "semantic"] {
+        let t = r
+            .frames
+            .iter()
+            .find(|f| f.name == name)
+            .and_then(|f| f.tensor.as_ref())
+            .ok_or_else(|| remote(addr, format!("LookAhead answered no `{name}` frames")))?;
+        let res = t.shape.get(1).copied().unwrap_or(0) as usize;
+        let mut want = vec![w as u64, res as u64, res as u64];
+        if name == "rgb" {
+            want.push(3);
+        }
+        if res == 0 || t.shape != want || (out.resolution != 0 && res != out.resolution) {
+            return Err(remote(
+                addr,
+                format!("LookAhead's `{name}` has shape {:?}, expected [{w}, R, R{}] with one R for all frames", t.shape, if name == "rgb" { ", 3" } else { "" }),
+            ));
+        }
+        out.resolution = res;
+        let bad = |e: descrl_proto::tensor::TensorError| remote(addr, e.to_string());
+        match name {
+            "rgb" => out.rgb = to_u8(t, name).map_err(bad)?,
+            "depth" => out.depth = to_f32(t, name).map_err(bad)?,
+            _ => out.semantic = to_u8(t, name).map_err(bad)?,
+        }
+    }
+    Ok(out)
 }
 
 /// Whether two observation specs have the same fields in the same order: names,
@@ -453,6 +502,43 @@ impl BatchEnv for RemoteEnv {
     }
     fn obs(&self) -> &ObsBatch {
         &self.obs
+    }
+
+    fn offers_look_ahead(&self) -> bool {
+        self.servers.iter().all(|s| s.spec.look_ahead)
+    }
+
+    /// Asks the server of env `index` for the look-ahead (a server that went away
+    /// fails this call only: the next step recovers it).
+    fn look_ahead(&self, index: usize, k: usize, after_now: bool) -> Result<LookAhead> {
+        let s = self
+            .servers
+            .iter()
+            .find(|s| (s.offset..s.offset + s.num_envs).contains(&index))
+            .ok_or_else(|| {
+                SimError::config(
+                    "env",
+                    index,
+                    &format!("the batch has envs 0..{}", self.obs.num_envs),
+                )
+            })?;
+        let mut client = s.client.clone();
+        let req = LookAheadRequest {
+            env: (index - s.offset) as u32,
+            k: k as u32,
+            after_now,
+        };
+        let reply = self
+            .runtime
+            .block_on(async move { client.look_ahead(req).await })
+            .map_err(|st| {
+                remote(
+                    &s.addr,
+                    format!("LookAhead failed ({:?}): {}", st.code(), st.message()),
+                )
+            })?
+            .into_inner();
+        look_ahead_of(&reply, k + 1, &s.addr)
     }
 
     fn step(&mut self, actions: &[i64]) -> Result<&StepBatch> {

@@ -14,12 +14,14 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use descrl_proto::spec::obs_spec_to_proto;
-use descrl_proto::tensor::{from_bool, from_f32, obs_batch_to_tensors, to_i64};
+use descrl_proto::tensor::{from_bool, from_f32, from_i64, from_u8, obs_batch_to_tensors, to_i64};
 use descrl_proto::v1::simulator_server::{Simulator, SimulatorServer};
 use descrl_proto::v1::{
-    EnvInfo, ResetRequest, ResetResponse, SpecRequest, SpecResponse, StepRequest, StepResponse,
+    EnvInfo, LookAheadRequest, LookAheadResponse, NamedTensor, ResetRequest, ResetResponse,
+    SpecRequest, SpecResponse, StepRequest, StepResponse,
 };
-use descrl_sim::vec_env::VecEnv;
+use descrl_sim::env::LookAhead;
+use descrl_sim::vec_env::{BatchEnv, VecEnv};
 use descrl_sim::SimError;
 use tonic::{Request, Response, Status};
 
@@ -62,6 +64,7 @@ impl SimService {
             auto_reset: env.config().auto_reset,
             // Non-zero: 0 means "not told".
             instance: rand::random::<u64>() | 1,
+            look_ahead: env.offers_look_ahead(),
         };
         SimService {
             env: Arc::new(Mutex::new(env)),
@@ -219,6 +222,85 @@ impl Simulator for SimService {
             .await?;
         Ok(Response::new(reply))
     }
+
+    async fn look_ahead(
+        &self,
+        req: Request<LookAheadRequest>,
+    ) -> Result<Response<LookAheadResponse>, Status> {
+        metrics::counter!("descrl_sim_requests_total", "method" => "look_ahead").increment(1);
+        let req = req.into_inner();
+        let n = self.spec.num_envs;
+        if !self.spec.look_ahead {
+            return Err(refuse(
+                "no_look_ahead",
+                tonic::Code::FailedPrecondition,
+                format!(
+                    "LookAhead: this server's task `{}` has no oracle path to look along (navigation tasks with camera sensors only)",
+                    self.spec.task
+                ),
+            ));
+        }
+        if req.env >= n {
+            return Err(refuse(
+                "env_index",
+                tonic::Code::InvalidArgument,
+                format!(
+                    "LookAheadRequest.env: env {} does not exist: this server has envs 0..{n}",
+                    req.env
+                ),
+            ));
+        }
+        if !(1..=MAX_LOOK_AHEAD).contains(&req.k) {
+            return Err(refuse(
+                "look_ahead_k",
+                tonic::Code::InvalidArgument,
+                format!(
+                    "LookAheadRequest.k = {}: allowed are 1..={MAX_LOOK_AHEAD} frames after the current one",
+                    req.k
+                ),
+            ));
+        }
+        let instance = self.spec.instance;
+        let reply = self
+            .with_env(move |env| {
+                let l = env
+                    .look_ahead(req.env as usize, req.k as usize, req.after_now)
+                    .map_err(sim_status)?;
+                look_ahead_response(&l, instance)
+            })
+            .await?;
+        Ok(Response::new(reply))
+    }
+}
+
+/// The most frames after the current one a LookAhead may ask for.
+pub const MAX_LOOK_AHEAD: u32 = 64;
+
+/// A look-ahead's frames as the service sends them.
+fn look_ahead_response(l: &LookAhead, instance: u64) -> Result<LookAheadResponse, Status> {
+    let (w, r) = (l.frames(), l.resolution);
+    let frame = |name: &str, t| NamedTensor {
+        name: name.to_string(),
+        tensor: Some(t),
+    };
+    Ok(LookAheadResponse {
+        frames: vec![
+            frame(
+                "rgb",
+                from_u8(&[w, r, r, 3], &l.rgb).map_err(tensor_status)?,
+            ),
+            frame(
+                "depth",
+                from_f32(&[w, r, r], &l.depth).map_err(tensor_status)?,
+            ),
+            frame(
+                "semantic",
+                from_u8(&[w, r, r], &l.semantic).map_err(tensor_status)?,
+            ),
+        ],
+        actions: Some(from_i64(&[w], &l.actions).map_err(tensor_status)?),
+        instance,
+    })
 }
 
 /// Serves `service` on `listener` until `shutdown` resolves, with TLS and the token

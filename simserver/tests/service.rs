@@ -402,6 +402,12 @@ impl Simulator for Switch {
     ) -> Result<tonic::Response<descrl_proto::v1::StepResponse>, tonic::Status> {
         self.now().step(r).await
     }
+    async fn look_ahead(
+        &self,
+        r: tonic::Request<descrl_proto::v1::LookAheadRequest>,
+    ) -> Result<tonic::Response<descrl_proto::v1::LookAheadResponse>, tonic::Status> {
+        self.now().look_ahead(r).await
+    }
 }
 
 #[test]
@@ -443,5 +449,96 @@ fn a_server_restarted_between_two_calls_is_noticed_by_its_instance_id() {
         remote.env_resets(),
         3,
         "the new instance is the one now known"
+    );
+}
+
+#[test]
+fn the_look_ahead_over_the_service_is_the_embedded_one_and_bad_asks_are_refused() {
+    use descrl_proto::v1::LookAheadRequest;
+    let camera = || {
+        let mut t = table(TaskKind::SavNav);
+        t.obs.sensors.depth = true;
+        t.obs.sensors.camera.resolution = 16;
+        t.vec_env(3, 1, 4, Split::Train, true).unwrap()
+    };
+    // Without a camera there is nothing to render: not offered.
+    let blind = Served::any(env(TaskKind::SavNav, 3, 4, true));
+    let remote = RemoteEnv::connect(&[blind.addr.to_string()], options(TaskKind::SavNav)).unwrap();
+    assert!(!remote.offers_look_ahead());
+    let served = Served::any(camera());
+    let mut remote =
+        RemoteEnv::connect(&[served.addr.to_string()], options(TaskKind::SavNav)).unwrap();
+    let mut local = as_connected(camera());
+    assert!(remote.offers_look_ahead() && local.offers_look_ahead());
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+    let mut ended_early = 0;
+    for t in 0..40 {
+        for i in 0..3 {
+            for (k, after_now) in [(5, false), (4, true)] {
+                let r = remote.look_ahead(i, k, after_now).unwrap();
+                let l = local.look_ahead(i, k, after_now).unwrap();
+                assert_eq!(r, l, "step {t} env {i} k {k}");
+                let (w, px) = (r.frames(), r.resolution * r.resolution);
+                assert!(
+                    (1..=k + 1 - usize::from(after_now)).contains(&w),
+                    "{w} frames"
+                );
+                assert_eq!(
+                    (r.rgb.len(), r.depth.len(), r.semantic.len()),
+                    (w * px * 3, w * px, w * px)
+                );
+                if w < k + 1 - usize::from(after_now) {
+                    // The path reached the goal inside the window: it ends with STOP.
+                    assert_eq!(r.actions.last(), Some(&0), "{:?}", r.actions);
+                    ended_early += 1;
+                }
+            }
+        }
+        // Without after_now the first frame is the view the env observes now.
+        let first = local.look_ahead(0, 2, false).unwrap();
+        let px = first.resolution * first.resolution;
+        let depth_now = match &local.obs().buffers[local.spec().index("depth").unwrap()] {
+            descrl_sim::obs::Buffer::F32(d) => d[..px].to_vec(),
+            _ => unreachable!(),
+        };
+        assert_eq!(first.depth[..px], depth_now[..], "step {t}");
+        let a = random_actions(&mut rng, 3, 4);
+        remote.step(&a).unwrap();
+        local.step(&a).unwrap();
+    }
+    assert!(ended_early > 0, "no look-ahead reached a goal in 40 steps");
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let mut client = rt
+        .block_on(SimulatorClient::connect(format!("http://{}", served.addr)))
+        .unwrap();
+    let ask = |client: &mut SimulatorClient<_>, env, k| {
+        rt.block_on(client.look_ahead(LookAheadRequest {
+            env,
+            k,
+            after_now: false,
+        }))
+    };
+    for (env, k, says) in [
+        (3, 4, "env 3 does not exist: this server has envs 0..3"),
+        (0, 0, "k = 0: allowed are 1..=64"),
+        (0, 65, "k = 65: allowed are 1..=64"),
+    ] {
+        let e = ask(&mut client, env, k).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{}", e.message());
+        assert!(e.message().contains(says), "{}", e.message());
+    }
+    // Nothing changed: the envs still step as the embedded ones.
+    assert_same_steps(&mut remote, &mut local, 20);
+
+    // A server without a path to look along says so, and refuses the call.
+    let cartpole = Served::any(env(TaskKind::CartPole, 2, 1, true));
+    let remote =
+        RemoteEnv::connect(&[cartpole.addr.to_string()], options(TaskKind::CartPole)).unwrap();
+    assert!(!remote.offers_look_ahead());
+    let e = remote.look_ahead(0, 4, false).unwrap_err().to_string();
+    assert!(
+        e.contains("FailedPrecondition") && e.contains("no oracle path"),
+        "{e}"
     );
 }
