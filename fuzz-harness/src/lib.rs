@@ -13,6 +13,7 @@
 //! | `label_request` | protobuf bytes | `LabelRequest` decode, the teacher's window check, the ADGenerator's packing |
 //! | `vlm_response` | bytes of an HTTP body | the VLM client's body parser and its text/logprob → label mapping |
 //! | `config` | TOML text, then override lines | `RunConfig::from_toml_with` and `validate` |
+//! | `simulator` | selector byte + protobuf bytes | the `Simulator` server's Step/Reset/LookAhead on requests; the actor's `RemoteEnv` readers on Step/LookAhead/Spec answers |
 //!
 //! Over shared memory the same protobuf messages travel (a segment or label request
 //! per sample, the actor id in the user header), so `segment` and `label_request`
@@ -27,6 +28,7 @@ mod chunks;
 mod config;
 pub mod seeds;
 mod segment;
+mod simulator;
 mod tensor;
 mod vlm;
 mod window;
@@ -34,6 +36,7 @@ mod window;
 pub use chunks::{weight_chunks, ChunkEdit, ChunkStream};
 pub use config::config;
 pub use segment::{receivers, segment, segment_edits, Edit, Receiver, SegmentEdits};
+pub use simulator::{sim_table, simulator, SIM_ENVS};
 pub use tensor::tensor;
 pub use vlm::vlm_response;
 pub use window::{adgen_window_spec, label_request};
@@ -47,6 +50,7 @@ pub const TARGETS: &[&str] = &[
     "label_request",
     "vlm_response",
     "config",
+    "simulator",
 ];
 
 /// Runs target `name` on one input, as libFuzzer would hand it over (structured
@@ -68,6 +72,7 @@ pub fn run(name: &str, data: &[u8]) {
         "label_request" => label_request(data),
         "vlm_response" => vlm_response(data),
         "config" => config(data),
+        "simulator" => simulator(data),
         other => panic!("no fuzz target {other}; the targets are {TARGETS:?}"),
     }
 }

@@ -215,6 +215,19 @@ fn write_obs(
         }
         let got =
             to_buffer(t, &field.name, field.dtype).map_err(|e| remote(addr, e.to_string()))?;
+        if let Buffer::F32(v) = &got {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(remote(
+                    addr,
+                    format!(
+                        "observation `{}` of env {} holds {}: observations must be finite",
+                        field.name,
+                        i / field.numel().max(1),
+                        v[i]
+                    ),
+                ));
+            }
+        }
         let (from, to) = (offset * field.numel(), (offset + n) * field.numel());
         match (buf, got) {
             (Buffer::U8(dst), Buffer::U8(src)) => dst[from..to].copy_from_slice(&src),
@@ -228,7 +241,7 @@ fn write_obs(
 
 /// The frames of a server's LookAhead answer, checked: rgb `[W, R, R, 3]` u8, depth
 /// `[W, R, R]` f32, semantic `[W, R, R]` u8 and actions `[W]` i64, W ≤ `max_frames`.
-fn look_ahead_of(r: &LookAheadResponse, max_frames: usize, addr: &str) -> Result<LookAhead> {
+pub fn read_look_ahead(r: &LookAheadResponse, max_frames: usize, addr: &str) -> Result<LookAhead> {
     let actions = r
         .actions
         .as_ref()
@@ -267,7 +280,15 @@ fn look_ahead_of(r: &LookAheadResponse, max_frames: usize, addr: &str) -> Result
         let bad = |e: descrl_proto::tensor::TensorError| remote(addr, e.to_string());
         match name {
             "rgb" => out.rgb = to_u8(t, name).map_err(bad)?,
-            "depth" => out.depth = to_f32(t, name).map_err(bad)?,
+            "depth" => {
+                out.depth = to_f32(t, name).map_err(bad)?;
+                if let Some(v) = out.depth.iter().find(|v| !v.is_finite()) {
+                    return Err(remote(
+                        addr,
+                        format!("LookAhead's depth holds {v}: it must be finite"),
+                    ));
+                }
+            }
             _ => out.semantic = to_u8(t, name).map_err(bad)?,
         }
     }
@@ -303,6 +324,67 @@ fn flags(
         .into_iter()
         .map(|b| b != 0)
         .collect())
+}
+
+/// Reads one server's Step answer into envs `offset .. offset + n` of `obs` and
+/// `batch`, checked: every observation field as the spec has it, finite; rewards
+/// `[n]` f32 and finite; the end flags `[n]`; infos for envs of this server only.
+/// Returns the envs (of the server's own numbering) whose episode ended.
+pub fn read_step_reply(
+    obs: &mut ObsBatch,
+    batch: &mut StepBatch,
+    reply: &StepResponse,
+    offset: usize,
+    n: usize,
+    addr: &str,
+    task: TaskKind,
+) -> Result<Vec<u32>> {
+    let from = offset;
+    write_obs(obs, &reply.observations, from, n, addr)?;
+    let rewards = reply
+        .rewards
+        .as_ref()
+        .ok_or_else(|| remote(addr, "Step answered no `rewards`"))?;
+    if rewards.shape != [n as u64] {
+        return Err(remote(
+            addr,
+            format!("`rewards` has shape {:?}, expected [{n}]", rewards.shape),
+        ));
+    }
+    let rewards = to_f32(rewards, "rewards").map_err(|e| remote(addr, e.to_string()))?;
+    if let Some(i) = rewards.iter().position(|r| !r.is_finite()) {
+        return Err(remote(
+            addr,
+            format!(
+                "the reward of env {i} is {}: rewards must be finite",
+                rewards[i]
+            ),
+        ));
+    }
+    let terminated = flags(reply.terminated.as_ref(), "terminated", n, addr)?;
+    let truncated = flags(reply.truncated.as_ref(), "truncated", n, addr)?;
+    let mut ended = Vec::new();
+    for i in 0..n {
+        batch.rewards[from + i] = rewards[i];
+        batch.terminated[from + i] = terminated[i];
+        batch.truncated[from + i] = truncated[i];
+        batch.reports[from + i] = None;
+        if terminated[i] || truncated[i] {
+            ended.push(i as u32);
+        }
+    }
+    for info in &reply.infos {
+        let i = info.env as usize;
+        if i >= n {
+            return Err(remote(addr, format!("an info for env {i} of {n}")));
+        }
+        batch.reports[from + i] = Some(EpisodeReport::metrics_only(
+            task,
+            0,
+            crate::metrics_from_map(&info.metrics),
+        ));
+    }
+    Ok(ended)
 }
 
 impl RemoteEnv {
@@ -450,42 +532,15 @@ impl RemoteEnv {
     /// reset itself (server-local indices) when it does not auto-reset.
     fn absorb(&mut self, k: usize, reply: StepResponse) -> Result<Vec<u32>> {
         let s = &self.servers[k];
-        let (from, n, addr) = (s.offset, s.num_envs, s.addr.as_str());
-        write_obs(&mut self.obs, &reply.observations, from, n, addr)?;
-        let rewards = reply
-            .rewards
-            .as_ref()
-            .ok_or_else(|| remote(addr, "Step answered no `rewards`"))?;
-        if rewards.shape != [n as u64] {
-            return Err(remote(
-                addr,
-                format!("`rewards` has shape {:?}, expected [{n}]", rewards.shape),
-            ));
-        }
-        let rewards = to_f32(rewards, "rewards").map_err(|e| remote(addr, e.to_string()))?;
-        let terminated = flags(reply.terminated.as_ref(), "terminated", n, addr)?;
-        let truncated = flags(reply.truncated.as_ref(), "truncated", n, addr)?;
-        let mut ended = Vec::new();
-        for i in 0..n {
-            self.batch.rewards[from + i] = rewards[i];
-            self.batch.terminated[from + i] = terminated[i];
-            self.batch.truncated[from + i] = truncated[i];
-            self.batch.reports[from + i] = None;
-            if terminated[i] || truncated[i] {
-                ended.push(i as u32);
-            }
-        }
-        for info in &reply.infos {
-            let i = info.env as usize;
-            if i >= n {
-                return Err(remote(addr, format!("an info for env {i} of {n}")));
-            }
-            self.batch.reports[from + i] = Some(EpisodeReport::metrics_only(
-                self.task,
-                0,
-                crate::metrics_from_map(&info.metrics),
-            ));
-        }
+        let ended = read_step_reply(
+            &mut self.obs,
+            &mut self.batch,
+            &reply,
+            s.offset,
+            s.num_envs,
+            &s.addr,
+            self.task,
+        )?;
         Ok(if s.spec.auto_reset { Vec::new() } else { ended })
     }
 }
@@ -538,7 +593,7 @@ impl BatchEnv for RemoteEnv {
                 )
             })?
             .into_inner();
-        look_ahead_of(&reply, k + 1, &s.addr)
+        read_look_ahead(&reply, k + 1, &s.addr)
     }
 
     fn step(&mut self, actions: &[i64]) -> Result<&StepBatch> {

@@ -542,3 +542,50 @@ fn the_look_ahead_over_the_service_is_the_embedded_one_and_bad_asks_are_refused(
         "{e}"
     );
 }
+
+#[test]
+fn a_server_answering_non_finite_rewards_or_observations_is_refused_by_name() {
+    use descrl_proto::v1::StepResponse;
+    use descrl_sim::obs::ObsBatch;
+    use descrl_sim::vec_env::StepBatch;
+    use descrl_simserver::remote::read_step_reply;
+    // A real answer of a real server, then spoiled.
+    let service = SimService::new(env(TaskKind::SavNav, 2, 3, true), ServeLimits::default());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let real: StepResponse = rt
+        .block_on(service.step(tonic::Request::new(StepRequest {
+            actions: Some(from_i64(&[2], &[1, 2]).unwrap()),
+        })))
+        .unwrap()
+        .into_inner();
+    let spec = env(TaskKind::SavNav, 2, 3, true).spec().clone();
+    let read = |reply: &StepResponse| {
+        let (mut obs, mut batch) = (ObsBatch::new(spec.clone(), 2), StepBatch::new(2));
+        read_step_reply(&mut obs, &mut batch, reply, 0, 2, "sim-1", TaskKind::SavNav)
+    };
+    read(&real).unwrap();
+    let mut nan_reward = real.clone();
+    nan_reward.rewards = Some(from_f32(&[2], &[0.0, f32::NAN]).unwrap());
+    let e = read(&nan_reward).unwrap_err().to_string();
+    assert!(
+        e.contains("sim-1") && e.contains("reward of env 1 is NaN"),
+        "{e}"
+    );
+    let mut inf_obs = real.clone();
+    let f = inf_obs
+        .observations
+        .iter_mut()
+        .find(|t| t.tensor.as_ref().unwrap().dtype == descrl_proto::v1::Dtype::F32 as i32)
+        .unwrap();
+    let name = f.name.clone();
+    let t = f.tensor.as_mut().unwrap();
+    let mut bytes = t.bytes.to_vec();
+    let last = bytes.len() - 4;
+    bytes[last..].copy_from_slice(&f32::INFINITY.to_le_bytes());
+    t.bytes = bytes.into();
+    let e = read(&inf_obs).unwrap_err().to_string();
+    assert!(
+        e.contains(&format!("observation `{name}` of env 1 holds inf")),
+        "{e}"
+    );
+}

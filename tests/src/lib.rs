@@ -188,6 +188,29 @@ pub fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
     false
 }
 
+/// A teacher (the ADGenerator of `models/adgen-tiny`) on `port`, its log in `dir`,
+/// with `extra` flags; waited for until it listens.
+pub fn teacher(port: u16, dir: &Path, extra: &[&str]) -> Service {
+    let mut args: Vec<String> = vec![
+        "serve".into(),
+        "--addr".into(),
+        format!("127.0.0.1:{port}"),
+        "--checkpoint".into(),
+        repo_root().join("models/adgen-tiny").display().to_string(),
+        "--max-delay-ms".into(),
+        "2".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let log = dir.join(format!("teacher-{}.log", free_port()));
+    let t = Service::start("teacher", &bin("descrl-teacher"), &args, log);
+    assert!(
+        wait_port(port, Duration::from_secs(60)),
+        "the teacher did not listen on {port}:\n{}",
+        t.log_text()
+    );
+    t
+}
+
 /// A learner on free ports with the given config and overrides.
 pub struct Learner {
     pub service: Service,

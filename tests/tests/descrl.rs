@@ -6,34 +6,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use descrl_e2e::{
-    actor, bin, free_port, metric_value, repo_root, scrape, wait_until, Learner, Service,
-};
-
-fn teacher(port: u16, dir: &Path) -> Service {
-    teacher_with(port, dir, &[])
-}
-
-fn teacher_with(port: u16, dir: &Path, extra: &[&str]) -> Service {
-    let mut args: Vec<String> = vec![
-        "serve".into(),
-        "--addr".into(),
-        format!("127.0.0.1:{port}"),
-        "--checkpoint".into(),
-        repo_root().join("models/adgen-tiny").display().to_string(),
-        "--max-delay-ms".into(),
-        "2".into(),
-    ];
-    args.extend(extra.iter().map(|s| s.to_string()));
-    let log = dir.join(format!("teacher-{}.log", free_port()));
-    let t = Service::start("teacher", &bin("descrl-teacher"), &args, log);
-    assert!(
-        descrl_e2e::wait_port(port, Duration::from_secs(60)),
-        "the teacher did not listen on {port}:\n{}",
-        t.log_text()
-    );
-    t
-}
+use descrl_e2e::{actor, free_port, metric_value, repo_root, scrape, teacher, wait_until, Learner};
 
 fn labels(actor_metrics: u16, outcome: &str) -> f64 {
     metric_value(
@@ -96,7 +69,7 @@ fn pdescrl_learner(dir: &Path) -> Learner {
 fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
     let dir = tempfile::tempdir().unwrap();
     let tport = free_port();
-    let mut teacher_proc = teacher(tport, dir.path());
+    let mut teacher_proc = teacher(tport, dir.path(), &[]);
     let learner = pdescrl_learner(dir.path());
     let ametrics = free_port();
     let teacher_url = format!("http://127.0.0.1:{tport}");
@@ -140,7 +113,7 @@ fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
     let ok_before = labels(ametrics, "ok");
 
     // It comes back on the same port: labelling resumes.
-    let _teacher_again = teacher(tport, dir.path());
+    let _teacher_again = teacher(tport, dir.path(), &[]);
     assert!(
         wait_until(Duration::from_secs(240), || labels(ametrics, "ok")
             >= ok_before + 20.0),
@@ -167,7 +140,7 @@ fn labels_over_shared_memory_reach_the_learner() {
     let dir = tempfile::tempdir().unwrap();
     let tport = free_port();
     let prefix = format!("descrl-test-teacher/{}-{tport}", std::process::id());
-    let teacher_proc = teacher_with(tport, dir.path(), &["--shm-prefix", &prefix]);
+    let teacher_proc = teacher(tport, dir.path(), &["--shm-prefix", &prefix]);
     let learner = pdescrl_learner(dir.path());
     let ametrics = free_port();
     let a = actor(

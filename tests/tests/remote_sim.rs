@@ -3,13 +3,16 @@
 //! learner as the embedded envs do; one server killed and started again mid-run is a
 //! fault the actor rides out (it waits for the server, then its envs are reset and
 //! counted); an actor pointed at a server
-//! of another task exits at start with both tasks named.
+//! of another task exits at start with both tasks named; F-DescRL trains through
+//! remote envs, its future windows rendered by the server (`LookAhead`).
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use descrl_e2e::{actor, bin, free_port, repo_root, summary, wait_until, Learner};
+use descrl_e2e::{
+    actor, bin, free_port, metric_value, repo_root, scrape, summary, teacher, wait_until, Learner,
+};
 
 /// `descrl-sim serve` on `port`, waited for until it prints its listening line.
 fn serve(port: u16, args: &[&str]) -> Child {
@@ -140,5 +143,137 @@ fn an_actor_pointed_at_a_server_of_another_task_exits_naming_both() {
     assert!(
         log.contains("serves task `savnav`, the run trains `cartpole`"),
         "{log}"
+    );
+}
+
+/// The teacher serving the shipped ADGenerator on `port`, waited for.
+/// F-DescRL with `env.backend = "remote"`: the actor's future windows are the
+/// server's look-ahead (`Simulator.LookAhead`), the teacher labels them, the learner
+/// trains L_CE on them and finishes its steps.
+#[test]
+fn f_descrl_trains_through_remote_envs_with_the_servers_look_ahead() {
+    let started = Instant::now();
+    let dir = tempfile::tempdir().unwrap();
+    let config = repo_root().join("configs/pdescrl-tiny.toml");
+    let (sport, smetrics, tport, ametrics) = (free_port(), free_port(), free_port(), free_port());
+    let _sim = Killed(serve(
+        sport,
+        &[
+            "--config",
+            &config.display().to_string(),
+            "--num-envs",
+            "2",
+            "--metrics-addr",
+            &format!("127.0.0.1:{smetrics}"),
+        ],
+    ));
+    let teacher_proc = teacher(tport, dir.path(), &[]);
+    let steps = 640;
+    let remote = format!("env.remote=[\"127.0.0.1:{sport}\"]");
+    let mut learner = Learner::start(
+        &config,
+        dir.path(),
+        &[
+            "--no-shm",
+            "--total-env-steps",
+            &steps.to_string(),
+            "--set",
+            "descrl.variant=\"future\"",
+            "--set",
+            "env.backend=\"remote\"",
+            "--set",
+            &remote,
+            "--set",
+            "actor.num_envs=2",
+            "--set",
+            "actor.segment_steps=16",
+            "--set",
+            "actor.max_segments_per_version=0",
+            "--set",
+            "learner.segments_per_update=1",
+            "--set",
+            "learner.checkpoint_every=0",
+            "--set",
+            "ppo.minibatches=1",
+            "--set",
+            "ppo.epochs=1",
+            "--set",
+            "eval.every=0",
+            "--set",
+            "descrl.label_stride=2",
+            "--set",
+            "descrl.label_deadline_ms=3000",
+        ],
+        None,
+    );
+    let a = actor(
+        learner.port,
+        "grpc",
+        0,
+        dir.path(),
+        &[
+            "--teacher",
+            &format!("http://127.0.0.1:{tport}"),
+            "--metrics-addr",
+            &format!("127.0.0.1:{ametrics}"),
+        ],
+    );
+    let code = learner.service.wait_timeout(Duration::from_secs(300));
+    let logs = || {
+        format!(
+            "learner:\n{}\nactor:\n{}\nteacher:\n{}",
+            learner.service.log_text(),
+            a.log_text(),
+            teacher_proc.log_text()
+        )
+    };
+    assert_eq!(code, Some(0), "{}", logs());
+    let s = summary(dir.path());
+    assert!(s["env_steps"].as_u64().unwrap() >= steps, "{s}");
+    let coverage = s["label_coverage"].as_f64().unwrap_or(0.0);
+    assert!(
+        coverage > 0.0,
+        "no labelled steps reached the learner: {s}\n{}",
+        logs()
+    );
+    // L_CE was trained on those labels.
+    let ce: Vec<f64> = descrl_e2e::jsonl(dir.path())
+        .iter()
+        .filter_map(|l| l["stats"]["ce_loss"].as_f64())
+        .collect();
+    assert!(
+        !ce.is_empty() && ce.iter().all(|c| c.is_finite() && *c > 0.0),
+        "L_CE per update: {ce:?}"
+    );
+    // The actor's envs are the server's: it stepped them remotely, and each label's
+    // window is a look-ahead the server rendered.
+    let alog = a.log_text();
+    assert!(alog.contains("stepping remote envs"), "{alog}");
+    assert!(
+        alog.contains("variant=\"future\"") || alog.contains("variant=future"),
+        "{alog}"
+    );
+    let am = scrape(ametrics);
+    let label = |outcome: &str| {
+        metric_value(
+            &am,
+            "descrl_actor_labels_total",
+            &format!("outcome=\"{outcome}\""),
+        )
+        .unwrap_or(0.0)
+    };
+    assert!(label("ok") > 0.0, "{am}\n{}", logs());
+    // A look-ahead that failed would count as a failed label.
+    assert_eq!(label("failed"), 0.0, "{am}\n{}", logs());
+    let sm = scrape(smetrics);
+    let look_aheads =
+        metric_value(&sm, "descrl_sim_requests_total", "method=\"look_ahead\"").unwrap_or(0.0);
+    assert!(look_aheads >= label("ok"), "{sm}\n{am}");
+    eprintln!(
+        "F-DescRL over remote envs: {} env steps, label coverage {coverage:.2}, labels ok {}, timed out {}, look-aheads served {look_aheads}; {:.1} s",
+        s["env_steps"],
+        label("ok"),
+        label("timed_out"),
+        started.elapsed().as_secs_f64()
     );
 }
