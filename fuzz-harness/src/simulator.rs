@@ -12,7 +12,6 @@
 
 use std::sync::OnceLock;
 
-use descrl_proto::spec::obs_spec_from_proto;
 use descrl_proto::v1::simulator_server::Simulator;
 use descrl_proto::v1::{
     LookAheadRequest, LookAheadResponse, ResetRequest, SpecResponse, StepRequest, StepResponse,
@@ -20,7 +19,9 @@ use descrl_proto::v1::{
 use descrl_sim::obs::{Buffer, ObsBatch, ObsSpec};
 use descrl_sim::task::TaskKind;
 use descrl_sim::vec_env::StepBatch;
-use descrl_simserver::remote::{read_look_ahead, read_step_reply, same_layout};
+use descrl_simserver::remote::{
+    batch_bytes, read_look_ahead, read_spec, read_step_reply, same_layout, MAX_BATCH_BYTES,
+};
 use descrl_simserver::server::{EnvTable, ServeLimits, SimService, MAX_LOOK_AHEAD};
 use prost::Message;
 use tonic::{Code, Request};
@@ -186,9 +187,16 @@ pub fn simulator(data: &[u8]) {
         }
         _ => {
             if let Ok(spec) = SpecResponse::decode(bytes) {
-                if let Ok(obs) = obs_spec_from_proto(&spec.obs_spec.unwrap_or_default()) {
+                if let Ok(obs) = read_spec(&spec, "fuzz") {
                     let _ = same_layout(&obs, &s.spec);
-                    let _ = ObsBatch::new(obs, (spec.num_envs as usize).min(4));
+                    // What the actor allocates for an accepted spec is bounded; build
+                    // it where that is cheap enough for a fuzzer.
+                    let n = spec.num_envs as usize;
+                    assert!(batch_bytes(&obs, n) <= MAX_BATCH_BYTES as u128);
+                    if batch_bytes(&obs, n) <= 1 << 20 {
+                        let b = ObsBatch::new(obs, n);
+                        assert_eq!(b.num_envs, n);
+                    }
                 }
             }
         }

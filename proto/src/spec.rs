@@ -48,6 +48,8 @@ pub enum SpecError {
     Dtype { field: String, got: String },
     #[error("observation spec field `{field}` appears twice")]
     Duplicate { field: String },
+    #[error("observation spec field `{field}` has shape {shape:?}: more than {MAX_FIELD_ELEMENTS} elements per env")]
+    TooLarge { field: String, shape: Vec<u64> },
     #[error("observation spec field `{field}`: dimension {dim} does not fit in usize")]
     Dimension { field: String, dim: u64 },
 }
@@ -70,7 +72,12 @@ pub fn field_to_proto(f: &FieldSpec) -> v1::FieldSpec {
     }
 }
 
-/// An observation spec from its wire form, refusing unknown dtypes and duplicates.
+/// The most elements one observation field may have per env (64 Mi: a 4,096² RGB
+/// image is 48 Mi), so a peer's spec cannot make a receiver allocate without bound.
+pub const MAX_FIELD_ELEMENTS: u64 = 1 << 26;
+
+/// An observation spec from its wire form, refusing unknown dtypes, duplicates and
+/// fields of more than [`MAX_FIELD_ELEMENTS`] elements.
 pub fn obs_spec_from_proto(spec: &v1::ObsSpec) -> Result<ObsSpec, SpecError> {
     let mut fields: Vec<FieldSpec> = Vec::with_capacity(spec.fields.len());
     for f in &spec.fields {
@@ -83,6 +90,17 @@ pub fn obs_spec_from_proto(spec: &v1::ObsSpec) -> Result<ObsSpec, SpecError> {
             field: f.name.clone(),
             got: dtype_name(f.dtype),
         })?;
+        let elements = f
+            .shape
+            .iter()
+            .try_fold(1u64, |n, &d| n.checked_mul(d))
+            .filter(|&n| n <= MAX_FIELD_ELEMENTS);
+        if elements.is_none() {
+            return Err(SpecError::TooLarge {
+                field: f.name.clone(),
+                shape: f.shape.clone(),
+            });
+        }
         let shape = f
             .shape
             .iter()
@@ -108,6 +126,35 @@ pub fn obs_spec_from_proto(spec: &v1::ObsSpec) -> Result<ObsSpec, SpecError> {
 mod tests {
     use super::*;
     use descrl_sim::obs::DType;
+
+    #[test]
+    fn a_spec_too_large_to_allocate_is_refused_by_name() {
+        // Found by the `simulator` fuzz target: a server's spec of [2^32, 2^32] made the
+        // actor's batch allocation overflow.
+        for shape in [vec![1u64 << 32, 1 << 32], vec![1 << 27], vec![u64::MAX, 2]] {
+            let wire = v1::ObsSpec {
+                fields: vec![v1::FieldSpec {
+                    name: "huge".into(),
+                    shape: shape.clone(),
+                    dtype: v1::Dtype::F32 as i32,
+                    privileged: false,
+                    doc: String::new(),
+                }],
+            };
+            let e = obs_spec_from_proto(&wire).unwrap_err().to_string();
+            assert!(e.contains("`huge`") && e.contains("more than"), "{e}");
+        }
+        let ok = v1::ObsSpec {
+            fields: vec![v1::FieldSpec {
+                name: "rgb".into(),
+                shape: vec![128, 128, 3],
+                dtype: v1::Dtype::U8 as i32,
+                privileged: false,
+                doc: String::new(),
+            }],
+        };
+        obs_spec_from_proto(&ok).unwrap();
+    }
 
     #[test]
     fn obs_spec_round_trips() {

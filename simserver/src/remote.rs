@@ -34,6 +34,11 @@ use descrl_sim::{Result, SimError};
 
 use crate::endpoint_url;
 
+/// The most envs one server may serve.
+pub const MAX_SERVER_ENVS: u32 = 4096;
+/// The most bytes one step's observations of a whole remote batch may take (4 GiB).
+pub const MAX_BATCH_BYTES: u64 = 4 << 30;
+
 /// How a remote batch connects and what it expects.
 #[derive(Debug, Clone)]
 pub struct RemoteOptions {
@@ -295,6 +300,46 @@ pub fn read_look_ahead(r: &LookAheadResponse, max_frames: usize, addr: &str) -> 
     Ok(out)
 }
 
+/// The observation spec of a server's `GetSpec` answer, checked: every field known
+/// and at most `MAX_FIELD_ELEMENTS` per env, 1 to [`MAX_SERVER_ENVS`] envs, one step
+/// of them at most [`MAX_BATCH_BYTES`].
+pub fn read_spec(spec: &SpecResponse, addr: &str) -> Result<ObsSpec> {
+    let obs = obs_spec_from_proto(spec.obs_spec.as_ref().unwrap_or(&Default::default()))
+        .map_err(|e| remote(addr, e.to_string()))?;
+    if spec.num_envs == 0 || spec.num_envs > MAX_SERVER_ENVS {
+        return Err(remote(
+            addr,
+            format!(
+                "serves {} envs: a server may serve 1 to {MAX_SERVER_ENVS}",
+                spec.num_envs
+            ),
+        ));
+    }
+    let bytes = batch_bytes(&obs, spec.num_envs as usize);
+    if bytes > MAX_BATCH_BYTES as u128 {
+        return Err(remote(
+            addr,
+            format!(
+                "one step of its {} envs would take {bytes} bytes of observations: at most {MAX_BATCH_BYTES}",
+                spec.num_envs
+            ),
+        ));
+    }
+    Ok(obs)
+}
+
+/// Bytes of one step's observations of `n` envs of `spec` (no overflow: u128).
+pub fn batch_bytes(spec: &ObsSpec, n: usize) -> u128 {
+    spec.fields
+        .iter()
+        .map(|f| {
+            f.shape.iter().map(|&d| d as u128).product::<u128>()
+                * f.dtype.size() as u128
+                * n as u128
+        })
+        .sum()
+}
+
 /// Whether two observation specs have the same fields in the same order: names,
 /// dtypes and shapes (the docs and privileged flags are for people).
 pub fn same_layout(a: &ObsSpec, b: &ObsSpec) -> bool {
@@ -419,8 +464,7 @@ impl RemoteEnv {
                     ),
                 ));
             }
-            let obs = obs_spec_from_proto(spec.obs_spec.as_ref().unwrap_or(&Default::default()))
-                .map_err(|e| remote(addr, e.to_string()))?;
+            let obs = read_spec(&spec, addr)?;
             match &layout {
                 None => layout = Some((obs, spec.num_actions)),
                 Some((first, actions)) => {
@@ -435,9 +479,6 @@ impl RemoteEnv {
                     }
                 }
             }
-            if spec.num_envs == 0 {
-                return Err(remote(addr, "serves 0 envs"));
-            }
             let num_envs = spec.num_envs as usize;
             servers.push(Server {
                 addr: addr.clone(),
@@ -449,6 +490,16 @@ impl RemoteEnv {
             offset += num_envs;
         }
         let (spec, num_actions) = layout.expect("at least one server");
+        // Checked before the batch's buffers are allocated: the servers' specs decide them.
+        let bytes = batch_bytes(&spec, offset);
+        if bytes > MAX_BATCH_BYTES as u128 {
+            return Err(remote(
+                &addrs[0],
+                format!(
+                    "one step of the servers' {offset} envs would take {bytes} bytes of observations: at most {MAX_BATCH_BYTES}"
+                ),
+            ));
+        }
         let mut env = RemoteEnv {
             runtime,
             num_actions: num_actions as usize,
