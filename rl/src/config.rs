@@ -1120,11 +1120,15 @@ mod tests {
     fn remote_envs_take_every_variant() {
         // Whether the servers offer F-DescRL's look-ahead is the actor's check at start
         // (SpecResponse.look_ahead), not the config's.
-        let text =
-            "[env]\ntask = \"savnav\"\nbackend = \"remote\"\nremote = [\"127.0.0.1:50071\"]\n";
+        let file =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pdescrl-tiny.toml");
         for variant in ["none", "past", "future", "past_future"] {
-            let t = format!("{text}[descrl]\nvariant = \"{variant}\"\n");
-            let c = RunConfig::from_toml(&t).unwrap_or_else(|e| panic!("{variant}: {e}"));
+            let overrides = [
+                "env.backend=\"remote\"".to_string(),
+                "env.remote=[\"127.0.0.1:50071\"]".to_string(),
+                format!("descrl.variant=\"{variant}\""),
+            ];
+            let c = RunConfig::load(&file, &overrides).unwrap_or_else(|e| panic!("{variant}: {e}"));
             assert_eq!(c.env.backend, EnvBackend::Remote);
             assert_eq!(c.env.remote, ["127.0.0.1:50071"]);
         }
