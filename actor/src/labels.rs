@@ -20,7 +20,8 @@ use descrl_rl::config::{DescrlSection, Variant};
 use descrl_rl::rollout::StepHook;
 use descrl_sim::obs::{names, Buffer, ObsSpec};
 use descrl_sim::vec_env::BatchEnv;
-use descrl_transport::tensor::{from_f32, from_i64, from_u8, observation_window, to_f32, to_i64};
+use descrl_transport::label::{read_label, Label};
+use descrl_transport::tensor::{from_f32, from_i64, from_u8, observation_window};
 
 use crate::teacher_link::{NotSent, TeacherLink};
 
@@ -198,40 +199,6 @@ pub struct Labeler {
 }
 
 /// Soft targets as (K', ids `[n·K']`, probabilities `[n·K']`).
-type SoftRows = (usize, Vec<i64>, Vec<f32>);
-
-/// A teacher's soft targets `[n, K']` (K' ≤ K) as (K', ids, probabilities); None
-/// when absent or malformed (the hard targets then count one-hot), Err when an id lies
-/// outside the ADPredictor's vocabulary (the label fails).
-fn parse_soft(
-    soft: Option<descrl_proto::v1::SoftTargets>,
-    n_tokens: usize,
-    vocab: i64,
-) -> Result<Option<SoftRows>, &'static str> {
-    let Some(st) = soft else {
-        return Ok(None);
-    };
-    let ids = st
-        .ids
-        .as_ref()
-        .and_then(|t| to_i64(t, "soft_targets.ids").ok());
-    let probs = st
-        .probs
-        .as_ref()
-        .and_then(|t| to_f32(t, "soft_targets.probs").ok());
-    match (ids, probs) {
-        (Some(i), Some(p))
-            if !i.is_empty() && i.len() == p.len() && i.len() % n_tokens.max(1) == 0 =>
-        {
-            if i.iter().any(|&t| t < 0 || t >= vocab) {
-                return Err("a soft-target id outside the ADPredictor's vocabulary");
-            }
-            Ok(Some((i.len() / n_tokens.max(1), i, p)))
-        }
-        _ => Ok(None),
-    }
-}
-
 impl Labeler {
     /// For an actor stepping `num_envs` envs with observations `spec`, T = `steps`,
     /// an ADPredictor of `max_len` tokens over `vocab` words.
@@ -394,25 +361,11 @@ impl Labeler {
             return;
         };
         slots.outstanding -= 1;
-        let (tokens, soft) = match (a.ok, a.description) {
-            (true, Some(d)) => (d.token_ids, d.soft_targets),
-            (_, _) => {
-                self.fail(&format!("the teacher refused a window: {}", a.error));
-                return;
-            }
-        };
-        if let Some(bad) = tokens.iter().find(|&&t| t < 0 || t >= self.vocab) {
-            self.fail(&format!(
-                "token id {bad} outside the ADPredictor's vocabulary of {} (is the teacher's vocabulary the project's?)",
-                self.vocab
-            ));
-            return;
-        }
         let (l, k) = (self.max_len, self.soft_k);
-        let soft = match parse_soft(soft.filter(|_| k > 0), tokens.len(), self.vocab) {
-            Ok(soft) => soft,
+        let Label { tokens, soft } = match read_label(a, self.vocab, k) {
+            Ok(label) => label,
             Err(why) => {
-                self.fail(why);
+                self.fail(&why);
                 return;
             }
         };
@@ -426,10 +379,10 @@ impl Labeler {
             if k > 0 {
                 let row = (at + j) * k;
                 match &soft {
-                    Some((kk, i, p)) => {
-                        for c in 0..(*kk).min(k) {
-                            slots.soft_ids[row + c] = i[j * kk + c];
-                            slots.soft_probs[row + c] = p[j * kk + c];
+                    Some(s) => {
+                        for c in 0..s.k {
+                            slots.soft_ids[row + c] = s.ids[j * s.k + c];
+                            slots.soft_probs[row + c] = s.probs[j * s.k + c];
                         }
                     }
                     // No distribution from the teacher: the hard target, one-hot.

@@ -13,6 +13,7 @@
 //! | `label_request` | protobuf bytes | `LabelRequest` decode, the teacher's window check, the ADGenerator's packing |
 //! | `vlm_response` | bytes of an HTTP body | the VLM client's body parser and its text/logprob → label mapping |
 //! | `config` | TOML text, then override lines | `RunConfig::from_toml_with` and `validate` |
+//! | `label_response` | protobuf bytes | `LabelResponse` decode and the actor's `read_label` |
 //! | `simulator` | selector byte + protobuf bytes | the `Simulator` server's Step/Reset/LookAhead on requests; the actor's `RemoteEnv` readers on Step/LookAhead/Spec answers |
 //!
 //! Over shared memory the same protobuf messages travel (a segment or label request
@@ -26,6 +27,7 @@ use arbitrary::{Arbitrary, Unstructured};
 
 mod chunks;
 mod config;
+mod label;
 pub mod seeds;
 mod segment;
 mod simulator;
@@ -35,6 +37,7 @@ mod window;
 
 pub use chunks::{weight_chunks, ChunkEdit, ChunkStream};
 pub use config::config;
+pub use label::label_response;
 pub use segment::{receivers, segment, segment_edits, Edit, Receiver, SegmentEdits};
 pub use simulator::{sim_table, simulator, SIM_ENVS};
 pub use tensor::tensor;
@@ -51,6 +54,7 @@ pub const TARGETS: &[&str] = &[
     "vlm_response",
     "config",
     "simulator",
+    "label_response",
 ];
 
 /// Runs target `name` on one input, as libFuzzer would hand it over (structured
@@ -73,6 +77,7 @@ pub fn run(name: &str, data: &[u8]) {
         "vlm_response" => vlm_response(data),
         "config" => config(data),
         "simulator" => simulator(data),
+        "label_response" => label_response(data),
         other => panic!("no fuzz target {other}; the targets are {TARGETS:?}"),
     }
 }

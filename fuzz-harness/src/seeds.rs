@@ -268,6 +268,7 @@ pub fn inputs(name: &str) -> Result<Vec<Vec<u8>>> {
             out
         }
         "simulator" => crate::simulator::seeds(),
+        "label_response" => crate::label::seeds()?,
         "label_request" => label_requests()?
             .iter()
             .map(Message::encode_to_vec)

@@ -24,6 +24,7 @@ pub mod fixture;
 pub mod grpc;
 pub mod ingest;
 pub mod interface;
+pub mod label;
 pub mod registry;
 pub mod shm;
 pub use descrl_proto::spec;
