@@ -141,14 +141,29 @@ impl Ingest {
     pub async fn offer(&self, seg: Segment, via: Via) -> Ack {
         let (actor_id, segment_id) = (seg.actor_id, seg.segment_id);
         let outcome = match self.check(&seg) {
-            Ok(()) => self
-                .queue
-                .send_async(received(seg, via))
-                .await
-                .map_err(|_| closed()),
+            Ok(()) => {
+                self.count_in();
+                let sent = self.queue.send_async(received(seg, via)).await;
+                self.settle(sent.map_err(|_| closed()))
+            }
             Err(r) => Err(r),
         };
         self.ack(actor_id, segment_id, outcome)
+    }
+
+    /// Counts a segment accepted before it enters the queue: the learner may take it
+    /// out (and count it trained or dropped) before the sender's thread runs again,
+    /// and its ledger must never see more segments out than in.
+    fn count_in(&self) {
+        self.stats.accepted.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Takes the count back when the queue refused the segment after all.
+    fn settle(&self, sent: Result<(), Rejection>) -> Result<(), Rejection> {
+        if sent.is_err() {
+            self.stats.accepted.fetch_sub(1, Ordering::Relaxed);
+        }
+        sent
     }
 
     /// Checks and queues a segment, blocking while the queue is full (thread side)
@@ -159,8 +174,9 @@ impl Ingest {
         let (actor_id, segment_id) = (seg.actor_id, seg.segment_id);
         let outcome = match self.check(&seg) {
             Ok(()) => {
+                self.count_in();
                 let mut item = received(seg, via);
-                loop {
+                let sent = loop {
                     match self.queue.send_timeout(item, Duration::from_millis(50)) {
                         Ok(()) => break Ok(()),
                         Err(flume::SendTimeoutError::Timeout(back))
@@ -170,7 +186,8 @@ impl Ingest {
                         }
                         Err(_) => break Err(closed()),
                     }
-                }
+                };
+                self.settle(sent)
             }
             Err(r) => Err(r),
         };
@@ -200,7 +217,10 @@ impl Ingest {
                 (r.code, r.reason)
             }
         };
-        self.stats.count(code);
+        // Accepted segments were counted as they went in (`count_in`).
+        if code != AckCode::Ok {
+            self.stats.count(code);
+        }
         match code {
             AckCode::Ok => {}
             // Stale segments are the normal cost of acting asynchronously; they are
