@@ -15,7 +15,6 @@ use descrl_proto::v1::{LabelRequest, LabelSlots, Segment, WindowMode};
 use descrl_rl::rollout::Collector;
 use descrl_rl::{Agent, RunConfig};
 use descrl_sim::speaker::tokenize;
-use descrl_sim::vec_env::VecEnv;
 use descrl_transport::tensor::{from_f32, from_i64, from_u8, observation_window, to_f32, to_i64};
 use prost::Message;
 
@@ -98,12 +97,7 @@ pub fn segments() -> &'static [Segment] {
 
 fn collect(c: &ConfigSeed) -> Result<Segment> {
     let (config, agent) = load(c)?;
-    let env = VecEnv::new(
-        config.vec_env_config(1),
-        config.house()?,
-        config.env.task_config.clone(),
-        config.env.cartpole,
-    )?;
+    let env = config.vec_env(1)?;
     let mut collector = Collector::new(env, config.actor.segment_steps, 11, &agent);
     let mut seg = collector.collect(&agent, 1, 1)?;
     for id in 1..3 {

@@ -112,7 +112,7 @@ pub fn command(a: &PretrainArgs) -> anyhow::Result<()> {
         model_crc32: 0,
         config: config.to_toml(),
     };
-    pretrain::save(&a.out, &agent, report.clone())?;
+    pretrain::save(&a.out, &config, &agent, report.clone())?;
     eprintln!(
         "descrl-learner: wrote {} (start step 2 with --set run.init_from=\"{}\")",
         a.out.display(),

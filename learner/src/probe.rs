@@ -26,7 +26,6 @@ use anyhow::Context;
 use descrl_rl::ppo::{Batch, GaeParams};
 use descrl_rl::rollout::Collector;
 use descrl_rl::{checkpoint, pretrain, RunConfig};
-use descrl_sim::vec_env::VecEnv;
 use tch::{Device, Kind, Tensor};
 
 /// The file the outputs go to.
@@ -165,12 +164,7 @@ pub fn command(args: &ProbeArgs) -> anyhow::Result<()> {
         )
     })?;
     tch::manual_seed(config.run.seed as i64);
-    let env = VecEnv::new(
-        config.vec_env_config(1),
-        config.house()?,
-        config.env.task_config.clone(),
-        config.env.cartpole,
-    )?;
+    let env = config.vec_env(1)?;
     let seed = descrl_sim::rng::mix_seed(config.run.seed, 7000);
     let mut collector = Collector::new(env, config.actor.segment_steps, seed, &agent);
     // The first segment only brings the recurrent state somewhere: the second starts

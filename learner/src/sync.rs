@@ -8,8 +8,6 @@ use std::time::Instant;
 
 use descrl_rl::ppo::PpoError;
 use descrl_rl::rollout::Collector;
-use descrl_sim::house::HouseConfig;
-use descrl_sim::vec_env::VecEnv;
 use serde_json::json;
 
 use crate::run_dir::{self, Start};
@@ -84,15 +82,9 @@ pub(crate) fn collectors(
              train remote envs with `descrl-learner train` and actors (deploy/local.sh)"
         );
     }
-    let house: HouseConfig = config.house()?;
     (0..config.learner.segments_per_update as u64)
         .map(|i| {
-            let env = VecEnv::new(
-                config.vec_env_config(i + 1),
-                house.clone(),
-                config.env.task_config.clone(),
-                config.env.cartpole,
-            )?;
+            let env = config.vec_env(i + 1)?;
             let seed = descrl_sim::rng::mix_seed(config.run.seed, 7000 + i);
             Ok(Collector::new(env, config.actor.segment_steps, seed, agent))
         })

@@ -633,7 +633,12 @@ pub const MODEL_FORMAT: &str = "descrl-model/1";
 /// (the privileged fields are marked; the policy never reads them), the per-env state
 /// the forward pass starts from, and the resolved network config (`mlp`: input field,
 /// hidden widths, tanh; `policy`: the [`PolicyConfig`] with every preset filled in).
-pub fn model_json(config: &RunConfig, agent: &Agent) -> Result<serde_json::Value> {
+/// The bytes of `model.json`, pretty-printed.
+pub fn model_json(config: &RunConfig, agent: &Agent) -> Result<Vec<u8>> {
+    let cannot = |e: serde_json::Error| AgentError::Config {
+        field: "model".into(),
+        reason: format!("cannot write the network's description as JSON: {e}"),
+    };
     let spec = crate::obs_spec(config);
     let fields = |f: &[FieldSpec]| -> Vec<serde_json::Value> {
         f.iter()
@@ -664,21 +669,18 @@ pub fn model_json(config: &RunConfig, agent: &Agent) -> Result<serde_json::Value
         }
         Net::Nav(p) => {
             out["kind"] = "policy".into();
-            out["policy"] = serde_json::to_value(&p.config).map_err(|e| AgentError::Config {
-                field: "model".into(),
-                reason: format!("cannot write the policy config as JSON: {e}"),
-            })?;
+            out["policy"] = serde_json::to_value(&p.config).map_err(cannot)?;
         }
     }
-    Ok(out)
+    serde_json::to_vec_pretty(&out).map_err(cannot)
 }
 
 /// Writes [`model_json`] to `dir/model.json` (through a temporary file and a rename).
 pub fn write_model_json(dir: &Path, config: &RunConfig, agent: &Agent) -> anyhow::Result<()> {
-    let json = serde_json::to_vec_pretty(&model_json(config, agent)?)?;
     let path = dir.join(MODEL_JSON);
     let tmp = dir.join(format!(".{MODEL_JSON}.tmp"));
-    std::fs::write(&tmp, json).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::write(&tmp, model_json(config, agent)?)
+        .with_context(|| format!("cannot write {}", tmp.display()))?;
     std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))
 }
 
@@ -808,13 +810,7 @@ segment_steps = 12
         let spec = agent.state_spec();
         assert_eq!(spec.len(), 1);
         assert_eq!(spec[0].name, SMT_STATE);
-        let env = descrl_sim::vec_env::VecEnv::new(
-            config.vec_env_config(0),
-            config.house().unwrap(),
-            config.env.task_config.clone(),
-            config.env.cartpole,
-        )
-        .unwrap();
+        let env = config.vec_env(0).unwrap();
         let mut c = crate::rollout::Collector::new(env, 12, 3, &agent);
         let _ = c.collect(&agent, 1, 0).unwrap();
         let seg = c.collect(&agent, 1, 0).unwrap();

@@ -131,12 +131,6 @@ pub fn save(root: &Path, trainer: &Trainer, keep: usize) -> Result<PathBuf, Chec
     let json = serde_json::to_vec_pretty(&state).map_err(|e| io(&tmp.join(STATE), e))?;
     write_synced(&tmp.join(STATE), &json)?;
     let described = crate::agent::model_json(&trainer.config, &trainer.agent)
-        .and_then(|v| {
-            serde_json::to_vec_pretty(&v).map_err(|e| crate::agent::AgentError::Config {
-                field: "model".into(),
-                reason: e.to_string(),
-            })
-        })
         .map_err(|e| io(&tmp.join(crate::agent::MODEL_JSON), e))?;
     write_synced(&tmp.join(crate::agent::MODEL_JSON), &described)?;
     sync_dir(&tmp)?;

@@ -605,6 +605,17 @@ impl RunConfig {
         }
     }
 
+    /// The embedded vector env of actor `actor_index`, as [`RunConfig::vec_env_config`]
+    /// describes it, in the run's house.
+    pub fn vec_env(&self, actor_index: u64) -> anyhow::Result<descrl_sim::vec_env::VecEnv> {
+        Ok(descrl_sim::vec_env::VecEnv::new(
+            self.vec_env_config(actor_index),
+            self.house()?,
+            self.env.task_config.clone(),
+            self.env.cartpole,
+        )?)
+    }
+
     /// Checks every value; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.validate_ppo()?;

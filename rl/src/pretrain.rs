@@ -310,18 +310,21 @@ pub fn pretrain(
     Ok(points)
 }
 
-/// Writes `out/model.safetensors` and `out/pretrain.json` (each fsynced, then renamed
-/// into place).
-pub fn save(out: &Path, agent: &Agent, mut report: PretrainReport) -> anyhow::Result<()> {
+/// Writes `out/model.safetensors`, `out/model.json` (the network of `config`) and
+/// `out/pretrain.json` (each fsynced, then renamed into place).
+pub fn save(
+    out: &Path,
+    config: &RunConfig,
+    agent: &Agent,
+    mut report: PretrainReport,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let model = agent.weights_bytes()?;
     report.model_crc32 = crc32fast::hash(&model);
     write_synced(&out.join(MODEL), &model)?;
-    let config = RunConfig::from_toml(&report.config)?;
-    let described = crate::agent::model_json(&config, agent)?;
     write_synced(
         &out.join(crate::agent::MODEL_JSON),
-        serde_json::to_string_pretty(&described)?.as_bytes(),
+        &crate::agent::model_json(config, agent)?,
     )?;
     write_synced(
         &out.join(REPORT),

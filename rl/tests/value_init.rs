@@ -13,7 +13,6 @@ use std::path::{Path, PathBuf};
 
 use descrl_rl::rollout::Collector;
 use descrl_rl::{obs_spec, Agent, RunConfig};
-use descrl_sim::vec_env::VecEnv;
 use tch::Device;
 
 fn repo() -> PathBuf {
@@ -31,13 +30,7 @@ fn config(file: &str, extra: &[&str]) -> RunConfig {
 
 /// Mean and largest |V| over a 16-step segment of 8 envs acting with the fresh agent.
 fn values_on_rollout(config: &RunConfig, agent: &Agent) -> (f64, f64) {
-    let env = VecEnv::new(
-        config.vec_env_config(1),
-        config.house().unwrap(),
-        config.env.task_config.clone(),
-        config.env.cartpole,
-    )
-    .unwrap();
+    let env = config.vec_env(1).unwrap();
     let mut c = Collector::new(env, 16, 3, agent);
     let seg = c.collect(agent, 1, 1).unwrap();
     let v = descrl_proto::tensor::to_f32(seg.values.as_ref().unwrap(), "values").unwrap();

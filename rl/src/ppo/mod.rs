@@ -872,13 +872,7 @@ segment_steps = 32
         tch::manual_seed(0);
         let agent = Agent::new(&config, &obs_spec(&config), 4, Device::Cpu).unwrap();
         let mut trainer = Trainer::new(agent, config.clone());
-        let env = descrl_sim::vec_env::VecEnv::new(
-            config.vec_env_config(0),
-            config.house().unwrap(),
-            config.env.task_config.clone(),
-            config.env.cartpole,
-        )
-        .unwrap();
+        let env = config.vec_env(0).unwrap();
         let mut c = crate::rollout::Collector::new(env, 32, 5, &trainer.agent);
         let seg = c.collect(&trainer.agent, 1, 0).unwrap();
         let first = trainer.update(std::slice::from_ref(&seg)).unwrap();
