@@ -207,11 +207,7 @@ pub fn simulator(data: &[u8]) {
 pub fn seeds() -> Vec<Vec<u8>> {
     use descrl_proto::tensor::from_i64;
     let s = served();
-    let tagged = |tag: u8, m: &dyn Fn() -> Vec<u8>| {
-        let mut v = vec![tag];
-        v.extend(m());
-        v
-    };
+    let tagged = |tag: u8, message: Vec<u8>| [vec![tag], message].concat();
     let step = StepRequest {
         actions: Some(from_i64(&[SIM_ENVS], &[1, 2]).expect("actions")),
     };
@@ -235,11 +231,11 @@ pub fn seeds() -> Vec<Vec<u8>> {
         .expect("a real look-ahead")
         .into_inner();
     vec![
-        tagged(0, &|| step.encode_to_vec()),
-        tagged(1, &|| reset.encode_to_vec()),
-        tagged(2, &|| look.encode_to_vec()),
-        tagged(3, &|| step_reply.encode_to_vec()),
-        tagged(4, &|| look_reply.encode_to_vec()),
-        tagged(5, &|| s.service.spec().encode_to_vec()),
+        tagged(0, step.encode_to_vec()),
+        tagged(1, reset.encode_to_vec()),
+        tagged(2, look.encode_to_vec()),
+        tagged(3, step_reply.encode_to_vec()),
+        tagged(4, look_reply.encode_to_vec()),
+        tagged(5, s.service.spec().encode_to_vec()),
     ]
 }

@@ -15,22 +15,11 @@ import pytest
 
 from descrl import checkpoint
 from descrl.client import Learner, Teacher, Window, WeightError
-
-REPO = Path(__file__).resolve().parents[2]
-needs_bins = pytest.mark.skipif(
-    "DESCRL_BIN_DIR" not in os.environ, reason="needs the built services (scripts/test sets DESCRL_BIN_DIR)"
-)
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
+from helpers import REPO, binary, free_port, needs_bins
 
 def _start(exe, args, port, log):
     proc = subprocess.Popen(
-        [os.path.join(os.environ["DESCRL_BIN_DIR"], exe), *args],
+        [binary(exe), *args],
         cwd=REPO,
         stdout=log,
         stderr=subprocess.STDOUT,
@@ -52,7 +41,7 @@ def learner(tmp_path):
     token = tmp_path / "token"
     token.write_text(secrets.token_hex(16) + "\n")
     token.chmod(0o600)
-    port = _free_port()
+    port = free_port()
     run = tmp_path / "run"
     with open(tmp_path / "learner.log", "w") as log:
         proc = _start(
@@ -147,7 +136,7 @@ def test_weight_chunks_that_do_not_add_up_are_refused():
 
 @pytest.fixture
 def teacher(tmp_path):
-    port = _free_port()
+    port = free_port()
     with open(tmp_path / "teacher.log", "w") as log:
         proc = _start(
             "descrl-teacher",
@@ -237,7 +226,7 @@ def test_a_learner_checkpoint_loads_and_damage_is_caught(tmp_path):
     run = tmp_path / "run"
     out = subprocess.run(
         [
-            os.path.join(os.environ["DESCRL_BIN_DIR"], "descrl-learner"),
+            binary("descrl-learner"),
             "sync",
             "--config",
             "configs/cartpole.toml",

@@ -17,11 +17,9 @@ import pytest
 
 from descrl.checkpoint import read_safetensors
 from descrl.policy import Policy, softmax
+from helpers import REPO, binary, needs_bins
 
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CONFIGS = os.path.join(REPO, "configs")
-BIN_DIR = os.environ.get("DESCRL_BIN_DIR")
-needs_bin = pytest.mark.skipif(BIN_DIR is None, reason="needs the built descrl-learner (scripts/test sets DESCRL_BIN_DIR)")
 
 # Small runs: one PPO update of 2 segments × 2 envs × 8 steps on 2 scenes.
 SMALL = ["--set", "eval.every=0", "--set", "actor.num_envs=2", "--set", "actor.segment_steps=8", "--set", "env.num_scenes=2"]
@@ -55,7 +53,7 @@ NETWORKS = {
 
 
 def learner(*args, check=True):
-    exe = os.path.join(BIN_DIR, "descrl-learner")
+    exe = binary("descrl-learner")
     out = subprocess.run([exe, *args], capture_output=True, text=True, timeout=300)
     if check and out.returncode != 0:
         raise AssertionError(f"descrl-learner {' '.join(args)} failed ({out.returncode}):\n{out.stderr[-4000:]}")
@@ -88,7 +86,7 @@ def probed(request, tmp_path_factory):
     return name, probe, model, weights
 
 
-@needs_bin
+@needs_bins
 def test_numpy_policy_gives_the_rust_policys_probabilities_and_values(probed):
     name, probe, model, weights = probed
     obs = {k[len("obs."):]: v for k, v in probe.items() if k.startswith("obs.")}
@@ -119,7 +117,7 @@ def test_numpy_policy_gives_the_rust_policys_probabilities_and_values(probed):
         assert np.abs(softmax(fresh) - probe["probs"]).max() > 1e-4, "the cached memory changes the output"
 
 
-@needs_bin
+@needs_bins
 def test_probe_names_a_bad_checkpoint(tmp_path):
     out = learner("probe", "--checkpoint", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o"), check=False)
     assert out.returncode != 0 and "nowhere" in out.stderr and "no such directory" in out.stderr, out.stderr

@@ -2,8 +2,6 @@
 requests refused with the field named while the server keeps serving, and (when the
 Rust binaries are built: DESCRL_BIN_DIR) `descrl-sim serve` stepped from Python."""
 
-import os
-import socket
 import subprocess
 
 import grpc
@@ -14,6 +12,7 @@ import pytest
 from descrl.sim import RemoteEnv, SimClient, serve_gymnasium
 from descrl.tensor import to_tensor
 from descrl.v1 import simulator_pb2, tensor_pb2
+from helpers import binary, free_port, needs_bins
 
 
 @pytest.fixture
@@ -73,16 +72,10 @@ def test_bad_requests_are_refused_with_the_field_named_and_the_server_keeps_serv
     assert obs["state"].shape == (3, 4) and r.shape == (3,)
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.mark.skipif("DESCRL_BIN_DIR" not in os.environ, reason="needs the built descrl-sim (scripts/test sets DESCRL_BIN_DIR)")
+@needs_bins
 def test_descrl_sim_serve_stepped_from_python_as_a_gymnasium_env():
-    port = _free_port()
-    exe = os.path.join(os.environ["DESCRL_BIN_DIR"], "descrl-sim")
+    port = free_port()
+    exe = binary("descrl-sim")
     proc = subprocess.Popen(
         [exe, "serve", "--task", "savnav", "--num-envs", "1", "--privileged", "--addr", f"127.0.0.1:{port}"],
         stdout=subprocess.PIPE,

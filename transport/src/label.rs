@@ -123,27 +123,14 @@ mod tests {
 
     #[test]
     fn a_good_answer_reads_and_bad_ones_fail_or_drop_their_soft_part() {
-        let l = read_label(
-            answer(
-                vec![5, 2],
-                Some((vec![5, 6, 2, 3], vec![0.9, 0.1, 1.0, 0.0], 2)),
-            ),
-            10,
-            2,
-        )
-        .unwrap();
+        // Two tokens, each with K' = 2 soft targets of probabilities `probs`.
+        let two = |probs: Vec<f32>| answer(vec![5, 2], Some((vec![5, 6, 2, 3], probs, 2)));
+        let good = || two(vec![0.9, 0.1, 1.0, 0.0]);
+        let l = read_label(good(), 10, 2).unwrap();
         assert_eq!(l.tokens, [5, 2]);
         assert_eq!(l.soft.unwrap().k, 2);
         // K' = 2 from the teacher, K = 1 in the slots: the first of each row.
-        let l = read_label(
-            answer(
-                vec![5, 2],
-                Some((vec![5, 6, 2, 3], vec![0.9, 0.1, 1.0, 0.0], 2)),
-            ),
-            10,
-            1,
-        )
-        .unwrap();
+        let l = read_label(good(), 10, 1).unwrap();
         assert_eq!(
             l.soft.unwrap(),
             SoftRows {
@@ -155,15 +142,7 @@ mod tests {
         // Before: a NaN or out-of-range probability went into the slots, and the
         // learner then refused the whole segment (labels.soft_probs in [0, 1]).
         for p in [f32::NAN, -0.5, 1.5, f32::INFINITY] {
-            let l = read_label(
-                answer(
-                    vec![5, 2],
-                    Some((vec![5, 6, 2, 3], vec![p, 0.1, 1.0, 0.0], 2)),
-                ),
-                10,
-                2,
-            )
-            .unwrap();
+            let l = read_label(two(vec![p, 0.1, 1.0, 0.0]), 10, 2).unwrap();
             assert_eq!(l.soft, None, "{p}");
         }
         assert!(read_label(answer(vec![], None), 10, 0)
