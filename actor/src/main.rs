@@ -179,6 +179,8 @@ struct Actor {
     max_per_version: u32,
     /// The version of the weights loaded; None until the learner's arrive.
     version: Option<u64>,
+    /// The learner's run config (the imitation schedule's β is read from it).
+    config: RunConfig,
 }
 
 impl Actor {
@@ -215,6 +217,7 @@ impl Actor {
             labeler,
             max_per_version: config.actor.max_segments_per_version,
             version: None,
+            config,
         })
     }
 
@@ -293,6 +296,11 @@ impl Actor {
     fn collect_and_ship(&mut self, link: &mut Link) -> anyhow::Result<()> {
         let (actor_id, v) = (link.reg.actor_id, self.version.unwrap_or(0));
         let t = Instant::now();
+        let mix = self.config.oracle_mix(v);
+        self.collector.set_oracle_mix(mix);
+        if let Some(m) = mix {
+            metrics::gauge!("descrl_actor_oracle_beta").set(m.beta);
+        }
         let segment = match self.labeler.as_mut() {
             None => self.collector.collect(&self.agent, actor_id, v)?,
             Some(l) => {
@@ -311,6 +319,8 @@ impl Actor {
             }
         };
         metrics::histogram!("descrl_actor_segment_seconds").record(t.elapsed().as_secs_f64());
+        metrics::counter!("descrl_instructions_cut_total")
+            .absolute(descrl_model::encoder::instruction::instructions_cut());
         metrics::counter!("descrl_env_steps_total")
             .increment(u64::from(segment.steps) * u64::from(segment.num_envs));
         match self.labeler.as_mut() {

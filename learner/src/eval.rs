@@ -7,7 +7,10 @@
 //!
 //! The same sets also score the paper's Random baseline (§4, baselines): uniform over
 //! MoveForward / TurnLeft / TurnRight, and Stop once within `success_distance` of
-//! the goal (it is told the distance, as in the paper).
+//! the goal (it is told the distance, as in the paper); on VLN, R2R's Random (a
+//! random heading, then five forward moves and STOP; the paper's §4.1). VLN adds the
+//! oracle success rate (OSR); its val seen split is `train` (new paths in the
+//! training scenes).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -100,19 +103,35 @@ impl Evaluator {
                 ("sna", m.sna),
                 ("dtg", m.dtg),
                 ("sws", m.sws),
+                ("ne", m.ne),
+                ("osr", m.osr),
             ] {
                 metrics::gauge!(format!("descrl_eval_{k}"), "split" => s).set(f64::from(v));
             }
-            eprintln!(
-                "eval {s} ({}) after update {updates}: SR {:.3}  SPL {:.3}  SNA {:.3}  DTG {:.2}  SWS {:.3}  ({} episodes)",
-                policy.name(),
-                m.sr,
-                m.spl,
-                m.sna,
-                m.dtg,
-                m.sws,
-                m.episodes
-            );
+            // VLN is read as R2R reports it: NE, SR, SPL and the oracle SR.
+            if config.env.task == descrl_sim::task::TaskKind::Vln {
+                eprintln!(
+                    "eval {s} ({}) after update {updates}: NE {:.2}  SR {:.3}  SPL {:.3}  OSR {:.3}  ({} episodes, {:.1} actions)",
+                    policy.name(),
+                    m.ne,
+                    m.sr,
+                    m.spl,
+                    m.osr,
+                    m.episodes,
+                    m.steps
+                );
+            } else {
+                eprintln!(
+                    "eval {s} ({}) after update {updates}: SR {:.3}  SPL {:.3}  SNA {:.3}  DTG {:.2}  SWS {:.3}  ({} episodes)",
+                    policy.name(),
+                    m.sr,
+                    m.spl,
+                    m.sna,
+                    m.dtg,
+                    m.sws,
+                    m.episodes
+                );
+            }
             out.push((*split, m));
         }
         Ok(out)
@@ -157,6 +176,8 @@ fn run_set(
     };
     let mut log = std::fs::File::create(dir.join(file))?;
     let success_m = config.env.task_config.success_distance;
+    let vln = config.env.task == descrl_sim::task::TaskKind::Vln;
+    let mut walks: Vec<Option<RandomWalk>> = vec![None; n];
     while done.iter().zip(&quota).any(|(d, q)| d < q) {
         let actions = match policy {
             EvalPolicy::Agent(agent) => {
@@ -170,6 +191,9 @@ fn run_set(
                 state = acted.hidden;
                 acted.actions
             }
+            EvalPolicy::Random if vln => (0..n)
+                .map(|i| r2r_random_action(&env, i, &mut walks[i], &mut rng))
+                .collect::<anyhow::Result<Vec<i64>>>()?,
             EvalPolicy::Random => (0..n)
                 .map(|i| random_action(&env, i, success_m, &mut rng))
                 .collect::<anyhow::Result<Vec<i64>>>()?,
@@ -179,6 +203,7 @@ fn run_set(
         for i in 0..n {
             if out.terminated[i] || out.truncated[i] {
                 ended[i] = true;
+                walks[i] = None;
                 if let Some(r) = &out.reports[i] {
                     if done[i] < quota[i] {
                         writeln!(log, "{}", serde_json::to_string(r)?)?;
@@ -191,6 +216,53 @@ fn run_set(
         state = state.map(|h| reset_done(&h, &ended));
     }
     Ok(AggregateMetrics::of(&reports))
+}
+
+/// Where R2R's Random baseline stands in its episode: turns left to its random
+/// heading, forward moves still to make, and the node it was on.
+#[derive(Debug, Clone, Copy)]
+struct RandomWalk {
+    turns: u8,
+    forwards: u8,
+    tries: u8,
+    node: u32,
+}
+
+/// Successful forward moves of R2R's Random baseline.
+const R2R_RANDOM_FORWARDS: u8 = 5;
+
+/// VLN's Random baseline (R2R, Anderson et al. 2018; the paper's §4.1): turn to a
+/// random heading (one of the four), then walk forward until five moves have
+/// succeeded (at most twice as many tries, when walls are in the way), then STOP.
+fn r2r_random_action(
+    env: &VecEnv,
+    i: usize,
+    walk: &mut Option<RandomWalk>,
+    rng: &mut SimRng,
+) -> anyhow::Result<i64> {
+    let nav = env
+        .nav_env(i)
+        .context("the Random baseline needs a navigation task (not CartPole)")?;
+    let node = nav.state().node;
+    let w = walk.get_or_insert_with(|| RandomWalk {
+        turns: rng.random_range(0..4),
+        forwards: R2R_RANDOM_FORWARDS,
+        tries: 2 * R2R_RANDOM_FORWARDS,
+        node,
+    });
+    if w.turns > 0 {
+        w.turns -= 1;
+        return Ok(Action::TurnLeft as i64);
+    }
+    if node != w.node {
+        w.forwards = w.forwards.saturating_sub(1);
+        w.node = node;
+    }
+    if w.forwards == 0 || w.tries == 0 {
+        return Ok(Action::Stop as i64);
+    }
+    w.tries -= 1;
+    Ok(Action::MoveForward as i64)
 }
 
 /// The Random baseline's action for env `i`: Stop within `success_m` (geodesic) of
@@ -280,6 +352,7 @@ pub fn command(args: &EvalArgs) -> anyhow::Result<()> {
                 "sounds": evaluator.sounds(split).map(SoundSplit::name),
                 "episodes": m.episodes,
                 "sr": m.sr, "spl": m.spl, "sna": m.sna, "dtg": m.dtg, "sws": m.sws,
+                "ne": m.ne, "osr": m.osr,
                 "steps": m.steps, "episode_return": m.episode_return,
             })
         );

@@ -286,6 +286,12 @@ fn export_gauges(trainer: &Trainer, stats: &UpdateStats, now: &Figures) {
     if let Some(ce) = stats.ce_loss {
         metrics::gauge!("descrl_loss_ce").set(ce);
     }
+    if let (Some(il), Some(acc)) = (stats.il_loss, stats.il_accuracy) {
+        metrics::gauge!("descrl_loss_il").set(il);
+        metrics::gauge!("descrl_il_accuracy").set(acc);
+    }
+    metrics::counter!("descrl_instructions_cut_total")
+        .absolute(descrl_model::encoder::instruction::instructions_cut());
     for (task, l) in &stats.aux_losses {
         metrics::gauge!("descrl_loss_aux", "task" => task.clone()).set(*l);
     }
@@ -356,6 +362,9 @@ fn terminal_line(
     }
     if let Some(ce) = stats.ce_loss {
         msg += &format!("  ce {ce:.3}");
+    }
+    if let (Some(il), Some(acc)) = (stats.il_loss, stats.il_accuracy) {
+        msg += &format!("  il {il:.3} (oracle's action {:.0}%)", acc * 100.0);
     }
     if let Some(c) = now.coverage {
         msg += &format!("  labelled {:.0}%", c * 100.0);

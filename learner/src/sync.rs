@@ -33,6 +33,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         let version = trainer.counters.policy_version;
         let mut segments = Vec::with_capacity(collectors.len());
         for (i, c) in collectors.iter_mut().enumerate() {
+            c.set_oracle_mix(config.oracle_mix(version));
             segments.push(c.collect(&trainer.agent, i as u64 + 1, version)?);
         }
         act_s += t.elapsed().as_secs_f64();

@@ -12,8 +12,8 @@ use crate::ad_predictor::AdPredictorConfig;
 use crate::aux_heads::AuxConfig;
 use crate::decoder_stack::DecoderStackConfig;
 use crate::encoder::{
-    ActionEmbeddingConfig, AudioEncoderConfig, PoseEncoderConfig, VisualEncoderConfig,
-    VisualEncoderKind,
+    ActionEmbeddingConfig, AudioEncoderConfig, InstructionConfig, InstructionEncoderKind,
+    InstructionFusion, PoseEncoderConfig, VisualEncoderConfig, VisualEncoderKind,
 };
 use crate::goal_descriptor::GoalDescriptorConfig;
 use crate::memory::{MemoryConfig, MemoryKind};
@@ -41,6 +41,9 @@ pub struct PolicyConfig {
     pub goal_descriptor: GoalDescriptorConfig,
     pub ad_predictor: AdPredictorConfig,
     pub aux: AuxConfig,
+    /// The VLN instruction encoder (off for the other tasks).
+    #[serde(default)]
+    pub instruction: InstructionConfig,
     /// Freeze the observation encoders (SAVi stage 2).
     pub freeze_encoders: bool,
 }
@@ -113,6 +116,7 @@ impl PolicyConfig {
                 max_len: 40,
             },
             aux: AuxConfig::default(),
+            instruction: InstructionConfig::default(),
             freeze_encoders: false,
         }
     }
@@ -179,16 +183,89 @@ impl PolicyConfig {
         c
     }
 
-    /// A preset by name: `savi` (= `paper`), `av_nav`, `tiny`.
+    /// R2R's Seq2Seq agent (Anderson et al. 2018) at CPU size: the instruction through an
+    /// LSTM encoder; at each step the visual features (RGB-D through a small ResNet, as
+    /// R2R's ResNet image features) and the
+    /// previous action into an LSTM decoder whose state attends to the words (soft-dot
+    /// attention); the ADPredictor on that state. No audio, no pose.
+    pub fn seq2seq() -> Self {
+        let mut c = PolicyConfig::tiny();
+        c.attention = AttentionConfig {
+            d_model: 64,
+            heads: 4,
+            ff_dim: 128,
+            dropout: 0.0,
+        };
+        c.visual.out_dim = 64;
+        c.audio.enabled = false;
+        c.pose.enabled = false;
+        c.action.dim = 16;
+        c.memory = MemoryConfig {
+            kind: MemoryKind::Lstm,
+            memory_size: 1,
+            encoder_layers: 0,
+            gru_layers: 1,
+        };
+        c.decoder = DecoderStackConfig {
+            shared_layers: 0,
+            policy_layers: 0,
+            ad_layers: 1,
+            task_embedding: false,
+        };
+        c.goal_descriptor.enabled = false;
+        c.ad_predictor.enabled = false;
+        c.instruction = InstructionConfig {
+            enabled: true,
+            encoder: InstructionEncoderKind::Lstm,
+            fusion: InstructionFusion::SoftDot,
+            ..InstructionConfig::default()
+        };
+        c
+    }
+
+    /// A cross-modal transformer agent for VLN at CPU size (in the spirit of HAMT:
+    /// history and instruction attended to together): the instruction through a
+    /// transformer encoder; the SMT over the last `memory_size` steps (RGB-D features,
+    /// previous action, pose); the decoder stack's query (the current step) cross-
+    /// attends to the history and the words together.
+    pub fn cross_modal() -> Self {
+        let mut c = PolicyConfig::seq2seq();
+        c.pose.enabled = true;
+        c.memory = MemoryConfig {
+            kind: MemoryKind::Smt,
+            memory_size: 8,
+            encoder_layers: 1,
+            gru_layers: 1,
+        };
+        c.decoder = DecoderStackConfig {
+            shared_layers: 1,
+            policy_layers: 1,
+            ad_layers: 1,
+            task_embedding: true,
+        };
+        c.instruction = InstructionConfig {
+            enabled: true,
+            encoder: InstructionEncoderKind::Transformer,
+            fusion: InstructionFusion::CrossAttention,
+            layers: 2,
+            ..InstructionConfig::default()
+        };
+        c
+    }
+
+    /// A preset by name: `savi` (= `paper`), `av_nav`, `tiny`, and for VLN `seq2seq`,
+    /// `cross_modal`.
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "savi" | "paper" => Ok(PolicyConfig::savi()),
             "av_nav" => Ok(PolicyConfig::av_nav()),
             "tiny" => Ok(PolicyConfig::tiny()),
+            "seq2seq" => Ok(PolicyConfig::seq2seq()),
+            "cross_modal" => Ok(PolicyConfig::cross_modal()),
             _ => Err(ModelError::config(
                 "preset",
                 name,
-                "allowed are savi (= paper), av_nav, tiny",
+                "allowed are savi (= paper), av_nav, tiny, seq2seq, cross_modal",
             )),
         }
     }
@@ -215,7 +292,7 @@ impl PolicyConfig {
                 "must be in 1..=4096",
             ));
         }
-        if self.memory.kind == MemoryKind::Gru && !(1..=8).contains(&self.memory.gru_layers) {
+        if self.memory.kind.is_recurrent() && !(1..=8).contains(&self.memory.gru_layers) {
             return Err(ModelError::config(
                 "memory.gru_layers",
                 self.memory.gru_layers,
@@ -231,6 +308,19 @@ impl PolicyConfig {
         }
         if self.ad_predictor.enabled {
             self.ad_predictor.validate()?;
+        }
+        if self.instruction.enabled {
+            self.instruction.validate()?;
+            if self.instruction.fusion == InstructionFusion::CrossAttention
+                && self.decoder.shared_layers + self.decoder.policy_layers == 0
+            {
+                return Err(ModelError::config(
+                    "instruction.fusion",
+                    "cross_attention",
+                    "needs decoder layers to cross-attend (decoder.shared_layers + \
+                     decoder.policy_layers >= 1); soft_dot works without",
+                ));
+            }
         }
         Ok(())
     }

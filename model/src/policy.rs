@@ -5,7 +5,11 @@
 //! Input comes in one of two forms, by memory kind:
 //! - SMT: a window of the last M steps per sample, every field `[B, M, ...]`, with a
 //!   validity mask `[B, M]` whose last entry (the current step) is true.
-//! - GRU: sequences `[T, B, ...]` with the state `h0` and `not_done [T, B]`.
+//! - GRU or LSTM: sequences `[T, B, ...]` with the state `h0` and `not_done [T, B]`.
+//!
+//! VLN adds the instruction (`crate::encoder::instruction`): encoded per sample, read
+//! by the memory's state (soft-dot) or joined to the context the decoder stack
+//! attends to (cross-attention).
 //!
 //! The policy never reads privileged fields: silence is seen in the spectrogram (all
 //! zeros), as the agent would.
@@ -18,9 +22,12 @@ use crate::aux_heads::{AuxDims, AuxHeads};
 use crate::config::PolicyConfig;
 use crate::decoder_stack::{DecoderStack, Task};
 use crate::encoder::visual::rgbd_frames;
-use crate::encoder::{ActionEmbedding, AudioEncoder, VisualEncoder};
+use crate::encoder::{
+    ActionEmbedding, AudioEncoder, InstructionEncoder, InstructionFusion, SoftDotAttention,
+    VisualEncoder, Words,
+};
 use crate::goal_descriptor::{window_belief, GoalDescriptor, GoalPrediction};
-use crate::memory::{Context, GruMemory, MemoryKind, SmtMemory};
+use crate::memory::{Context, MemoryKind, RecurrentMemory, SmtMemory};
 use crate::nn::attention::check_shape;
 use crate::obs::{names, require_field, ObsTensors};
 use crate::{ModelError, Result};
@@ -56,13 +63,19 @@ pub struct PolicyOutput {
     pub goal: Option<GoalPrediction>,
     /// v_LC = (L̂, Ĉ) `[N, 2 + C]`, the belief at the current step.
     pub v_lc: Option<Tensor>,
-    /// The GRU's last state.
+    /// The GRU's (or LSTM's) last state.
     pub hidden: Option<Tensor>,
 }
 
 enum Memory {
-    Gru(GruMemory),
+    Recurrent(RecurrentMemory),
     Smt(SmtMemory),
+}
+
+/// The instruction encoder and how its words reach the heads.
+struct Instruction {
+    encoder: InstructionEncoder,
+    soft_dot: Option<SoftDotAttention>,
 }
 
 pub struct Policy {
@@ -71,6 +84,7 @@ pub struct Policy {
     audio: Option<AudioEncoder>,
     action: Option<ActionEmbedding>,
     memory: Memory,
+    instruction: Option<Instruction>,
     goal: Option<GoalDescriptor>,
     goal_proj: Option<nn::Linear>,
     stack: DecoderStack,
@@ -191,33 +205,49 @@ impl Policy {
             ));
         }
         let d = c.attention.d_model;
-        let memory = match c.memory.kind {
-            MemoryKind::Gru => Memory::Gru(GruMemory::new(
-                p / "memory",
-                step_dim,
-                d,
-                c.memory.gru_layers,
-            )),
-            MemoryKind::Smt => {
-                if c.pose.enabled {
-                    let f = require_field(spec, names::POSE, DType::F32, 1, "pose.enabled", false)?;
-                    if f.shape != [4] {
-                        return Err(ModelError::obs(
-                            names::POSE,
-                            format!("shape {:?}: needs [4] (x, y, heading, t)", f.shape),
-                            "pose.enabled",
-                        ));
-                    }
-                }
-                Memory::Smt(SmtMemory::new(
-                    p / "memory",
-                    step_dim,
-                    &c.pose,
-                    &c.attention,
-                    c.memory.encoder_layers,
-                ))
-            }
+        let instruction = if c.instruction.enabled {
+            require_field(
+                spec,
+                names::INSTRUCTION,
+                DType::I64,
+                1,
+                "instruction.enabled",
+                false,
+            )?;
+            Some(Instruction {
+                encoder: InstructionEncoder::new(p / "instruction", &c.instruction, &c.attention),
+                soft_dot: (c.instruction.fusion == InstructionFusion::SoftDot)
+                    .then(|| SoftDotAttention::new(p / "instruction_attention", d)),
+            })
+        } else {
+            None
         };
+        let memory =
+            match c.memory.kind {
+                kind @ (MemoryKind::Gru | MemoryKind::Lstm) => Memory::Recurrent(
+                    RecurrentMemory::new(p / "memory", kind, step_dim, d, c.memory.gru_layers),
+                ),
+                MemoryKind::Smt => {
+                    if c.pose.enabled {
+                        let f =
+                            require_field(spec, names::POSE, DType::F32, 1, "pose.enabled", false)?;
+                        if f.shape != [4] {
+                            return Err(ModelError::obs(
+                                names::POSE,
+                                format!("shape {:?}: needs [4] (x, y, heading, t)", f.shape),
+                                "pose.enabled",
+                            ));
+                        }
+                    }
+                    Memory::Smt(SmtMemory::new(
+                        p / "memory",
+                        step_dim,
+                        &c.pose,
+                        &c.attention,
+                        c.memory.encoder_layers,
+                    ))
+                }
+            };
         let goal = match (&spectrogram_shape, c.goal_descriptor.enabled) {
             (Some(shape), true) => Some(GoalDescriptor::new(
                 p / "goal_descriptor",
@@ -260,6 +290,7 @@ impl Policy {
             audio,
             action,
             memory,
+            instruction,
             goal,
             goal_proj,
             stack: DecoderStack::new(p / "decoder", &c.decoder, &c.attention),
@@ -405,12 +436,13 @@ impl Policy {
     /// Runs the SMT, the decoder stack and the heads over windows of entries `[B, M,
     /// E]` whose last entry is the current step; `mask [B, M]` (bool) says which
     /// entries count. `goal`: the goal descriptor's predictions to hand on for its
-    /// losses.
+    /// losses; `words`: the current steps' encoded instructions (VLN).
     pub fn forward_entries(
         &self,
         window: &Tensor,
         mask: &Tensor,
         goal: Option<GoalPrediction>,
+        words: Option<Words>,
         train: bool,
     ) -> Result<PolicyOutput> {
         let Memory::Smt(smt) = &self.memory else {
@@ -445,7 +477,17 @@ impl Policy {
         if let (Some(v), Some(gp)) = (&v_lc, &self.goal_proj) {
             ctx.query = &ctx.query + gp.forward(v);
         }
-        self.heads(ctx, goal, v_lc, None, train)
+        self.heads(ctx, goal, v_lc, None, words, train)
+    }
+
+    /// The encoded instructions of observations `[N, ...]` (None without the encoder).
+    pub fn encode_instruction(&self, obs: &ObsTensors, train: bool) -> Result<Option<Words>> {
+        match &self.instruction {
+            Some(i) => Ok(Some(
+                i.encoder.forward(obs.get(names::INSTRUCTION)?, train)?,
+            )),
+            None => Ok(None),
+        }
     }
 
     pub fn forward(&self, input: &PolicyInput, train: bool) -> Result<PolicyOutput> {
@@ -454,19 +496,41 @@ impl Policy {
                 let (b, m) = mask.size2()?;
                 let (entries, goal) = self.memory_entries(&obs.flatten_leading(2))?;
                 let window = entries.view([b, m, -1]);
-                self.forward_entries(&window, mask, goal, train)
+                // The instruction is read at the current (last) step of each window.
+                let words = match &self.instruction {
+                    Some(_) => {
+                        let last = ObsTensors {
+                            fields: obs
+                                .fields
+                                .iter()
+                                .filter(|(k, _)| k.as_str() == names::INSTRUCTION)
+                                .map(|(k, v)| (k.clone(), v.select(1, m - 1)))
+                                .collect(),
+                        };
+                        self.encode_instruction(&last, train)?
+                    }
+                    None => None,
+                };
+                self.forward_entries(&window, mask, goal, words, train)
             }
-            (PolicyInput::Sequence { obs, h0, not_done }, Memory::Gru(gru)) => {
+            (PolicyInput::Sequence { obs, h0, not_done }, Memory::Recurrent(rnn)) => {
                 let (t, b) = not_done.size2()?;
-                let feats = self
-                    .step_features(&obs.flatten_leading(2))?
-                    .view([t, b, -1]);
-                let (out, h) = gru.forward(&feats, h0, not_done);
-                self.heads(GruMemory::context(&out), None, None, Some(h), train)
+                let flat = obs.flatten_leading(2);
+                let feats = self.step_features(&flat)?.view([t, b, -1]);
+                let words = self.encode_instruction(&flat, train)?;
+                let (out, h) = rnn.forward(&feats, h0, not_done);
+                self.heads(
+                    RecurrentMemory::context(&out),
+                    None,
+                    None,
+                    Some(h),
+                    words,
+                    train,
+                )
             }
-            (PolicyInput::Window { .. }, Memory::Gru(_)) => Err(ModelError::input(
+            (PolicyInput::Window { .. }, Memory::Recurrent(_)) => Err(ModelError::input(
                 "policy input",
-                "Sequence (memory.kind = gru)",
+                "Sequence (memory.kind = gru or lstm)",
                 "Window",
             )),
             (PolicyInput::Sequence { .. }, Memory::Smt(_)) => Err(ModelError::input(
@@ -477,15 +541,24 @@ impl Policy {
         }
     }
 
-    /// The decoder stack and the heads over the memory's context.
+    /// The decoder stack and the heads over the memory's context (and the words of
+    /// the instruction, as its fusion says).
     fn heads(
         &self,
-        context: Context,
+        mut context: Context,
         goal: Option<GoalPrediction>,
         v_lc: Option<Tensor>,
         hidden: Option<Tensor>,
+        words: Option<Words>,
         train: bool,
     ) -> Result<PolicyOutput> {
+        if let (Some(ins), Some(words)) = (&self.instruction, &words) {
+            if let Some(att) = &ins.soft_dot {
+                context.query = att.forward(&context.query, words);
+            }
+            context.context = Tensor::cat(&[&context.context, &words.states], 1);
+            context.mask = Tensor::cat(&[&context.mask, &words.mask], 1);
+        }
         let h = self.stack.forward(
             Task::Rl,
             &context.query.unsqueeze(1),
@@ -518,12 +591,18 @@ impl Policy {
                 let m = self.config.memory.memory_size.max(1);
                 (smt.flops(m), m)
             }
-            Memory::Gru(gru) => (gru.flops(), 1),
+            Memory::Recurrent(rnn) => (rnn.flops(), 1),
         };
+        // The instruction at a typical R2R length (~30 words).
+        let words = 32;
+        let instruction = self.instruction.as_ref().map_or(0.0, |i| {
+            i.encoder.flops(words) + i.soft_dot.as_ref().map_or(0.0, |a| a.flops(words))
+        });
+        let entries = entries + if self.instruction.is_some() { words } else { 0 };
         let goal_proj = self.goal_proj.as_ref().map_or(0.0, linear);
         let heads = linear(&self.actor) + linear(&self.critic);
         crate::flops::PolicyFlops {
-            encoders: visual + audio + goal,
+            encoders: visual + audio + goal + instruction,
             memory_and_heads: memory + goal_proj + self.stack.flops(Task::Rl, 1, entries) + heads,
             ad_predictor: self
                 .ad_predictor
@@ -615,10 +694,11 @@ impl Policy {
         })
     }
 
-    /// A zero GRU state `[layers, B, D]` (None for the SMT).
+    /// A zero GRU state `[layers, B, D]` or LSTM state `[2·layers, B, D]` (None for the
+    /// SMT).
     pub fn initial_state(&self, batch: i64, device: tch::Device) -> Option<Tensor> {
         match &self.memory {
-            Memory::Gru(g) => Some(g.zero_state(batch, device)),
+            Memory::Recurrent(r) => Some(r.zero_state(batch, device)),
             Memory::Smt(_) => None,
         }
     }

@@ -23,7 +23,8 @@ Covered, as the shipped configs build them:
     the policy's own layers, cross-attending to the memory) and the actor and critic.
 
 Not covered (a `ValueError` names the switch): SAVi's goal descriptor
-(`goal_descriptor.enabled`). The ADPredictor and the auxiliary heads are not needed for
+(`goal_descriptor.enabled`), the VLN agents' instruction encoder (`instruction.enabled`)
+and the LSTM memory (`memory.kind = "lstm"`). The ADPredictor and the auxiliary heads are not needed for
 actions and values and are not run.
 
 Shapes are time-major like the Rust side: observations `[T, B, ...]`, `not_done
@@ -244,6 +245,11 @@ class Policy:
             raise ValueError(
                 "policy.goal_descriptor.enabled = true: SAVi's goal descriptor is not implemented "
                 "in descrl.policy (its belief feeds the policy, so the outputs would be wrong)"
+            )
+        if c.get("instruction", {}).get("enabled"):
+            raise ValueError(
+                "policy.instruction.enabled = true: the VLN instruction encoder is not implemented "
+                "in descrl.policy (its words feed the policy, so the outputs would be wrong)"
             )
         if int(c["num_actions"]) != self.num_actions:
             raise ValueError(f"policy.num_actions = {c['num_actions']} but model.json num_actions = {self.num_actions}")

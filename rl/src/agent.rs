@@ -166,15 +166,16 @@ impl Agent {
     /// Per-env recurrent state the segments carry (`[N, ...]` each).
     pub fn state_spec(&self) -> Vec<FieldSpec> {
         match &self.net {
-            Net::Nav(p) if p.config.memory.kind == MemoryKind::Gru => {
-                let h = p.initial_state(1, Device::Cpu).expect("gru state");
+            Net::Nav(p) if p.config.memory.kind.is_recurrent() => {
+                let h = p.initial_state(1, Device::Cpu).expect("recurrent state");
                 let s = h.size();
                 vec![FieldSpec::new(
                     GRU_STATE,
                     &[s[0] as usize, s[2] as usize],
                     DType::F32,
                     false,
-                    "GRU hidden state before the segment's first step [layers, hidden]",
+                    "GRU hidden state (LSTM: hidden, then cell states) before the segment's \
+                     first step [layers (LSTM: 2·layers), hidden]",
                 )]
             }
             Net::Nav(p) if p.config.memory.memory_size > 1 => vec![FieldSpec::new(
@@ -280,10 +281,10 @@ impl Agent {
         train: bool,
     ) -> Result<PolicyOutput> {
         Ok(match p.config.memory.kind {
-            MemoryKind::Gru => {
+            MemoryKind::Gru | MemoryKind::Lstm => {
                 let h0 = h0.ok_or_else(|| AgentError::Config {
                     field: "initial_state".into(),
-                    reason: "the GRU policy needs a start state".into(),
+                    reason: "a recurrent policy needs a start state".into(),
                 })?;
                 let (t, b) = leading_dims(obs)?;
                 let ones = Tensor::ones([t, b], (Kind::Float, self.device()));
@@ -612,7 +613,8 @@ fn smt_over_segment(
         .unfold(0, m, 1)
         .logical_and(&episode.unfold(0, m, 1).eq_tensor(&own))
         .reshape([t * b, m]);
-    let mut out = p.forward_entries(&window, &mask, goal, train)?;
+    let words = p.encode_instruction(&obs.flatten_leading(2), train)?;
+    let mut out = p.forward_entries(&window, &mask, goal, words, train)?;
     // What the next step remembers: the last M - 1 entries of the last step's episode.
     let keep = valid.narrow(0, t, m - 1).logical_and(
         &episode

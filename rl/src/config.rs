@@ -69,6 +69,58 @@ pub struct RunConfig {
     pub learner: LearnerSection,
     pub eval: EvalSection,
     pub descrl: DescrlSection,
+    pub il: IlSection,
+}
+
+/// Imitation of the simulator's oracle (VLN; R2R's teacher and student forcing, and
+/// DAgger): the learner adds `coef`·L_IL, the cross-entropy from the policy to the
+/// oracle's action (the privileged `oracle_action`, the next move on a shortest path
+/// from where the agent is) at every step, whatever the actors did; the actors act as
+/// the oracle with probability β. β = 1 throughout is teacher forcing; β falling to 0
+/// is DAgger (the labels stay the oracle's while the states become the policy's own);
+/// β = 0 is student forcing. PPO's terms stay, weighted by `rl_coef` (IL + RL), or go
+/// (`rl_coef = 0`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IlSection {
+    /// Weight of L_IL (0: no imitation: the run is PPO's).
+    pub coef: f32,
+    /// Weight of PPO's terms (policy, value, entropy) beside L_IL; with `coef = 0`
+    /// PPO's terms have weight 1 whatever this says.
+    pub rl_coef: f32,
+    /// Probability that an env takes the oracle's action, at the run's start.
+    pub beta: f64,
+    /// β at `run.total_env_steps` (`beta_schedule = "linear"`).
+    pub beta_final: f64,
+    pub beta_schedule: Schedule,
+}
+
+impl Default for IlSection {
+    fn default() -> Self {
+        IlSection {
+            coef: 0.0,
+            rl_coef: 1.0,
+            beta: 0.0,
+            beta_final: 0.0,
+            beta_schedule: Schedule::Constant,
+        }
+    }
+}
+
+impl IlSection {
+    /// Whether the learner trains on the oracle's actions.
+    pub fn enabled(&self) -> bool {
+        self.coef > 0.0
+    }
+
+    /// The weight of PPO's terms.
+    pub fn rl_weight(&self) -> f64 {
+        if self.enabled() {
+            f64::from(self.rl_coef)
+        } else {
+            1.0
+        }
+    }
 }
 
 /// Name, seed and length of the run.
@@ -626,6 +678,7 @@ impl RunConfig {
         self.validate_model()?;
         self.validate_env()?;
         self.validate_descrl()?;
+        self.validate_il()?;
         self.validate_aux()?;
         self.validate_eval()
     }
@@ -926,6 +979,60 @@ impl RunConfig {
             ));
         }
         Ok(())
+    }
+
+    /// Imitation: weights ≥ 0, β in [0, 1], and the oracle's actions to learn from.
+    fn validate_il(&self) -> Result<(), ConfigError> {
+        let il = &self.il;
+        for (field, v) in [("il.coef", il.coef), ("il.rl_coef", il.rl_coef)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(field, v, "must be a finite number >= 0"));
+            }
+        }
+        for (field, v) in [("il.beta", il.beta), ("il.beta_final", il.beta_final)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(bad(field, v, "must lie in [0, 1]"));
+            }
+        }
+        if il.enabled() || il.beta > 0.0 || il.beta_final > 0.0 {
+            let what = if il.enabled() { "il.coef" } else { "il.beta" };
+            if self.env.task == TaskKind::CartPole {
+                return Err(bad(
+                    what,
+                    "> 0",
+                    "needs a navigation task with an oracle (savnav, audionav, objnav, vln)",
+                ));
+            }
+            if !self.env.obs.privileged {
+                return Err(bad(
+                    what,
+                    "> 0",
+                    "needs the oracle's actions: set env.obs.privileged = true",
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// β, the share of the actors' steps the oracle takes, for weights of
+    /// `policy_version` (the linear schedule reaches `il.beta_final` at
+    /// `run.total_env_steps`, counted in updates of the configured batch).
+    pub fn il_beta(&self, policy_version: u64) -> f64 {
+        let batch = (self.learner.segments_per_update
+            * self.actor.num_envs
+            * self.actor.segment_steps as usize) as f64;
+        let progress =
+            (policy_version as f64 * batch / self.run.total_env_steps.max(1) as f64).min(1.0);
+        self.il
+            .beta_schedule
+            .at(self.il.beta, self.il.beta_final, progress)
+    }
+
+    /// How the actors mix in the oracle for weights of `policy_version`: None when β
+    /// is 0 there (the policy acts alone).
+    pub fn oracle_mix(&self, policy_version: u64) -> Option<crate::rollout::OracleMix> {
+        let beta = self.il_beta(policy_version);
+        (beta > 0.0).then_some(crate::rollout::OracleMix { beta })
     }
 
     /// With a description variant: a navigation policy with an ADPredictor, λ > 0,

@@ -34,6 +34,8 @@ pub enum RolloutError {
     Torch(#[from] tch::TchError),
     #[error("step hook: {0}")]
     Hook(String),
+    #[error("imitation: {0}")]
+    Imitation(String),
 }
 
 type Result<T> = std::result::Result<T, RolloutError>;
@@ -123,6 +125,48 @@ pub fn act_with_forward(
     greedy: bool,
     rng: &mut SimRng,
 ) -> Result<(Acted, crate::agent::Forward)> {
+    act_mixed(agent, obs, state, greedy, None, rng)
+}
+
+/// The oracle's share of the acting (DAgger's β): each env takes the oracle's action
+/// (the privileged `oracle_action` field) with probability `beta`, else the policy's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OracleMix {
+    pub beta: f64,
+}
+
+/// The field a mixed rollout reads the oracle's actions from.
+pub const ORACLE_ACTION: &str = descrl_sim::obs::names::ORACLE_ACTION;
+
+/// [`act_with_forward`], with each env's action the oracle's with probability
+/// `mix.beta`. The log-probability kept is the behaviour's, `ln(β·[a = oracle] +
+/// (1 − β)·π(a))`, so an RL term beside imitation weighs the steps by what chose
+/// them.
+pub fn act_mixed(
+    agent: &Agent,
+    obs: &ObsBatch,
+    state: Option<&Tensor>,
+    greedy: bool,
+    mix: Option<OracleMix>,
+    rng: &mut SimRng,
+) -> Result<(Acted, crate::agent::Forward)> {
+    let oracle = match mix {
+        Some(m) if m.beta > 0.0 => {
+            let ids = obs
+                .get(ORACLE_ACTION)
+                .ok()
+                .and_then(|b| b.as_i64())
+                .ok_or_else(|| {
+                    RolloutError::Imitation(format!(
+                        "il.beta = {} asks for the oracle's actions, but the envs give no \
+                         `{ORACLE_ACTION}` field (set env.obs.privileged = true)",
+                        m.beta
+                    ))
+                })?;
+            Some((ids.to_vec(), m.beta))
+        }
+        _ => None,
+    };
     tch::no_grad(|| {
         let t = ObsTensors::from_batch(obs, agent.device())?;
         let t = ObsTensors {
@@ -143,7 +187,23 @@ pub fn act_with_forward(
         let mut actions = Vec::with_capacity(obs.num_envs);
         let mut log_probs = Vec::with_capacity(obs.num_envs);
         let mut probs = vec![0f32; a];
-        for row in logp.chunks_exact(a) {
+        for (env, row) in logp.chunks_exact(a).enumerate() {
+            if let Some((ids, beta)) = &oracle {
+                let o = ids[env].clamp(0, a as i64 - 1) as usize;
+                let i = if rng.random::<f64>() < *beta {
+                    o
+                } else {
+                    for (p, l) in probs.iter_mut().zip(row) {
+                        *p = l.exp();
+                    }
+                    sample(&probs, rng)
+                };
+                let own = f64::from(row[i].exp()) * (1.0 - beta);
+                let behaviour = own + if i == o { *beta } else { 0.0 };
+                actions.push(i as i64);
+                log_probs.push(behaviour.max(1e-30).ln() as f32);
+                continue;
+            }
             let i = if greedy {
                 row.iter()
                     .enumerate()
@@ -209,6 +269,8 @@ pub struct Collector {
     /// Env steps taken so far.
     pub env_steps: u64,
     next_segment_id: u64,
+    /// The oracle's share of the acting (imitation runs; None: the policy acts).
+    oracle_mix: Option<OracleMix>,
 }
 
 impl Collector {
@@ -232,7 +294,14 @@ impl Collector {
             rng: SimRng::seed_from_u64(seed),
             env_steps: 0,
             next_segment_id: 0,
+            oracle_mix: None,
         }
+    }
+
+    /// From the next step on, each env acts as the oracle with probability
+    /// `mix.beta` (DAgger; `il.beta`); None: the policy alone.
+    pub fn set_oracle_mix(&mut self, mix: Option<OracleMix>) {
+        self.oracle_mix = mix;
     }
 
     pub fn num_envs(&self) -> usize {
@@ -274,11 +343,12 @@ impl Collector {
             for (c, b) in traj.columns.iter_mut().zip(&self.env.obs().buffers) {
                 c.push(b);
             }
-            let acted = act(
+            let (acted, _) = act_mixed(
                 agent,
                 self.env.obs(),
                 self.state.as_ref(),
                 false,
+                self.oracle_mix,
                 &mut self.rng,
             )?;
             if let Some(h) = hook.as_mut() {

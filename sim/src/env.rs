@@ -254,6 +254,8 @@ pub struct NavEnv {
     path_length: f32,
     collisions: u32,
     d_prev: f32,
+    /// The least distance to the goal so far (oracle success).
+    d_min: f32,
     episode_return: f32,
     success: bool,
     goal_point: [f32; 2],
@@ -310,6 +312,7 @@ impl NavEnv {
             path_length: 0.0,
             collisions: 0,
             d_prev: d0,
+            d_min: d0,
             episode_return: 0.0,
             success: false,
             goal_point,
@@ -434,10 +437,8 @@ impl NavEnv {
         let d_cur = self.dist.geodesic(self.state.node);
         let mut reward = reward_spec.slack + (self.d_prev - d_cur);
         self.d_prev = d_cur;
-        let threshold = match task {
-            TaskKind::Vln => self.config.vln_success_distance,
-            _ => self.config.success_distance,
-        };
+        self.d_min = self.d_min.min(d_cur);
+        let threshold = self.success_threshold();
         if stopped {
             self.success = d_cur < threshold;
             let bonus = match self.config.success_bonus {
@@ -460,6 +461,15 @@ impl NavEnv {
         })
     }
 
+    /// The distance under which STOP succeeds: VLN's navigation error bound, or the
+    /// object tasks' success distance.
+    fn success_threshold(&self) -> f32 {
+        match self.episode.task {
+            TaskKind::Vln => self.config.vln_success_distance,
+            _ => self.config.success_distance,
+        }
+    }
+
     /// The metrics of the episode so far (final once it is done).
     pub fn metrics(&self) -> EpisodeMetrics {
         let d_end = self.dist.geodesic(self.state.node);
@@ -471,6 +481,7 @@ impl NavEnv {
             dtg: d_end,
             sws: metrics::sws(self.success, self.t, duration),
             ne: d_end,
+            oracle_success: (self.d_min < self.success_threshold()) as u8 as f32,
             steps: self.t,
             path_length: self.path_length,
             geodesic: self.episode.geodesic,

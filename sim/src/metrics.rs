@@ -56,6 +56,10 @@ pub struct EpisodeMetrics {
     pub dtg: f32,
     pub sws: f32,
     pub ne: f32,
+    /// Oracle success (R2R's OSR): 1 when some point of the path came within the
+    /// success distance of the goal, whether or not the agent stopped there.
+    #[serde(default)]
+    pub oracle_success: f32,
     /// Actions taken, STOP included (`n`).
     pub steps: u32,
     /// Metres walked (`L`).
@@ -79,6 +83,9 @@ pub struct AggregateMetrics {
     pub dtg: f32,
     pub sws: f32,
     pub ne: f32,
+    /// Oracle success rate (R2R's OSR).
+    #[serde(default)]
+    pub osr: f32,
     pub steps: f32,
     pub episode_return: f32,
 }
@@ -95,6 +102,7 @@ impl AggregateMetrics {
             a.dtg += m.dtg;
             a.sws += m.sws;
             a.ne += m.ne;
+            a.osr += m.oracle_success;
             a.steps += m.steps as f32;
             a.episode_return += m.episode_return;
         }
@@ -107,6 +115,7 @@ impl AggregateMetrics {
                 &mut a.dtg,
                 &mut a.sws,
                 &mut a.ne,
+                &mut a.osr,
                 &mut a.steps,
                 &mut a.episode_return,
             ] {
@@ -161,6 +170,7 @@ mod tests {
             dtg: 1.0 - s,
             sws: 0.0,
             ne: 0.0,
+            oracle_success: s,
             steps: 10,
             path_length: 5.0,
             geodesic: 4.0,

@@ -40,6 +40,7 @@ pub fn metrics_to_map(m: &EpisodeMetrics) -> HashMap<String, f64> {
         ("geodesic", m.geodesic as f64),
         ("optimal_actions", m.optimal_actions as f64),
         ("collisions", m.collisions as f64),
+        ("oracle_success", m.oracle_success as f64),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
@@ -57,6 +58,7 @@ pub fn metrics_from_map(map: &HashMap<String, f64>) -> EpisodeMetrics {
         dtg: get("dtg") as f32,
         sws: get("sws") as f32,
         ne: get("ne") as f32,
+        oracle_success: get("oracle_success") as f32,
         episode_return: get("return") as f32,
         steps: get("length") as u32,
         path_length: get("path_length") as f32,

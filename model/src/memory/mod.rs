@@ -1,16 +1,16 @@
-//! Memory over time: a GRU (AV-Nav, the habitat ObjNav baseline) or the scene-memory
-//! transformer (SMT, SAVi).
+//! Memory over time: a GRU (AV-Nav, the habitat ObjNav baseline), an LSTM (R2R's
+//! Seq2Seq) or the scene-memory transformer (SMT, SAVi).
 //!
 //! Both produce a *context* — a sequence `[B, S, D]` with a validity mask `[B, S]`
 //! that the decoder stack cross-attends to — and a *query* `[B, D]` for the current
-//! step. For the GRU, S = 1 and context = query = the hidden state.
+//! step. For the GRU and the LSTM, S = 1 and context = query = the hidden state.
 
-pub mod gru;
+pub mod recurrent;
 pub mod smt;
 
 use serde::{Deserialize, Serialize};
 
-pub use gru::GruMemory;
+pub use recurrent::RecurrentMemory;
 pub use smt::SmtMemory;
 
 /// Which memory, and its sizes.
@@ -22,7 +22,7 @@ pub struct MemoryConfig {
     pub memory_size: i64,
     /// SMT: transformer encoder layers over the memory (paper: 2).
     pub encoder_layers: i64,
-    /// GRU: layers.
+    /// GRU or LSTM: layers.
     pub gru_layers: i64,
 }
 
@@ -30,7 +30,16 @@ pub struct MemoryConfig {
 #[serde(rename_all = "snake_case")]
 pub enum MemoryKind {
     Gru,
+    /// R2R's Seq2Seq decoder.
+    Lstm,
     Smt,
+}
+
+impl MemoryKind {
+    /// A GRU or an LSTM: a state carried from step to step (not a window of steps).
+    pub fn is_recurrent(self) -> bool {
+        matches!(self, MemoryKind::Gru | MemoryKind::Lstm)
+    }
 }
 
 /// The memory's output for a batch.

@@ -382,6 +382,27 @@ impl Batch {
     /// segments when they arrive; this checks the tensors the update reads, after
     /// they were copied out of the segments (shared memory can change after its
     /// check). Err says what is wrong.
+    /// The oracle's action at every step `[T, B]` (imitation's labels), from the
+    /// privileged `oracle_action` field; an error names the field when the segments
+    /// lack it or its actions are outside the task's.
+    pub fn oracle_actions(&self, num_actions: i64) -> std::result::Result<Tensor, String> {
+        let field = crate::rollout::ORACLE_ACTION;
+        let t = self.obs.fields.get(field).ok_or_else(|| {
+            format!(
+                "an imitation run (il.coef > 0) learns the oracle's action at every step, \
+                 but the segments have no `{field}` field (the actors' envs need \
+                 env.obs.privileged = true)"
+            )
+        })?;
+        let t = t.to_kind(Kind::Int64).reshape([self.steps, self.envs]);
+        if let Some((lo, hi)) = outside(&t, num_actions) {
+            return Err(format!(
+                "`{field}` spans {lo}..={hi}; the task has actions 0..{num_actions}"
+            ));
+        }
+        Ok(t)
+    }
+
     pub fn check_trainable(
         &self,
         num_actions: i64,

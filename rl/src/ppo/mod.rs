@@ -72,6 +72,12 @@ pub struct UpdateStats {
     pub entropy: f64,
     /// L_CE, when some step had a label.
     pub ce_loss: Option<f64>,
+    /// L_IL (imitation runs): the cross-entropy to the oracle's actions, and the share
+    /// of steps where the policy's most likely action is the oracle's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub il_loss: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub il_accuracy: Option<f64>,
     /// Each auxiliary task's loss (paper Table 5), by name.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub aux_losses: BTreeMap<String, f64>,
@@ -292,6 +298,17 @@ impl Trainer {
         let p = self.config.ppo.clone();
         let device = self.agent.device();
         let batch = self.trainable_batch(segments)?;
+        let il = self.config.il.clone();
+        let oracle = if il.enabled() {
+            Some(
+                batch
+                    .oracle_actions(self.agent.num_actions)
+                    .map_err(PpoError::Untrainable)?,
+            )
+        } else {
+            None
+        };
+        let rl_weight = il.rl_weight();
         let seed = mix_seed(self.config.run.seed, self.counters.updates);
         tch::manual_seed(seed as i64);
         let mut rng = SimRng::seed_from_u64(seed);
@@ -331,7 +348,8 @@ impl Trainer {
                 // KL guard: KL from the policy at the start of this update (not from
                 // the actors', which lag has already moved away from); past the
                 // target, no more steps.
-                if p.target_kl > 0.0 {
+                // Imitation moves the policy on purpose: the guard is PPO's alone.
+                if p.target_kl > 0.0 && !il.enabled() {
                     stats.kl_from_start = approx_kl(&(&new_logp - &mb.start_logp));
                     if stats.kl_from_start > p.target_kl {
                         stats.kl_stopped = true;
@@ -340,8 +358,23 @@ impl Trainer {
                     }
                 }
                 let terms = ppo_loss(&p, &logp_all, &new_logp, &fwd.values, &mb);
-                let mut loss = &terms.pg_loss + &terms.v_loss * f64::from(p.value_coef)
-                    - &terms.entropy * stats.entropy_coef;
+                let mut loss = (&terms.pg_loss + &terms.v_loss * f64::from(p.value_coef)
+                    - &terms.entropy * stats.entropy_coef)
+                    * rl_weight;
+                if let Some(o) = &oracle {
+                    let y = pick(o);
+                    let l_il = -logp_all.gather(1, &y.unsqueeze(1), false).mean(Kind::Float);
+                    tch::no_grad(|| {
+                        sums.il += l_il.double_value(&[]);
+                        sums.il_hits += logp_all
+                            .argmax(1, false)
+                            .eq_tensor(&y)
+                            .to_kind(Kind::Float)
+                            .mean(Kind::Float)
+                            .double_value(&[]);
+                    });
+                    loss += l_il * f64::from(il.coef);
+                }
                 for (l, coef) in self.extra_losses(&fwd, &batch, aux.as_ref(), &pick, &mut sums)? {
                     loss += l * coef;
                 }
@@ -361,7 +394,11 @@ impl Trainer {
             }
             stats.epochs_run = epoch as u64 + 1;
         }
-        sums.finish(&mut stats, aux.as_ref().is_some_and(|a| a.goal.is_some()));
+        sums.finish(
+            &mut stats,
+            aux.as_ref().is_some_and(|a| a.goal.is_some()),
+            oracle.is_some(),
+        );
         stats.explained_variance = explained_variance(&batch.returns, &batch.old_values);
         self.counters.updates += 1;
         self.counters.env_steps += batch.len() as u64;
@@ -592,6 +629,8 @@ struct Sums {
     grad_norm: f64,
     ce: f64,
     ce_n: f64,
+    il: f64,
+    il_hits: f64,
     aux: BTreeMap<AuxTask, f64>,
     goal: (f64, f64),
 }
@@ -615,8 +654,12 @@ impl Sums {
     }
 
     /// The means into `stats` (the goal descriptor's when `goal` and some step ran).
-    fn finish(self, stats: &mut UpdateStats, goal: bool) {
+    fn finish(self, stats: &mut UpdateStats, goal: bool, il: bool) {
         let n = self.steps.max(1.0);
+        if il && self.steps > 0.0 {
+            stats.il_loss = Some(self.il / n);
+            stats.il_accuracy = Some(self.il_hits / n);
+        }
         stats.minibatches_run = self.steps as u64;
         stats.policy_loss = self.policy_loss / n;
         stats.value_loss = self.value_loss / n;
