@@ -39,7 +39,8 @@ pub enum Decoding {
 #[derive(clap::Args)]
 pub struct DescribeArgs {
     /// A checkpoint directory (ckpt-XXXXXXXX) or a run directory (its newest good
-    /// checkpoint); its network must have an ADPredictor.
+    /// checkpoint); its network must have an ADPredictor (a VLN agent without one
+    /// still plays: its maps show the instruction and the path).
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// Episodes to play.
@@ -192,7 +193,8 @@ fn describer(args: &DescribeArgs) -> anyhow::Result<(RunConfig, descrl_rl::Agent
     agent
         .load_weights_bytes(loaded.model_bytes())
         .with_context(|| format!("the weights of {}", loaded.dir.display()))?;
-    if agent.ad_dims().is_none() {
+    // A VLN agent without one still plays, and its maps show the instruction.
+    if agent.ad_dims().is_none() && config.env.task != descrl_sim::task::TaskKind::Vln {
         anyhow::bail!(
             "the checkpoint's network has no ADPredictor (model.preset_overrides.ad_predictor.enabled = false): nothing to describe with"
         );
@@ -241,13 +243,31 @@ struct Played<'a> {
 }
 
 impl Played<'_> {
-    /// The caption: the metrics, then each step where the description changed.
+    /// The caption: the metrics, then each step where the description changed. VLN:
+    /// the instruction first, and R2R's metrics.
     fn caption(&self) -> Vec<String> {
         let m = &self.report.metrics;
-        let mut caption = vec![format!(
-            "SR {:.0}  SPL {:.2}  SNA {:.2}  DTG {:.1} m  steps {}  -  the ADPredictor at each step where its description changed:",
-            m.success, m.spl, m.sna, m.dtg, m.steps
-        )];
+        let described = self.steps.iter().any(|s| !s.description.is_empty());
+        let mut caption = Vec::new();
+        if let Some(instruction) = &self.episode.instruction {
+            caption.push(format!(
+                "NE {:.1} m  SR {:.0}  SPL {:.2}  OSR {:.0}  steps {}  -  the instruction:",
+                m.ne, m.success, m.spl, m.oracle_success, m.steps
+            ));
+            // One line: the map wraps it to its width.
+            caption.push(instruction.clone());
+            if described {
+                caption.push("the ADPredictor at each step where its description changed:".into());
+            }
+        } else {
+            caption.push(format!(
+                "SR {:.0}  SPL {:.2}  SNA {:.2}  DTG {:.1} m  steps {}  -  the ADPredictor at each step where its description changed:",
+                m.success, m.spl, m.sna, m.dtg, m.steps
+            ));
+        }
+        if !described {
+            return caption;
+        }
         let mut last = String::new();
         for s in self.steps {
             if s.description != last {
@@ -281,9 +301,14 @@ impl Played<'_> {
             .goal_category
             .map(|c| c.words())
             .unwrap_or_else(|| "goal".into());
+        let task = if episode.instruction.is_some() {
+            "follow the instruction".to_string()
+        } else {
+            format!("find the {goal}")
+        };
         let overlay = MapOverlay {
             title: format!(
-                "episode {played} - scene {} - find the {goal} - {outcome}",
+                "episode {played} - scene {} - {task} - {outcome}",
                 scene.seed
             ),
             start: Some(episode.start),

@@ -347,16 +347,22 @@ fn terminal_line(
     if let Some(l) = now.episode_length {
         msg += &format!("  len {l:>5.1}");
     }
-    msg += &format!(
-        "  pi {:+.3}  v {:.3}  H {:.3}  kl {:.3}  clip {:.2}  ev {:+.2}",
-        stats.policy_loss,
-        stats.value_loss,
-        stats.entropy,
-        stats.approx_kl,
-        stats.clip_fraction,
-        stats.explained_variance
-    );
-    msg += &format!("  kl(actor) {:.3}", stats.actor_kl);
+    if trainer.config.il.rl_weight() > 0.0 {
+        msg += &format!(
+            "  pi {:+.3}  v {:.3}  H {:.3}  kl {:.3}  clip {:.2}  ev {:+.2}",
+            stats.policy_loss,
+            stats.value_loss,
+            stats.entropy,
+            stats.approx_kl,
+            stats.clip_fraction,
+            stats.explained_variance
+        );
+        msg += &format!("  kl(actor) {:.3}", stats.actor_kl);
+    } else {
+        // Imitation alone: PPO's terms are not trained on, only the entropy says
+        // how sure the policy is.
+        msg += &format!("  H {:.3}", stats.entropy);
+    }
     if let Some(p) = stats.stop_prob_start {
         msg += &format!("  P(stop|start) {p:.2}");
     }
@@ -365,6 +371,10 @@ fn terminal_line(
     }
     if let (Some(il), Some(acc)) = (stats.il_loss, stats.il_accuracy) {
         msg += &format!("  il {il:.3} (oracle's action {:.0}%)", acc * 100.0);
+        let il_cfg = &trainer.config.il;
+        if il_cfg.beta > 0.0 || il_cfg.beta_final > 0.0 {
+            msg += &format!("  β {:.2}", trainer.config.il_beta(c.policy_version));
+        }
     }
     if let Some(c) = now.coverage {
         msg += &format!("  labelled {:.0}%", c * 100.0);

@@ -3,16 +3,21 @@
 
 mod common;
 
-use common::{batch, build, run, words};
+use common::{batch, batch_of, build, run, words};
 use descrl_model::{ModelError, Policy, PolicyConfig};
 use descrl_sim::obs::DType;
+use descrl_sim::task::TaskKind;
 use tch::{nn, Device};
 
 fn check_outputs(config: &PolicyConfig, b: i64, m: i64) {
-    let batch = batch(b as usize, m, 64);
+    check_outputs_of(TaskKind::SavNav, config, b, m);
+}
+
+fn check_outputs_of(task: TaskKind, config: &PolicyConfig, b: i64, m: i64) {
+    let batch = batch_of(task, b as usize, m, 64);
     let (_vs, policy) = build(config, &batch.spec);
     let out = run(&policy, &batch, false);
-    let n = if policy.config.memory.kind == descrl_model::memory::MemoryKind::Gru {
+    let n = if policy.config.memory.kind.is_recurrent() {
         b * m
     } else {
         b
@@ -53,6 +58,23 @@ fn every_preset_runs_forward() {
         .unwrap_err()
         .to_string()
         .contains("allowed are savi"));
+}
+
+/// The VLN agents (with the ADPredictor of their DescRL rows) on VLN observations;
+/// without the instruction field they refuse to build, naming the switch.
+#[test]
+fn the_vln_presets_run_forward_on_vln_observations() {
+    for mut c in [PolicyConfig::seq2seq(), PolicyConfig::cross_modal()] {
+        c.visual.input_size = 64;
+        c.ad_predictor.enabled = true;
+        check_outputs_of(TaskKind::Vln, &c, 3, 4);
+        let savnav = batch(2, 1, 64);
+        let e = Policy::new(&nn::VarStore::new(Device::Cpu).root(), &c, &savnav.spec)
+            .err()
+            .expect("no instruction field")
+            .to_string();
+        assert!(e.contains("instruction"), "{e}");
+    }
 }
 
 #[test]

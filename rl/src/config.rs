@@ -1173,6 +1173,61 @@ mod tests {
     }
 
     #[test]
+    fn imitation_needs_the_oracles_actions_and_beta_follows_its_schedule() {
+        let vln = |extra: &[&str]| {
+            let mut over: Vec<String> = [
+                "env.task=\"vln\"",
+                "model.kind=\"policy\"",
+                "model.preset=\"seq2seq\"",
+                "env.obs.sensors.rgb=true",
+                "env.obs.sensors.depth=true",
+                "env.obs.privileged=true",
+                "eval.every=0",
+                "il.coef=1.0",
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+            over.extend(extra.iter().map(|s| s.to_string()));
+            RunConfig::from_toml_with("", &over)
+        };
+        vln(&[]).unwrap();
+        let e = vln(&["env.obs.privileged=false"]).unwrap_err().to_string();
+        assert!(
+            e.contains("il.coef") && e.contains("env.obs.privileged"),
+            "{e}"
+        );
+        let e = vln(&["il.beta=1.5"]).unwrap_err().to_string();
+        assert!(e.contains("il.beta") && e.contains("[0, 1]"), "{e}");
+        let e = RunConfig::from_toml_with("", &["il.coef=1.0".to_string()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("il.coef") && e.contains("navigation task"),
+            "{e}"
+        );
+        // DAgger's β from 1 to 0 over the run, counted in updates of the batch.
+        let c = vln(&[
+            "il.beta=1.0",
+            "il.beta_final=0.0",
+            "il.beta_schedule=\"linear\"",
+            "run.total_env_steps=10240",
+            "actor.num_envs=8",
+            "actor.segment_steps=64",
+            "learner.segments_per_update=2",
+        ])
+        .unwrap();
+        assert_eq!(c.il_beta(0), 1.0);
+        assert!((c.il_beta(5) - 0.5).abs() < 1e-12);
+        assert_eq!(c.il_beta(10), 0.0);
+        assert_eq!(c.il_beta(99), 0.0);
+        assert!(c.oracle_mix(10).is_none(), "β = 0: the policy acts alone");
+        // PPO alone by default.
+        assert!(!RunConfig::default().il.enabled());
+        assert_eq!(RunConfig::default().il.rl_weight(), 1.0);
+    }
+
+    #[test]
     fn unknown_field_is_named() {
         let e = RunConfig::from_toml("[ppo]\nlearning_rate = 1e-3\n").unwrap_err();
         let m = e.to_string();

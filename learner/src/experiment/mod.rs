@@ -170,6 +170,14 @@ impl Experiment {
         Ok(exp)
     }
 
+    /// Whether the table is of VLN (its first row's task): R2R's metrics then.
+    pub fn is_vln(&self) -> bool {
+        self.rows
+            .first()
+            .and_then(|r| r.run_config().ok())
+            .is_some_and(|c| c.env.task == descrl_sim::task::TaskKind::Vln)
+    }
+
     /// Names, seeds, budgets, the split and every row's config (loaded with its
     /// overrides), so a mistake is found before hours of training, not after.
     fn validate(&self) -> anyhow::Result<()> {

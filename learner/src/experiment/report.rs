@@ -28,8 +28,11 @@ pub struct ReportArgs {
     pub curves: Option<PathBuf>,
 }
 
-/// The table's metrics: key of the evaluation line, column title, digits.
-const METRICS: [(&str, &str, usize); 5] = [
+/// A metric of the table: key of the evaluation line, column title, digits.
+type Metric = (&'static str, &'static str, usize);
+
+/// The navigation tasks' metrics (the paper's Tables 3 and 4).
+const NAV_METRICS: [Metric; 5] = [
     ("sr", "SR", 3),
     ("spl", "SPL", 3),
     ("sna", "SNA", 3),
@@ -37,10 +40,28 @@ const METRICS: [(&str, &str, usize); 5] = [
     ("sws", "SWS", 3),
 ];
 
+/// VLN's, as R2R reports them (SR and SPL first: the per-seed table and the curves
+/// read those two).
+const VLN_METRICS: [Metric; 4] = [
+    ("sr", "SR", 3),
+    ("spl", "SPL", 3),
+    ("ne", "NE (m)", 2),
+    ("osr", "OSR", 3),
+];
+
+/// The metrics of `exp`'s task.
+fn metrics_of(exp: &Experiment) -> &'static [Metric] {
+    if exp.is_vln() {
+        &VLN_METRICS
+    } else {
+        &NAV_METRICS
+    }
+}
+
 /// One row's results: per finished seed, the metrics' values.
 pub struct RowResult {
     pub name: String,
-    /// (seed, values in METRICS order); no seed for a Random row.
+    /// (seed, values in the order of the task's metrics); no seed for a Random row.
     pub seeds: Vec<(Option<u64>, Vec<f64>)>,
     pub planned: usize,
     pub failed: Vec<(Option<u64>, String)>,
@@ -72,7 +93,7 @@ pub fn collect(exp: &Experiment, out: &Path) -> anyhow::Result<Vec<RowResult>> {
         match state(exp, &job)? {
             State::Finished => {
                 let line = score(&job.dir, &exp.eval.split).context("a finished run's score")?;
-                let values = METRICS
+                let values = metrics_of(exp)
                     .iter()
                     .map(|(k, _, _)| line[*k].as_f64().unwrap_or(f64::NAN))
                     .collect();
@@ -134,14 +155,15 @@ pub fn markdown(exp: &Experiment, rows: &[RowResult], per_seed: bool) -> String 
          Each cell: mean over seeds [95 % bootstrap interval].\n\n",
         exp.name, ev.split, ev.episodes, ev.seed
     );
-    let heads: Vec<&str> = METRICS.iter().map(|m| m.1).collect();
+    let metrics = metrics_of(exp);
+    let heads: Vec<&str> = metrics.iter().map(|m| m.1).collect();
     let _ = writeln!(md, "| row | runs | {} |", heads.join(" | "));
-    let _ = writeln!(md, "|---|---|{}", "---|".repeat(METRICS.len()));
+    let _ = writeln!(md, "|---|---|{}", "---|".repeat(metrics.len()));
     for r in rows {
-        let cells: Vec<String> = (0..METRICS.len())
+        let cells: Vec<String> = (0..metrics.len())
             .map(|m| match r.seeds.len() {
                 0 => "–".to_string(),
-                n => cell(bootstrap_mean(&r.values(m)), n, METRICS[m].2),
+                n => cell(bootstrap_mean(&r.values(m)), n, metrics[m].2),
             })
             .collect();
         let _ = writeln!(
@@ -163,14 +185,14 @@ pub fn markdown(exp: &Experiment, rows: &[RowResult], per_seed: bool) -> String 
             base.name
         );
         let _ = writeln!(md, "| row | {} | paired |", heads.join(" | "));
-        let _ = writeln!(md, "|---|{}---|", "---|".repeat(METRICS.len()));
+        let _ = writeln!(md, "|---|{}---|", "---|".repeat(metrics.len()));
         for r in rows.iter().filter(|r| r.name != base.name) {
             let diffs: Vec<Option<(Interval, bool)>> =
-                (0..METRICS.len()).map(|m| difference(r, base, m)).collect();
+                (0..metrics.len()).map(|m| difference(r, base, m)).collect();
             let cells: Vec<String> = diffs
                 .iter()
-                .zip(METRICS)
-                .map(|(d, (_, _, digits))| match d {
+                .zip(metrics)
+                .map(|(d, &(_, _, digits))| match d {
                     Some((i, _)) => format!(
                         "{:+.digits$} [{:+.digits$}, {:+.digits$}]",
                         i.mean, i.lo, i.hi

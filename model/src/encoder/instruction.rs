@@ -214,7 +214,7 @@ impl InstructionEncoder {
             return Err(ModelError::input(
                 "instruction",
                 "[N, W] word ids",
-                &format!("{:?}", ids.size()),
+                format!("{:?}", ids.size()),
             ));
         }
         let ids = ids.to_kind(Kind::Int64);

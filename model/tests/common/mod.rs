@@ -18,9 +18,14 @@ pub struct Batch {
     pub not_done: Tensor,
 }
 
-/// `b` sim observations, as windows of `m` identical steps.
+/// `b` SAVNav sim observations, as windows of `m` identical steps.
 pub fn batch(b: usize, m: i64, resolution: usize) -> Batch {
-    let (spec, obs) = sim_batch(TaskKind::SavNav, b, 3, resolution, 7).expect("sim batch");
+    batch_of(TaskKind::SavNav, b, m, resolution)
+}
+
+/// [`batch`] of another task's observations.
+pub fn batch_of(task: TaskKind, b: usize, m: i64, resolution: usize) -> Batch {
+    let (spec, obs) = sim_batch(task, b, 3, resolution, 7).expect("sim batch");
     let b = b as i64;
     let mask = Tensor::ones([b, m], (Kind::Bool, Device::Cpu));
     // The first step of each window is padding for odd samples: masks must work.
@@ -47,14 +52,16 @@ pub fn run(policy: &Policy, batch: &Batch, train: bool) -> PolicyOutput {
             },
             train,
         ),
-        MemoryKind::Gru => {
+        MemoryKind::Gru | MemoryKind::Lstm => {
             // Sequences are time-major: swap the window's [B, M] to [M, B].
             let mut seq = ObsTensors::default();
             for (k, t) in &batch.obs.fields {
                 seq.insert(k, t.transpose(0, 1).contiguous());
             }
             let b = batch.mask.size()[0];
-            let h0 = policy.initial_state(b, Device::Cpu).expect("gru state");
+            let h0 = policy
+                .initial_state(b, Device::Cpu)
+                .expect("recurrent state");
             policy.forward(
                 &PolicyInput::Sequence {
                     obs: &seq,
