@@ -253,27 +253,38 @@ impl InstructionEncoder {
             (last + 1).clamp(1, limit)
         };
         let ids = ids.narrow(1, 0, len);
-        let mask = ids.ne(crate::vocab::PAD);
-        // An all-PAD row (no instruction) still attends to its first position.
-        let first = Tensor::ones([n, 1], (Kind::Bool, ids.device()));
-        let mask = Tensor::cat(&[first, mask.narrow(1, 1, len - 1)], 1);
         let ids = ids.where_self(
             &ids.ge(0).logical_and(&ids.lt(self.config.vocab_size)),
             &Tensor::full_like(&ids, crate::vocab::UNK),
         );
-        let x = self.emb.forward(&ids);
+        // An env's instruction is the same at every step of its episode: encode each
+        // distinct one once and hand its states to every row that has it.
+        let (distinct, rows, _) = ids.unique_dim(0, false, true, false);
+        let u = distinct.size()[0];
+        // An all-PAD row (no instruction) still attends to its first position.
+        let distinct_mask = Tensor::cat(
+            &[
+                Tensor::ones([u, 1], (Kind::Bool, ids.device())),
+                distinct.ne(crate::vocab::PAD).narrow(1, 1, len - 1),
+            ],
+            1,
+        );
+        let x = self.emb.forward(&distinct);
         let states = match &self.encoder {
             Encoder::Lstm(lstm) => lstm.seq(&x).0,
             Encoder::Transformer { proj, layers, norm } => {
                 let mut h = proj.forward(&x)
                     + sinusoidal_positions(len, self.d_model, x.device()).unsqueeze(0);
                 for l in layers {
-                    h = l.forward(&h, Some(&mask), train);
+                    h = l.forward(&h, Some(&distinct_mask), train);
                 }
                 norm.forward(&h)
             }
         };
-        Ok(Words { states, mask })
+        Ok(Words {
+            states: states.index_select(0, &rows),
+            mask: distinct_mask.index_select(0, &rows),
+        })
     }
 }
 
@@ -380,6 +391,35 @@ mod tests {
             assert_eq!(w.states.size(), [2, 5, 16]);
             let mask: Vec<bool> = Vec::try_from(w.mask.get(0)).unwrap();
             assert_eq!(mask, [true, true, true, true, false]);
+        }
+    }
+
+    #[test]
+    fn each_distinct_instruction_is_encoded_once_with_the_same_states() {
+        let _torch = crate::fixtures::torch_lock();
+        for kind in [
+            InstructionEncoderKind::Lstm,
+            InstructionEncoderKind::Transformer,
+        ] {
+            let (_vs, e) = encoder(kind, 64);
+            // Rows 0, 2 and 3 share an instruction: their states are row 0's alone.
+            let batch = e.forward(&ids(&[6, 3, 6, 6], 16), false).unwrap();
+            let alone = e.forward(&ids(&[6], 16), false).unwrap();
+            for r in [0, 2, 3] {
+                let diff = (batch.states.get(r) - alone.states.get(0))
+                    .abs()
+                    .max()
+                    .double_value(&[]);
+                assert!(diff < 1e-5, "{kind:?}: row {r} differs by {diff}");
+            }
+            let short = e.forward(&ids(&[3], 16), false).unwrap();
+            let diff = (batch.states.get(1).narrow(0, 0, 5) - short.states.get(0))
+                .abs()
+                .max()
+                .double_value(&[]);
+            assert!(diff < 1e-5, "{kind:?}: the short row differs by {diff}");
+            let mask: Vec<bool> = Vec::try_from(batch.mask.get(1)).unwrap();
+            assert_eq!(mask, [true, true, true, true, true, false, false, false]);
         }
     }
 
