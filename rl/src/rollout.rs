@@ -98,6 +98,14 @@ fn sample(probs: &[f32], rng: &mut SimRng) -> usize {
     probs.len() - 1
 }
 
+/// An action drawn from log-probabilities `row` (`probs`: scratch of the same length).
+fn sample_log_probs(row: &[f32], probs: &mut [f32], rng: &mut SimRng) -> usize {
+    for (p, l) in probs.iter_mut().zip(row) {
+        *p = l.exp();
+    }
+    sample(probs, rng)
+}
+
 /// Actions, their log-probabilities and values for one batched step.
 pub struct Acted {
     pub actions: Vec<i64>,
@@ -188,36 +196,29 @@ pub fn act_mixed(
         let mut log_probs = Vec::with_capacity(obs.num_envs);
         let mut probs = vec![0f32; a];
         for (env, row) in logp.chunks_exact(a).enumerate() {
-            if let Some((ids, beta)) = &oracle {
-                let o = ids[env].clamp(0, a as i64 - 1) as usize;
-                let i = if rng.random::<f64>() < *beta {
-                    o
-                } else {
-                    for (p, l) in probs.iter_mut().zip(row) {
-                        *p = l.exp();
-                    }
-                    sample(&probs, rng)
-                };
-                let own = f64::from(row[i].exp()) * (1.0 - beta);
-                let behaviour = own + if i == o { *beta } else { 0.0 };
-                actions.push(i as i64);
-                log_probs.push(behaviour.max(1e-30).ln() as f32);
-                continue;
-            }
-            let i = if greedy {
-                row.iter()
+            // The oracle's action here and β, in a mixed rollout.
+            let mixed = oracle
+                .as_ref()
+                .map(|(ids, beta)| (ids[env].clamp(0, a as i64 - 1) as usize, *beta));
+            let i = match mixed {
+                Some((o, beta)) if rng.random::<f64>() < beta => o,
+                None if greedy => row
+                    .iter()
                     .enumerate()
                     .max_by(|x, y| x.1.total_cmp(y.1))
                     .map(|(i, _)| i)
-                    .unwrap_or(0)
-            } else {
-                for (p, l) in probs.iter_mut().zip(row) {
-                    *p = l.exp();
-                }
-                sample(&probs, rng)
+                    .unwrap_or(0),
+                _ => sample_log_probs(row, &mut probs, rng),
             };
             actions.push(i as i64);
-            log_probs.push(row[i]);
+            log_probs.push(match mixed {
+                Some((o, beta)) => {
+                    let own = f64::from(row[i].exp()) * (1.0 - beta);
+                    let behaviour = own + if i == o { beta } else { 0.0 };
+                    behaviour.max(1e-30).ln() as f32
+                }
+                None => row[i],
+            });
         }
         let hidden = fwd.hidden.as_ref().map(|h| h.shallow_clone());
         Ok((

@@ -167,7 +167,12 @@ fn a_segment_without_oracle_actions_is_refused_for_an_imitation_run() {
     let _torch = descrl_model::fixtures::torch_lock();
     let config = vln(&[]);
     // The actors' envs without the privileged fields: no oracle_action.
-    let bare = vln(&["env.obs.privileged=false", "il.coef=0.0", "il.beta=0.0"]);
+    let bare = vln(&[
+        "env.obs.privileged=false",
+        "il.coef=0.0",
+        "il.beta=0.0",
+        "il.beta_final=0.0",
+    ]);
     tch::manual_seed(3);
     let agent = Agent::for_run(&bare, Device::Cpu).unwrap();
     let env = bare.vec_env(1).unwrap();
@@ -187,4 +192,34 @@ fn a_segment_without_oracle_actions_is_refused_for_an_imitation_run() {
         "no weight moved"
     );
     assert_eq!(trainer.counters.updates, 0);
+}
+
+/// IL + RL: PPO's terms on the VLN reward beside L_IL (the paper's agents are
+/// fine-tuned so), on a DAgger rollout whose log-probabilities are the behaviour's.
+#[test]
+fn imitation_and_ppo_train_together() {
+    let _torch = descrl_model::fixtures::torch_lock();
+    let config = vln(&["il.rl_coef=1.0", "ppo.epochs=1", "ppo.minibatches=1"]);
+    tch::manual_seed(5);
+    let agent = Agent::for_run(&config, Device::Cpu).unwrap();
+    let (seg, _) = rollout(&config, &agent, 0.5, 11);
+    let mut trainer = Trainer::new(agent, config);
+    let first = trainer.update(std::slice::from_ref(&seg)).unwrap();
+    let mut last = first.clone();
+    for _ in 0..30 {
+        last = trainer.update(std::slice::from_ref(&seg)).unwrap();
+    }
+    for s in [&first, &last] {
+        assert!(s.policy_loss.is_finite() && s.value_loss.is_finite() && s.grad_norm.is_finite());
+    }
+    assert!(
+        last.il_loss.unwrap() < first.il_loss.unwrap(),
+        "L_IL {:?} -> {:?}",
+        first.il_loss,
+        last.il_loss
+    );
+    assert!(
+        last.value_loss < first.value_loss,
+        "the critic learns the VLN returns"
+    );
 }
