@@ -175,8 +175,6 @@ struct Actor {
     agent: Agent,
     collector: Collector,
     labeler: Option<Labeler>,
-    /// `actor.max_segments_per_version`.
-    max_per_version: u32,
     /// The version of the weights loaded; None until the learner's arrive.
     version: Option<u64>,
     /// The learner's run config (the imitation schedule's β is read from it).
@@ -215,7 +213,6 @@ impl Actor {
             agent,
             collector,
             labeler,
-            max_per_version: config.actor.max_segments_per_version,
             version: None,
             config,
         })
@@ -234,7 +231,7 @@ impl Actor {
             }
             self.poll_weights(link, None, Duration::from_millis(200))?;
         }
-        let mut credit = Credit::new(self.max_per_version, Instant::now());
+        let mut credit = Credit::new(self.config.actor.max_segments_per_version, Instant::now());
         let mut watch = LearnerWatch::new();
         while !stop.load(Ordering::Relaxed) {
             // Throttle: with no credit left, wait for a newer version (segments

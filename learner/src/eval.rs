@@ -218,6 +218,12 @@ fn run_set(
     Ok(AggregateMetrics::of(&reports))
 }
 
+/// Env `i` as a navigation env, which the Random baselines need.
+fn random_nav_env(env: &VecEnv, i: usize) -> anyhow::Result<&descrl_sim::env::NavEnv> {
+    env.nav_env(i)
+        .context("the Random baseline needs a navigation task (not CartPole)")
+}
+
 /// Where R2R's Random baseline stands in its episode: turns left to its random
 /// heading, forward moves still to make, and the node it was on.
 #[derive(Debug, Clone, Copy)]
@@ -240,10 +246,7 @@ fn r2r_random_action(
     walk: &mut Option<RandomWalk>,
     rng: &mut SimRng,
 ) -> anyhow::Result<i64> {
-    let nav = env
-        .nav_env(i)
-        .context("the Random baseline needs a navigation task (not CartPole)")?;
-    let node = nav.state().node;
+    let node = random_nav_env(env, i)?.state().node;
     let w = walk.get_or_insert_with(|| RandomWalk {
         turns: rng.random_range(0..4),
         forwards: R2R_RANDOM_FORWARDS,
@@ -268,9 +271,7 @@ fn r2r_random_action(
 /// The Random baseline's action for env `i`: Stop within `success_m` (geodesic) of
 /// the goal, else uniform over MoveForward, TurnLeft, TurnRight.
 fn random_action(env: &VecEnv, i: usize, success_m: f32, rng: &mut SimRng) -> anyhow::Result<i64> {
-    let nav = env
-        .nav_env(i)
-        .context("the Random baseline needs a navigation task (not CartPole)")?;
+    let nav = random_nav_env(env, i)?;
     let d = nav.distances();
     let moves = d.moves[nav.state().node as usize];
     if moves != descrl_sim::graph::UNREACHABLE && f32::from(moves) * d.spacing < success_m {

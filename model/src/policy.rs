@@ -498,17 +498,10 @@ impl Policy {
                 let window = entries.view([b, m, -1]);
                 // The instruction is read at the current (last) step of each window.
                 let words = match &self.instruction {
-                    Some(_) => {
-                        let last = ObsTensors {
-                            fields: obs
-                                .fields
-                                .iter()
-                                .filter(|(k, _)| k.as_str() == names::INSTRUCTION)
-                                .map(|(k, v)| (k.clone(), v.select(1, m - 1)))
-                                .collect(),
-                        };
-                        self.encode_instruction(&last, train)?
-                    }
+                    Some(i) => Some(
+                        i.encoder
+                            .forward(&obs.get(names::INSTRUCTION)?.select(1, m - 1), train)?,
+                    ),
                     None => None,
                 };
                 self.forward_entries(&window, mask, goal, words, train)

@@ -821,7 +821,7 @@ impl RunConfig {
                 "must be >= 1",
             ));
         }
-        let batch = l.segments_per_update * a.num_envs * a.segment_steps as usize;
+        let batch = self.batch_steps();
         if batch < p.minibatches {
             return Err(bad(
                 "ppo.minibatches",
@@ -1018,14 +1018,17 @@ impl RunConfig {
     /// `policy_version` (the linear schedule reaches `il.beta_final` at
     /// `run.total_env_steps`, counted in updates of the configured batch).
     pub fn il_beta(&self, policy_version: u64) -> f64 {
-        let batch = (self.learner.segments_per_update
-            * self.actor.num_envs
-            * self.actor.segment_steps as usize) as f64;
-        let progress =
-            (policy_version as f64 * batch / self.run.total_env_steps.max(1) as f64).min(1.0);
+        let progress = (policy_version as f64 * self.batch_steps() as f64
+            / self.run.total_env_steps.max(1) as f64)
+            .min(1.0);
         self.il
             .beta_schedule
             .at(self.il.beta, self.il.beta_final, progress)
+    }
+
+    /// Env steps of one update's batch: segments per update × envs × segment steps.
+    pub fn batch_steps(&self) -> usize {
+        self.learner.segments_per_update * self.actor.num_envs * self.actor.segment_steps as usize
     }
 
     /// How the actors mix in the oracle for weights of `policy_version`: None when β

@@ -87,13 +87,14 @@ pub fn collect(exp: &Experiment, out: &Path) -> anyhow::Result<Vec<RowResult>> {
             dirs: Vec::new(),
         })
         .collect();
+    let metrics = metrics_of(exp);
     for job in exp.jobs(out) {
         let row = &mut rows[job.row];
         row.planned += 1;
         match state(exp, &job)? {
             State::Finished => {
                 let line = score(&job.dir, &exp.eval.split).context("a finished run's score")?;
-                let values = metrics_of(exp)
+                let values = metrics
                     .iter()
                     .map(|(k, _, _)| line[*k].as_f64().unwrap_or(f64::NAN))
                     .collect();

@@ -330,6 +330,12 @@ impl SoftDotAttention {
 mod tests {
     use super::*;
 
+    /// Both encoders: every test runs on each.
+    const KINDS: [InstructionEncoderKind; 2] = [
+        InstructionEncoderKind::Lstm,
+        InstructionEncoderKind::Transformer,
+    ];
+
     fn encoder(kind: InstructionEncoderKind, max_words: i64) -> (nn::VarStore, InstructionEncoder) {
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let c = InstructionConfig {
@@ -368,10 +374,7 @@ mod tests {
     #[test]
     fn an_instruction_past_the_limit_is_cut_and_counted_not_a_crash() {
         let _torch = crate::fixtures::torch_lock();
-        for kind in [
-            InstructionEncoderKind::Lstm,
-            InstructionEncoderKind::Transformer,
-        ] {
+        for kind in KINDS {
             let (_vs, e) = encoder(kind, 8);
             let before = instructions_cut();
             // Three rows: 3 words (fits), 12 and 20 words (past the 8-word limit).
@@ -397,10 +400,7 @@ mod tests {
     #[test]
     fn each_distinct_instruction_is_encoded_once_with_the_same_states() {
         let _torch = crate::fixtures::torch_lock();
-        for kind in [
-            InstructionEncoderKind::Lstm,
-            InstructionEncoderKind::Transformer,
-        ] {
+        for kind in KINDS {
             let (_vs, e) = encoder(kind, 64);
             // Rows 0, 2 and 3 share an instruction: their states are row 0's alone.
             let batch = e.forward(&ids(&[6, 3, 6, 6], 16), false).unwrap();
@@ -426,10 +426,7 @@ mod tests {
     #[test]
     fn padding_and_bad_ids_change_nothing_and_crash_nothing() {
         let _torch = crate::fixtures::torch_lock();
-        for kind in [
-            InstructionEncoderKind::Lstm,
-            InstructionEncoderKind::Transformer,
-        ] {
+        for kind in KINDS {
             let (_vs, e) = encoder(kind, 64);
             let narrow = e.forward(&ids(&[5], 8), false).unwrap();
             let wide = e.forward(&ids(&[5, 20], 40), false).unwrap();
