@@ -4,7 +4,9 @@
 # weights, bit for bit: 20 CartPole updates (the MLP, minibatches of single steps), 5
 # SAVNav-tiny updates of configs/savnav-tiny.toml's GRU (minibatches of env sequences),
 # and 5 of the SMT over 16 steps with SAVi's goal descriptor and two auxiliary heads
-# (their losses, the cached memory as start state). Prints one line per check and exits
+# (their losses, the cached memory as start state), and 5 updates of VLN's Seq2Seq by
+# DAgger (configs/vln-tiny.toml, β from 1 to 0.5 over the 5: the oracle mix in the
+# rollouts, L_IL in the update). Prints one line per check and exits
 # non-zero on any difference. The λ·CE path needs a teacher, which `sync` does not run.
 #
 #   scripts/same-weights.sh OLD_LEARNER NEW_LEARNER
@@ -32,10 +34,12 @@ export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 smt=(--set 'model.preset_overrides.memory.kind="smt"' --set model.preset_overrides.memory.memory_size=16
   --set model.preset_overrides.goal_descriptor.enabled=true
   --set 'model.preset_overrides.aux.tasks=["next_action","progress"]')
+dagger=(--set il.beta=1.0 --set il.beta_final=0.5)
 checks=(
   "configs/cartpole.toml 20 512 plain"
   "configs/savnav-tiny.toml 5 1024 plain"
   "configs/savnav-tiny.toml 5 1024 smt"
+  "configs/vln-tiny.toml 5 1024 dagger"
 )
 status=0
 for c in "${checks[@]}"; do
@@ -43,6 +47,7 @@ for c in "${checks[@]}"; do
   steps=$((updates * per))
   sets=()
   [[ "$extra" == smt ]] && sets=("${smt[@]}")
+  [[ "$extra" == dagger ]] && sets=("${dagger[@]}")
   hashes=()
   for b in "$old" "$new"; do
     dir="$scratch/$(basename "$config" .toml)-$extra-$([[ "$b" == "$old" ]] && echo old || echo new)"

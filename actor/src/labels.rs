@@ -427,30 +427,9 @@ impl Labeler {
         }
         let mut frames = std::mem::take(&mut self.scratch);
         frames.clear();
-        let mode = match self.variant {
-            Variant::Past => {
-                self.rings[env].copy_into(&mut frames);
-                WindowMode::Past
-            }
-            Variant::Future | Variant::PastFuture => {
-                let past_too = self.variant == Variant::PastFuture;
-                if past_too {
-                    self.rings[env].copy_into(&mut frames);
-                }
-                // A remote server that went away mid-run fails this label only; the
-                // step that follows notices the fault and recovers its envs.
-                if let Err(why) = self.future_into(env, vec, &mut frames, past_too) {
-                    self.scratch = frames;
-                    self.fail(&format!("look-ahead: {why}"));
-                    return Ok(());
-                }
-                if past_too {
-                    WindowMode::PastFuture
-                } else {
-                    WindowMode::Future
-                }
-            }
-            Variant::None => return Ok(()),
+        let Some(mode) = self.gather(env, vec, &mut frames) else {
+            self.scratch = frames;
+            return Ok(());
         };
         let window = observation_window(
             self.fields.resolution,
@@ -477,6 +456,47 @@ impl Labeler {
                 + self.deadline.as_millis() as u64
                 + ((self.steps - 1 - step) as f64 * self.step_s * 1e3) as u64,
         };
+        self.send(req, seg, step, env);
+        Ok(())
+    }
+
+    /// The frames of env `env`'s window into `frames`, and the window's mode; `None`
+    /// when there is none: no variant, or a look-ahead that failed (counted; a remote
+    /// server that went away mid-run fails this label only, and the step that follows
+    /// notices the fault and recovers its envs).
+    fn gather(
+        &mut self,
+        env: usize,
+        vec: &dyn BatchEnv,
+        frames: &mut Frames,
+    ) -> Option<WindowMode> {
+        match self.variant {
+            Variant::Past => {
+                self.rings[env].copy_into(frames);
+                Some(WindowMode::Past)
+            }
+            Variant::Future | Variant::PastFuture => {
+                let past_too = self.variant == Variant::PastFuture;
+                if past_too {
+                    self.rings[env].copy_into(frames);
+                }
+                if let Err(why) = self.future_into(env, vec, frames, past_too) {
+                    self.fail(&format!("look-ahead: {why}"));
+                    return None;
+                }
+                Some(if past_too {
+                    WindowMode::PastFuture
+                } else {
+                    WindowMode::Future
+                })
+            }
+            Variant::None => None,
+        }
+    }
+
+    /// Hands the request to the teacher link; counted as in flight, or as not sent.
+    fn send(&mut self, req: LabelRequest, seg: u64, step: usize, env: usize) {
+        let id = req.request_id;
         match self.link.try_send(req) {
             Ok(()) => {
                 self.in_flight.insert(id, (seg, step, env));
@@ -493,7 +513,6 @@ impl Labeler {
                 count("busy");
             }
         }
-        Ok(())
     }
 
     /// Appends V_t (unless `after_now`) and the next frames along the oracle's path,

@@ -17,12 +17,12 @@ use descrl_rl::RunConfig;
 use descrl_sim::env::EpisodeReport;
 use descrl_sim::episode::{Episode, EpisodeSet, EpisodeSetSpec};
 use descrl_sim::graph::Action;
-use descrl_sim::map::{render_map, MapOverlay, MapStyle};
 use descrl_sim::rng::SimRng;
 use descrl_sim::scene::{Scene, ScenePool};
 use descrl_sim::speaker::detokenize;
 use descrl_sim::split::Split;
 use descrl_sim::vec_env::{VecEnv, VecEnvConfig};
+use descrl_viz::map::{render_map, MapOverlay, MapStyle};
 use rand::SeedableRng;
 
 /// How descriptions are decoded.

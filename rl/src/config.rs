@@ -742,7 +742,7 @@ impl RunConfig {
     }
 
     /// The actors' and the learner's sizes, and the batch they make against
-    /// `ppo.minibatches`.
+    /// `ppo.minibatches`. Long: one independent check per field, each with its message.
     fn validate_actor_learner(&self) -> Result<(), ConfigError> {
         let p = &self.ppo;
         let a = &self.actor;

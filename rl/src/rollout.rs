@@ -146,6 +146,56 @@ pub struct OracleMix {
 /// The field a mixed rollout reads the oracle's actions from.
 pub const ORACLE_ACTION: &str = descrl_sim::obs::names::ORACLE_ACTION;
 
+/// The envs' oracle actions and β, when a mix asks for them (β > 0).
+fn oracle_ids(obs: &ObsBatch, mix: Option<OracleMix>) -> Result<Option<(Vec<i64>, f64)>> {
+    let Some(m) = mix.filter(|m| m.beta > 0.0) else {
+        return Ok(None);
+    };
+    let ids = obs
+        .get(ORACLE_ACTION)
+        .ok()
+        .and_then(|b| b.as_i64())
+        .ok_or_else(|| {
+            RolloutError::Imitation(format!(
+                "il.beta = {} asks for the oracle's actions, but the envs give no \
+                 `{ORACLE_ACTION}` field (set env.obs.privileged = true)",
+                m.beta
+            ))
+        })?;
+    Ok(Some((ids.to_vec(), m.beta)))
+}
+
+/// One env's action from its log-probabilities `row`: the oracle's `o` with
+/// probability β when `mixed` is `Some((o, β))` (else sampled), the argmax when
+/// `greedy` and unmixed, sampled otherwise; and the behaviour's log-probability of it.
+fn choose(
+    row: &[f32],
+    mixed: Option<(usize, f64)>,
+    greedy: bool,
+    probs: &mut [f32],
+    rng: &mut SimRng,
+) -> (usize, f32) {
+    let i = match mixed {
+        Some((o, beta)) if rng.random::<f64>() < beta => o,
+        None if greedy => row
+            .iter()
+            .enumerate()
+            .max_by(|x, y| x.1.total_cmp(y.1))
+            .map(|(i, _)| i)
+            .unwrap_or(0),
+        _ => sample_log_probs(row, probs, rng),
+    };
+    let logp = match mixed {
+        Some((o, beta)) => {
+            let own = f64::from(row[i].exp()) * (1.0 - beta);
+            let behaviour = own + if i == o { beta } else { 0.0 };
+            behaviour.max(1e-30).ln() as f32
+        }
+        None => row[i],
+    };
+    (i, logp)
+}
+
 /// [`act_with_forward`], with each env's action the oracle's with probability
 /// `mix.beta`. The log-probability kept is the behaviour's, `ln(β·[a = oracle] +
 /// (1 − β)·π(a))`, so an RL term beside imitation weighs the steps by what chose
@@ -158,23 +208,7 @@ pub fn act_mixed(
     mix: Option<OracleMix>,
     rng: &mut SimRng,
 ) -> Result<(Acted, crate::agent::Forward)> {
-    let oracle = match mix {
-        Some(m) if m.beta > 0.0 => {
-            let ids = obs
-                .get(ORACLE_ACTION)
-                .ok()
-                .and_then(|b| b.as_i64())
-                .ok_or_else(|| {
-                    RolloutError::Imitation(format!(
-                        "il.beta = {} asks for the oracle's actions, but the envs give no \
-                         `{ORACLE_ACTION}` field (set env.obs.privileged = true)",
-                        m.beta
-                    ))
-                })?;
-            Some((ids.to_vec(), m.beta))
-        }
-        _ => None,
-    };
+    let oracle = oracle_ids(obs, mix)?;
     tch::no_grad(|| {
         let t = ObsTensors::from_batch(obs, agent.device())?;
         let t = ObsTensors {
@@ -200,25 +234,9 @@ pub fn act_mixed(
             let mixed = oracle
                 .as_ref()
                 .map(|(ids, beta)| (ids[env].clamp(0, a as i64 - 1) as usize, *beta));
-            let i = match mixed {
-                Some((o, beta)) if rng.random::<f64>() < beta => o,
-                None if greedy => row
-                    .iter()
-                    .enumerate()
-                    .max_by(|x, y| x.1.total_cmp(y.1))
-                    .map(|(i, _)| i)
-                    .unwrap_or(0),
-                _ => sample_log_probs(row, &mut probs, rng),
-            };
+            let (i, logp) = choose(row, mixed, greedy, &mut probs, rng);
             actions.push(i as i64);
-            log_probs.push(match mixed {
-                Some((o, beta)) => {
-                    let own = f64::from(row[i].exp()) * (1.0 - beta);
-                    let behaviour = own + if i == o { beta } else { 0.0 };
-                    behaviour.max(1e-30).ln() as f32
-                }
-                None => row[i],
-            });
+            log_probs.push(logp);
         }
         let hidden = fwd.hidden.as_ref().map(|h| h.shallow_clone());
         Ok((

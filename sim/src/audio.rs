@@ -33,7 +33,6 @@ mod bench;
 mod cache;
 mod clips;
 mod config;
-mod picture;
 mod propagation;
 mod recipes;
 mod scene_audio;
@@ -47,14 +46,13 @@ pub use bench::{bench_audio, bench_steps_per_sec, AudioBench, EPISODE_STEPS};
 pub use cache::CacheStats;
 pub use clips::{clip, CLIP_LEN, CLIP_SECONDS};
 pub use config::AudioConfig;
-pub use picture::spectrogram_image;
 pub use propagation::{
     paths, render_brir, render_brir_with_noise, reverb_noise, sabine_rt60, woodworth_itd, Arrival,
     Paths, Reverb,
 };
 pub use spectrogram::{
-    spectrogram_of, spectrogram_with_pad, StftPad, HOP, N_FFT, SAMPLE_RATE, SPEC_FREQ, SPEC_LEN,
-    SPEC_SHAPE, SPEC_TIME, STFT_BINS, STFT_FRAMES, WIN,
+    spectrogram_of, spectrogram_with_pad, StftPad, HOP, N_FFT, POOL, SAMPLE_RATE, SPEC_FREQ,
+    SPEC_LEN, SPEC_SHAPE, SPEC_TIME, STFT_BINS, STFT_FRAMES, WIN,
 };
 
 pub use scene_audio::{AudioCaches, SceneAudio};

@@ -4,7 +4,8 @@
 //! procedural houses, a SoundSpaces-style navigation grid, the navigation tasks of the
 //! paper (SAVNav, AudioNav, ObjNav, VLN) plus CartPole-v1 for checking the learner,
 //! episode sets, the speaker dataset for phase 1, the shortest-path oracle, the
-//! metrics (SR, SPL, SNA, DTG, SWS, NE) and top-down map pictures.
+//! metrics (SR, SPL, SNA, DTG, SWS, NE). Its pictures (maps, views, spectrograms) are
+//! drawn by `descrl-viz`.
 //!
 //! It does not depend on tch: it builds and tests in seconds.
 
@@ -16,8 +17,6 @@ pub mod episode;
 pub mod error;
 pub mod graph;
 pub mod house;
-pub mod image;
-pub mod map;
 pub mod metrics;
 pub mod obs;
 pub mod oracle;

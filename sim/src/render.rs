@@ -15,8 +15,8 @@
 //!
 //! [`ViewCache`] keeps rendered views keyed by (node, heading): the agent only stands
 //! on graph nodes facing one of four headings, so after warm-up a step is a copy.
-//! [`picture`] turns views into pictures for people. Not here: sensors other than
-//! vision (see `audio`), top-down maps (see `map`), GPU rendering.
+//! Not here: pictures of views for people and top-down maps (`descrl-viz`), sensors
+//! other than vision (see `audio`), GPU rendering.
 
 use serde::{Deserialize, Serialize};
 
@@ -24,7 +24,6 @@ use crate::{Result, SimError};
 
 mod bench;
 mod cache;
-pub mod picture;
 mod renderer;
 mod shade;
 #[cfg(test)]
@@ -32,7 +31,6 @@ mod view_tests;
 
 pub use bench::bench_frames_per_sec;
 pub use cache::ViewCache;
-pub use picture::{depth_image, rgb_image, semantic_image};
 pub use renderer::Renderer;
 
 /// Largest supported resolution (pixels a side); the per-column scratch lives on the stack.

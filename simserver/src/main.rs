@@ -22,7 +22,6 @@ use descrl_sim::episode::{generate_episode, EpisodeSet, EpisodeSetSpec};
 use descrl_sim::graph::Action;
 use descrl_sim::graph::AgentState;
 use descrl_sim::house::HouseConfig;
-use descrl_sim::map::{render_map, MapOverlay, MapStyle};
 use descrl_sim::metrics::{AggregateMetrics, EpisodeMetrics};
 use descrl_sim::render::{self, Renderer, View};
 use descrl_sim::rng::SimRng;
@@ -33,6 +32,7 @@ use descrl_sim::speaker::{self, SpeakerConfig};
 use descrl_sim::split::Split;
 use descrl_sim::task::{TaskConfig, TaskKind};
 use descrl_sim::vec_env::{VecEnv, VecEnvConfig};
+use descrl_viz::map::{render_map, MapOverlay, MapStyle};
 
 #[derive(Parser)]
 #[command(
@@ -595,10 +595,10 @@ fn view(a: ViewArgs) -> Result<()> {
     let mut frame = View::new(&camera);
     renderer.render_state(&scene.graph, state, frame.as_mut())?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    render::rgb_image(a.res, &frame.rgb)?.write_png(&a.out.join("rgb.png"))?;
-    render::depth_image(a.res, &frame.depth, camera.max_depth)?
+    descrl_viz::rgb_image(a.res, &frame.rgb)?.write_png(&a.out.join("rgb.png"))?;
+    descrl_viz::depth_image(a.res, &frame.depth, camera.max_depth)?
         .write_png(&a.out.join("depth.png"))?;
-    render::semantic_image(a.res, &frame.semantic)?.write_png(&a.out.join("semantic.png"))?;
+    descrl_viz::semantic_image(a.res, &frame.semantic)?.write_png(&a.out.join("semantic.png"))?;
     let object = match &a.category {
         Some(name) => {
             let c = Category::from_name(name)?;
@@ -627,7 +627,7 @@ fn view(a: ViewArgs) -> Result<()> {
     let hearing = SceneAudio::new(&scene, &audio::AudioConfig::default())?;
     let mut spec = vec![0.0; audio::SPEC_LEN];
     hearing.spectrogram(&scene, state, &sources, a.t, false, &mut spec)?;
-    audio::spectrogram_image(&spec)?.write_png(&a.out.join("spectrogram.png"))?;
+    descrl_viz::spectrogram_image(&spec)?.write_png(&a.out.join("spectrogram.png"))?;
     let mut wave = [Vec::new(), Vec::new()];
     hearing.binaural(&scene, state, &sources, a.t, &mut wave)?;
     audio::write_wav(&a.out.join("hearing.wav"), &wave)?;

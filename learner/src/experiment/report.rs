@@ -276,7 +276,12 @@ fn curves(exp: &Experiment, rows: &[RowResult], path: &Path) -> anyhow::Result<b
             .map(|d| plot::read_curve(r.name.clone(), d, &exp.eval.split, &metrics))
             .collect::<anyhow::Result<_>>()?;
         lines.push(plot::Curve::mean(
-            format!("{} ({} seeds)", r.name, runs.len()),
+            format!(
+                "{} ({} seed{})",
+                r.name,
+                runs.len(),
+                if runs.len() == 1 { "" } else { "s" }
+            ),
             &runs,
         ));
     }
@@ -291,7 +296,9 @@ fn curves(exp: &Experiment, rows: &[RowResult], path: &Path) -> anyhow::Result<b
         title: format!("{}: mean over seeds", exp.name),
         out: path.to_path_buf(),
     };
-    plot::draw(&args, &lines, &flat).write_png(path)?;
+    let img = plot::draw(&args, &lines, &flat)?;
+    descrl_viz::canvas::save_png(&img, path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
     Ok(true)
 }
 

@@ -299,15 +299,7 @@ impl Trainer {
         let device = self.agent.device();
         let batch = self.trainable_batch(segments)?;
         let il = self.config.il.clone();
-        let oracle = if il.enabled() {
-            Some(
-                batch
-                    .oracle_actions(self.agent.num_actions)
-                    .map_err(PpoError::Untrainable)?,
-            )
-        } else {
-            None
-        };
+        let oracle = self.imitation_labels(&batch)?;
         let rl_weight = il.rl_weight();
         let seed = mix_seed(self.config.run.seed, self.counters.updates);
         tch::manual_seed(seed as i64);
@@ -322,15 +314,7 @@ impl Trainer {
             ..Default::default()
         };
         let aux = AuxTargets::from_batch(&batch, &self.agent, &self.config)?;
-        let units = if self.recurrent {
-            batch.envs
-        } else {
-            batch.len()
-        };
-        let mb_size = {
-            let mb_count = (p.minibatches as i64).min(units).max(1);
-            ((units + mb_count - 1) / mb_count) as usize
-        };
+        let (units, mb_size) = self.minibatch_units(&batch);
         let flat = (!self.recurrent).then(|| batch.obs.flatten_leading(2));
         let start = self.start_of_update(&batch, flat.as_ref(), units, &mut stats)?;
         let mut sums = Sums::default();
@@ -345,51 +329,27 @@ impl Trainer {
                 let new_logp = logp_all
                     .gather(1, &mb.actions.unsqueeze(1), false)
                     .squeeze_dim(1);
-                // KL guard: KL from the policy at the start of this update (not from
-                // the actors', which lag has already moved away from); past the
-                // target, no more steps.
-                // Imitation moves the policy on purpose: the guard is PPO's alone.
-                if p.target_kl > 0.0 && !il.enabled() {
-                    stats.kl_from_start = approx_kl(&(&new_logp - &mb.start_logp));
-                    if stats.kl_from_start > p.target_kl {
-                        stats.kl_stopped = true;
-                        stats.epochs_run = epoch as u64 + 1;
-                        break 'epochs;
-                    }
+                if self.kl_guard_trips(&new_logp, &mb.start_logp, &mut stats) {
+                    stats.epochs_run = epoch as u64 + 1;
+                    break 'epochs;
                 }
                 let terms = ppo_loss(&p, &logp_all, &new_logp, &fwd.values, &mb);
                 let mut loss = (&terms.pg_loss + &terms.v_loss * f64::from(p.value_coef)
                     - &terms.entropy * stats.entropy_coef)
                     * rl_weight;
                 if let Some(o) = &oracle {
-                    let y = pick(o);
-                    let l_il = -logp_all.gather(1, &y.unsqueeze(1), false).mean(Kind::Float);
-                    tch::no_grad(|| {
-                        sums.il += l_il.double_value(&[]);
-                        sums.il_hits += logp_all
-                            .argmax(1, false)
-                            .eq_tensor(&y)
-                            .to_kind(Kind::Float)
-                            .mean(Kind::Float)
-                            .double_value(&[]);
-                    });
-                    loss += l_il * f64::from(il.coef);
+                    loss += il_loss(&logp_all, &pick(o), &mut sums) * f64::from(il.coef);
                 }
                 for (l, coef) in self.extra_losses(&fwd, &batch, aux.as_ref(), &pick, &mut sums)? {
                     loss += l * coef;
                 }
-                zero_grad(&vars);
-                loss.backward();
-                let grad_norm = clip_grad_norm(&vars, p.max_grad_norm);
                 // A backstop (the batch was checked): a non-finite gradient takes no
                 // step, so the weights stay the last good ones.
-                if !grad_norm.is_finite() {
-                    zero_grad(&vars);
+                let Some(grad_norm) = self.step(&vars, &loss, lr) else {
                     stats.non_finite = true;
                     stats.epochs_run = epoch as u64 + 1;
                     break 'epochs;
-                }
-                self.adam.step(&vars, lr);
+                };
                 sums.add(&terms, f64::from(p.clip), grad_norm);
             }
             stats.epochs_run = epoch as u64 + 1;
@@ -482,6 +442,61 @@ impl Trainer {
     /// steps with a description, the auxiliary heads (`ppo.aux_coef`) and the goal
     /// descriptor's location and category (`ppo.goal_coef`). Their values go into
     /// `sums`.
+    /// Imitation's labels, the oracle's action at every step, when `[il]` is on.
+    fn imitation_labels(&self, batch: &Batch) -> Result<Option<Tensor>> {
+        if !self.config.il.enabled() {
+            return Ok(None);
+        }
+        let labels = batch
+            .oracle_actions(self.agent.num_actions)
+            .map_err(PpoError::Untrainable)?;
+        Ok(Some(labels))
+    }
+
+    /// What a minibatch is drawn from (envs for a recurrent network, whose state runs
+    /// along each env's steps; steps otherwise), and how many go in each.
+    fn minibatch_units(&self, batch: &Batch) -> (i64, usize) {
+        let units = if self.recurrent {
+            batch.envs
+        } else {
+            batch.len()
+        };
+        let mb_count = (self.config.ppo.minibatches as i64).min(units).max(1);
+        (units, ((units + mb_count - 1) / mb_count) as usize)
+    }
+
+    /// The KL guard: KL from the policy at the start of this update (not from the
+    /// actors', which lag has already moved away from); past `ppo.target_kl`, no more
+    /// steps. Imitation moves the policy on purpose: the guard is PPO's alone.
+    fn kl_guard_trips(
+        &self,
+        new_logp: &Tensor,
+        start_logp: &Tensor,
+        stats: &mut UpdateStats,
+    ) -> bool {
+        let target = self.config.ppo.target_kl;
+        if target <= 0.0 || self.config.il.enabled() {
+            return false;
+        }
+        stats.kl_from_start = approx_kl(&(new_logp - start_logp));
+        stats.kl_stopped = stats.kl_from_start > target;
+        stats.kl_stopped
+    }
+
+    /// One Adam step on `loss` with the gradient clipped to `ppo.max_grad_norm`; the
+    /// norm before clipping, or `None` (and no step) when it is not finite.
+    fn step(&mut self, vars: &[(String, Tensor)], loss: &Tensor, lr: f64) -> Option<f64> {
+        zero_grad(vars);
+        loss.backward();
+        let grad_norm = clip_grad_norm(vars, self.config.ppo.max_grad_norm);
+        if !grad_norm.is_finite() {
+            zero_grad(vars);
+            return None;
+        }
+        self.adam.step(vars, lr);
+        Some(grad_norm)
+    }
+
     fn extra_losses(
         &self,
         fwd: &Forward,
@@ -572,6 +587,22 @@ struct PpoTerms {
     v_loss: Tensor,
     entropy: Tensor,
     log_ratio: Tensor,
+}
+
+/// Imitation's loss: cross-entropy to the oracle's actions `y`; its value and the
+/// share of steps where the policy's argmax is the oracle's go into `sums`.
+fn il_loss(logp_all: &Tensor, y: &Tensor, sums: &mut Sums) -> Tensor {
+    let l_il = -logp_all.gather(1, &y.unsqueeze(1), false).mean(Kind::Float);
+    tch::no_grad(|| {
+        sums.il += l_il.double_value(&[]);
+        sums.il_hits += logp_all
+            .argmax(1, false)
+            .eq_tensor(y)
+            .to_kind(Kind::Float)
+            .mean(Kind::Float)
+            .double_value(&[]);
+    });
+    l_il
 }
 
 /// The clipped surrogate (advantages normalised over the minibatch), the value loss

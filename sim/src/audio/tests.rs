@@ -383,7 +383,7 @@ fn bad_inputs_are_typed_errors() {
 }
 
 #[test]
-fn wav_round_trips_and_the_picture_has_both_ears() {
+fn wav_round_trips_and_a_mismatched_pair_of_ears_is_refused() {
     let scene = scene(1);
     let audio = SceneAudio::new(&scene, &AudioConfig::default()).unwrap();
     let state = AgentState {
@@ -406,14 +406,8 @@ fn wav_round_trips_and_the_picture_has_both_ears() {
     assert_eq!(samples.len(), 2 * SAMPLE_RATE);
     assert_eq!(samples[0], wave[0][0]);
     assert_eq!(samples[2 * 100 + 1], wave[1][100]);
-    std::fs::remove_dir_all(&dir).unwrap();
-    let mut spec = vec![0.0; SPEC_LEN];
-    audio
-        .spectrogram(&scene, state, &sources, 2, false, &mut spec)
-        .unwrap();
-    let img = spectrogram_image(&spec).unwrap();
-    assert!(img.width > 2 * SPEC_TIME as u32 * 8 && img.height > SPEC_FREQ as u32 * 4);
     assert!(write_wav(&path, &[vec![0.0; 3], vec![0.0; 2]]).is_err());
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

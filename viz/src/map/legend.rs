@@ -6,9 +6,9 @@ use super::frame::Frame;
 use super::palette::{category_colour, path_colour, room_colour};
 use super::palette::{DISTRACTOR, GOAL, NODE, TEXT, WALL, WHITE};
 use super::{end_marker, start_marker, MapOverlay, MapStyle};
-use crate::category::{Category, RoomType};
-use crate::image::{darken, RgbImage};
-use crate::scene::Scene;
+use crate::canvas::{darken, Canvas, SMALL};
+use descrl_sim::category::{Category, RoomType};
+use descrl_sim::scene::Scene;
 
 /// The small picture at the start of a legend row.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -124,11 +124,11 @@ impl Legend {
         let column_w = rows
             .iter()
             .map(|r| match r {
-                Row::Heading(t) => RgbImage::text_width(t, 1) + 1,
+                Row::Heading(t) => Canvas::text_bold_width(t, SMALL),
                 Row::Item(Swatch::Scale(m), t) => {
-                    (*m).max(SWATCH_W) + 8 + RgbImage::text_width(t, 1)
+                    (*m).max(SWATCH_W) + 8 + Canvas::text_width(t, SMALL)
                 }
-                Row::Item(_, t) => TEXT_X + RgbImage::text_width(t, 1),
+                Row::Item(_, t) => TEXT_X + Canvas::text_width(t, SMALL),
             })
             .max()
             .unwrap_or(0);
@@ -171,7 +171,7 @@ impl Legend {
     }
 
     /// Draws the legend with its top-left corner at `(x, y)`.
-    pub fn draw(&self, img: &mut RgbImage, x: i64, y: i64) {
+    pub fn draw(&self, img: &mut Canvas, x: i64, y: i64) {
         for (c, range) in self.columns.iter().enumerate() {
             let cx = x + c as i64 * (self.column_w + COLUMN_GAP);
             let mut cy = y;
@@ -179,7 +179,7 @@ impl Legend {
                 match row {
                     Row::Heading(t) => {
                         let top = if cy == y { cy } else { cy + 6 };
-                        img.text_bold(cx, top, t, 1, TEXT);
+                        img.text_bold(cx, top - 1, t, SMALL, TEXT);
                         img.fill_rect(
                             cx,
                             top + 11,
@@ -195,7 +195,7 @@ impl Legend {
                             _ => cx + TEXT_X,
                         };
                         draw_swatch(img, *swatch, cx, cy);
-                        img.text(tx, cy + 4, t, 1, TEXT);
+                        img.text(tx, cy + 3, t, SMALL, TEXT);
                         cy += ITEM_H;
                     }
                 }
@@ -205,7 +205,7 @@ impl Legend {
 }
 
 /// The swatch of a row whose top-left is `(x, y)`, inside `SWATCH_W` × `ITEM_H`.
-fn draw_swatch(img: &mut RgbImage, swatch: Swatch, x: i64, y: i64) {
+fn draw_swatch(img: &mut Canvas, swatch: Swatch, x: i64, y: i64) {
     let (x0, y0, x1, y1) = (
         x as f32,
         y as f32 + 2.0,
@@ -221,19 +221,19 @@ fn draw_swatch(img: &mut RgbImage, swatch: Swatch, x: i64, y: i64) {
         }
         Swatch::Object(c) => {
             let colour = category_colour(c);
-            img.rounded_rect_aa([x0 + 4.0, y0, x1 - 4.0, y1], 2.0, darken(colour, 0.55), 1.0);
-            img.rounded_rect_aa([x0 + 5.0, y0 + 1.0, x1 - 5.0, y1 - 1.0], 1.5, colour, 1.0);
+            img.rounded_rect([x0 + 4.0, y0, x1 - 4.0, y1], 2.0, darken(colour, 0.55), 1.0);
+            img.rounded_rect([x0 + 5.0, y0 + 1.0, x1 - 5.0, y1 - 1.0], 1.5, colour, 1.0);
         }
         Swatch::Start => start_marker(img, cx, cy, 6.0, 1),
         Swatch::End => end_marker(img, cx, cy, 5.0, 1),
         Swatch::Path => {
             let pts = [[x0 + 1.0, cy], [x1 - 1.0, cy]];
-            img.polyline_aa(&pts, 3.0, Some((6.0, WHITE)), path_colour);
+            img.polyline(&pts, 3.0, Some((6.0, WHITE)), path_colour);
         }
         Swatch::Goal => {
-            img.rounded_rect_aa([x0 + 3.0, y0 - 1.0, x1 - 3.0, y1 + 1.0], 3.0, GOAL, 1.0);
-            img.rounded_rect_aa([x0 + 6.0, y0 + 2.0, x1 - 6.0, y1 - 2.0], 1.0, WHITE, 1.0);
-            img.rounded_rect_aa(
+            img.rounded_rect([x0 + 3.0, y0 - 1.0, x1 - 3.0, y1 + 1.0], 3.0, GOAL, 1.0);
+            img.rounded_rect([x0 + 6.0, y0 + 2.0, x1 - 6.0, y1 - 2.0], 1.0, WHITE, 1.0);
+            img.rounded_rect(
                 [x0 + 7.0, y0 + 3.0, x1 - 7.0, y1 - 3.0],
                 1.0,
                 [150, 150, 150],
@@ -241,14 +241,14 @@ fn draw_swatch(img: &mut RgbImage, swatch: Swatch, x: i64, y: i64) {
             );
         }
         Swatch::ViewPoint => {
-            img.disc_aa(cx, cy, 1.5, NODE);
-            img.ring_aa(cx, cy, 5.5, 1.6, GOAL);
+            img.disc(cx, cy, 1.5, NODE);
+            img.ring(cx, cy, 5.5, 1.6, GOAL);
         }
         Swatch::Distractor => {
             img.dashed_rect([x + 4, y + 1, x + SWATCH_W - 4, y + 15], 2, 3, DISTRACTOR);
             img.fill_rect(x + 8, y + 5, x + SWATCH_W - 8, y + 11, [150, 150, 150]);
         }
-        Swatch::Node => img.disc_aa(cx, cy, 2.0, NODE),
+        Swatch::Node => img.disc(cx, cy, 2.0, NODE),
         Swatch::Wall => {
             img.fill_rect(x, y + 6, x + 8, y + 10, WALL);
             img.fill_rect(x + SWATCH_W - 8, y + 6, x + SWATCH_W, y + 10, WALL);

@@ -16,12 +16,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::category::Category;
-use crate::graph::AgentState;
-use crate::house::{Object, Side};
-use crate::image::{darken, Rgb, RgbImage};
-use crate::scene::Scene;
-use crate::{Result, SimError};
+use crate::canvas::{darken, Canvas, Rgb, LARGE, SMALL};
+use descrl_sim::category::Category;
+use descrl_sim::graph::AgentState;
+use descrl_sim::house::{Object, Side};
+use descrl_sim::scene::Scene;
+use descrl_sim::{Result, SimError};
 
 mod frame;
 mod labels;
@@ -99,13 +99,20 @@ const MAX_MAP_PX: f32 = 4000.0;
 const MARGIN: i64 = 20;
 const LEGEND_GAP: i64 = 28;
 
-/// Words of `text` broken into lines of at most `max_chars` characters (a longer word
-/// gets a line of its own).
-fn wrap(text: &str, max_chars: usize) -> Vec<String> {
+/// Words of `text` broken into lines at most `max_w` pixels wide at `size` (a longer
+/// word gets a line of its own).
+fn wrap(text: &str, max_w: i64, size: f32, bold: bool) -> Vec<String> {
+    let width = |s: &str| {
+        if bold {
+            Canvas::text_bold_width(s, size)
+        } else {
+            Canvas::text_width(s, size)
+        }
+    };
     let mut lines = Vec::new();
     let mut line = String::new();
     for word in text.split_whitespace() {
-        if !line.is_empty() && line.chars().count() + 1 + word.chars().count() > max_chars {
+        if !line.is_empty() && width(&format!("{line} {word}")) > max_w {
             lines.push(std::mem::take(&mut line));
         }
         if !line.is_empty() {
@@ -133,8 +140,8 @@ struct Layout {
     caption_y: i64,
 }
 
-const TITLE_LINE: i64 = 20;
-const CAPTION_LINE: i64 = 13;
+const TITLE_LINE: i64 = 22;
+const CAPTION_LINE: i64 = 14;
 
 impl Layout {
     /// Title lines on top, a line of house facts, the map with the legend on its
@@ -155,20 +162,20 @@ impl Layout {
         let (map_w, map_h) = probe.size();
         let legend = legend::Legend::new(scene, overlay, style, probe, map_h.max(320));
         let width = (MARGIN + map_w + LEGEND_GAP + legend.width + MARGIN)
-            .max(RgbImage::text_width(&subtitle, 1) + 2 * MARGIN)
+            .max(Canvas::text_width(&subtitle, SMALL) + 2 * MARGIN)
             .max(480);
         let text_w = width - 2 * MARGIN;
         let title = if overlay.title.trim().is_empty() {
             Vec::new()
         } else {
-            wrap(&overlay.title, (text_w / 16).max(1) as usize)
+            wrap(&overlay.title, text_w, LARGE, true)
         };
         let subtitle_y = MARGIN + title.len() as i64 * TITLE_LINE;
         let map_y = subtitle_y + 20;
         let caption: Vec<String> = overlay
             .caption
             .iter()
-            .flat_map(|l| wrap(l, (text_w / 8).max(1) as usize))
+            .flat_map(|l| wrap(l, text_w, SMALL, false))
             .collect();
         let caption_y = map_y + map_h.max(legend.height) + 18;
         Layout {
@@ -187,29 +194,29 @@ impl Layout {
 }
 
 /// Renders the top-down map of `scene` with `overlay` drawn on it.
-pub fn render_map(scene: &Scene, overlay: &MapOverlay, style: &MapStyle) -> RgbImage {
+pub fn render_map(scene: &Scene, overlay: &MapOverlay, style: &MapStyle) -> Canvas {
     let l = Layout::new(scene, overlay, style);
-    let mut img = RgbImage::new(l.width as u32, l.height as u32, BACKGROUND);
+    let mut img = Canvas::new(l.width as u32, l.height as u32, BACKGROUND);
     for (i, line) in l.title.iter().enumerate() {
-        img.text_bold(MARGIN, MARGIN + i as i64 * TITLE_LINE, line, 2, TEXT);
+        img.text_bold(MARGIN, MARGIN + i as i64 * TITLE_LINE, line, LARGE, TEXT);
     }
-    img.text(MARGIN, l.subtitle_y, &l.subtitle, 1, MUTED);
+    img.text(MARGIN, l.subtitle_y, &l.subtitle, SMALL, MUTED);
     draw_house(&mut img, scene, overlay, style, &l.frame);
     l.legend.draw(&mut img, l.legend_x, l.frame.oy);
     for (i, line) in l.caption.iter().enumerate() {
-        img.text(MARGIN, l.caption_y + i as i64 * CAPTION_LINE, line, 1, TEXT);
+        img.text(
+            MARGIN,
+            l.caption_y + i as i64 * CAPTION_LINE,
+            line,
+            SMALL,
+            TEXT,
+        );
     }
     img
 }
 
 /// The house and the overlay, in layers from the floor up.
-fn draw_house(
-    img: &mut RgbImage,
-    scene: &Scene,
-    overlay: &MapOverlay,
-    style: &MapStyle,
-    f: &Frame,
-) {
+fn draw_house(img: &mut Canvas, scene: &Scene, overlay: &MapOverlay, style: &MapStyle, f: &Frame) {
     let house = &scene.house;
     let objects = |ids: &[u32]| -> Vec<&Object> {
         let mut v: Vec<&Object> = ids
@@ -246,7 +253,7 @@ fn draw_house(
         let r = (f.cell * 0.055).max(1.2);
         for n in scene.graph.nodes() {
             let [x, y] = f.px(scene.graph.position(n));
-            img.disc_aa(x, y, r, NODE);
+            img.disc(x, y, r, NODE);
         }
     }
     // Floor objects: goal halo under the footprint, the footprint, a distractor mark.
@@ -280,7 +287,7 @@ fn draw_house(
     for &n in &overlay.goal_view_points {
         if (n as usize) < scene.graph.len() {
             let [x, y] = f.px(scene.graph.position(n));
-            img.ring_aa(x, y, f.cell * 0.3, (f.cell * 0.06).max(1.5), GOAL);
+            img.ring(x, y, f.cell * 0.3, (f.cell * 0.06).max(1.5), GOAL);
         }
     }
 
@@ -328,7 +335,7 @@ fn draw_house(
         labels::objects(img, scene, f, &mut taken, &near_path, &goals, &distractors);
     }
     if points.len() > 1 {
-        img.polyline_aa(&points, line_w, Some((line_w + 4.0, WHITE)), path_colour);
+        img.polyline(&points, line_w, Some((line_w + 4.0, WHITE)), path_colour);
     }
     draw_markers(img, scene, overlay, f, marker_r);
 }
@@ -350,7 +357,7 @@ fn path_points(scene: &Scene, overlay: &MapOverlay, f: &Frame) -> Vec<[f32; 2]> 
 /// An object rectangle with its category colour and an outline; the goal gets a
 /// strong halo, a distractor a dashed mark.
 fn draw_object(
-    img: &mut RgbImage,
+    img: &mut Canvas,
     r: [i64; 4],
     category: Category,
     goal: bool,
@@ -360,17 +367,17 @@ fn draw_object(
     let [x0, y0, x1, y1] = r.map(|v| v as f32);
     if goal {
         let g = (f.cell * 0.13).max(3.0);
-        img.rounded_rect_aa(
+        img.rounded_rect(
             [x0 - g - 2.0, y0 - g - 2.0, x1 + g + 2.0, y1 + g + 2.0],
             g + 2.0,
             GOAL,
             1.0,
         );
-        img.rounded_rect_aa([x0 - 2.0, y0 - 2.0, x1 + 2.0, y1 + 2.0], 2.0, WHITE, 1.0);
+        img.rounded_rect([x0 - 2.0, y0 - 2.0, x1 + 2.0, y1 + 2.0], 2.0, WHITE, 1.0);
     }
     let c = category_colour(category);
-    img.rounded_rect_aa([x0, y0, x1, y1], 2.0, darken(c, 0.55), 1.0);
-    img.rounded_rect_aa([x0 + 1.0, y0 + 1.0, x1 - 1.0, y1 - 1.0], 1.5, c, 1.0);
+    img.rounded_rect([x0, y0, x1, y1], 2.0, darken(c, 0.55), 1.0);
+    img.rounded_rect([x0 + 1.0, y0 + 1.0, x1 - 1.0, y1 - 1.0], 1.5, c, 1.0);
     if distractor {
         let g = (f.cell * 0.08).round().max(2.0) as i64;
         img.dashed_rect(
@@ -383,7 +390,7 @@ fn draw_object(
 }
 
 /// Walls on every cell edge that has one; door edges stay open.
-fn draw_walls(img: &mut RgbImage, scene: &Scene, f: &Frame) {
+fn draw_walls(img: &mut Canvas, scene: &Scene, f: &Frame) {
     let house = &scene.house;
     let (t, h) = (f.wall, f.wall / 2);
     for y in 0..house.depth {
@@ -412,7 +419,7 @@ fn draw_walls(img: &mut RgbImage, scene: &Scene, f: &Frame) {
 
 /// The end marker, then the start marker on top (so a path that ends where it began
 /// still shows where it began).
-fn draw_markers(img: &mut RgbImage, scene: &Scene, overlay: &MapOverlay, f: &Frame, r: f32) {
+fn draw_markers(img: &mut Canvas, scene: &Scene, overlay: &MapOverlay, f: &Frame, r: f32) {
     let graph = &scene.graph;
     let valid = |s: &AgentState| (s.node as usize) < graph.len();
     if let Some(end) = overlay.path.iter().rev().find(|s| valid(s)) {
@@ -432,39 +439,39 @@ fn heading_vector(heading: u8) -> [f32; 2] {
 }
 
 /// A triangle pointing along `heading`, inside a marker of radius `r`.
-fn arrow(img: &mut RgbImage, x: f32, y: f32, r: f32, heading: u8, c: Rgb) {
+fn arrow(img: &mut Canvas, x: f32, y: f32, r: f32, heading: u8, c: Rgb) {
     let [dx, dy] = heading_vector(heading);
     let (px, py) = (-dy, dx);
     let tip = [x + dx * r * 0.72, y + dy * r * 0.72];
     let back = [x - dx * r * 0.45, y - dy * r * 0.45];
     let a = [back[0] + px * r * 0.55, back[1] + py * r * 0.55];
     let b = [back[0] - px * r * 0.55, back[1] - py * r * 0.55];
-    img.polygon_aa(&[tip, a, b], c);
+    img.polygon(&[tip, a, b], c);
 }
 
-fn start_marker(img: &mut RgbImage, x: f32, y: f32, r: f32, heading: u8) {
-    img.disc_aa(x, y, r + 2.0, WHITE);
-    img.disc_aa(x, y, r, PATH_STOPS[0]);
+fn start_marker(img: &mut Canvas, x: f32, y: f32, r: f32, heading: u8) {
+    img.disc(x, y, r + 2.0, WHITE);
+    img.disc(x, y, r, PATH_STOPS[0]);
     arrow(img, x, y, r, heading, WHITE);
 }
 
-fn end_marker(img: &mut RgbImage, x: f32, y: f32, r: f32, heading: u8) {
-    img.rounded_rect_aa(
+fn end_marker(img: &mut Canvas, x: f32, y: f32, r: f32, heading: u8) {
+    img.rounded_rect(
         [x - r - 2.0, y - r - 2.0, x + r + 2.0, y + r + 2.0],
         4.0,
         WHITE,
         1.0,
     );
-    img.rounded_rect_aa([x - r, y - r, x + r, y + r], 3.0, PATH_STOPS[2], 1.0);
+    img.rounded_rect([x - r, y - r, x + r, y + r], 3.0, PATH_STOPS[2], 1.0);
     arrow(img, x, y, r, heading, WHITE);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::category::RoomType;
-    use crate::house::HouseConfig;
-    use crate::oracle::lookahead;
+    use descrl_sim::category::RoomType;
+    use descrl_sim::house::HouseConfig;
+    use descrl_sim::oracle::lookahead;
 
     fn scene(preset: &str, seed: u64) -> Scene {
         Scene::generate(&HouseConfig::preset(preset).unwrap(), seed).unwrap()
@@ -515,7 +522,10 @@ mod tests {
             let s = scene(preset, 3);
             let l = Layout::new(&s, &overlay, &MapStyle::default());
             let img = render_map(&s, &overlay, &MapStyle::default());
-            assert_eq!((img.width as i64, img.height as i64), (l.width, l.height));
+            assert_eq!(
+                (img.width() as i64, img.height() as i64),
+                (l.width, l.height)
+            );
             let (w, h) = l.frame.size();
             assert_eq!(
                 (w, h),
@@ -524,10 +534,10 @@ mod tests {
             );
             assert!(l.width >= w + 2 * MARGIN + l.legend.width && l.height >= h + 2 * MARGIN);
             assert!(
-                img.width > last.0 && img.height > last.1,
+                img.width() > last.0 && img.height() > last.1,
                 "{preset} is bigger"
             );
-            last = (img.width, img.height);
+            last = (img.width(), img.height());
             // The outer wall runs along the map's edge.
             let f = l.frame;
             assert_eq!(img.get(f.ox as u32, (f.oy + h / 2) as u32), WALL);
@@ -830,8 +840,16 @@ mod tests {
 
     #[test]
     fn wrap_breaks_between_words() {
-        assert_eq!(wrap("a bb ccc dddd", 6), vec!["a bb", "ccc", "dddd"]);
-        assert_eq!(wrap("unbreakableword x", 4), vec!["unbreakableword", "x"]);
-        assert_eq!(wrap("", 10), vec![""]);
+        let w = Canvas::text_width("a bb", SMALL);
+        assert_eq!(
+            wrap("a bb ccc dddd", w, SMALL, false),
+            vec!["a bb", "ccc", "dddd"]
+        );
+        let x = Canvas::text_width("x", SMALL);
+        assert_eq!(
+            wrap("unbreakableword x", x, SMALL, false),
+            vec!["unbreakableword", "x"]
+        );
+        assert_eq!(wrap("", 10, SMALL, false), vec![""]);
     }
 }

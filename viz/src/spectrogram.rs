@@ -4,9 +4,9 @@
 //! through a viridis-like colour map scaled from 0 to the largest value, with the ears
 //! labelled, axis ticks and a colour bar. Not used by the agent.
 
-use super::spectrogram::{HOP, N_FFT, POOL, SAMPLE_RATE, SPEC_FREQ, SPEC_LEN, SPEC_TIME};
-use crate::image::{Rgb, RgbImage};
-use crate::{Result, SimError};
+use crate::canvas::{Canvas, Rgb, SMALL};
+use descrl_sim::audio::{HOP, N_FFT, POOL, SAMPLE_RATE, SPEC_FREQ, SPEC_LEN, SPEC_TIME};
+use descrl_sim::{Result, SimError};
 
 /// Pixels per pooled time column and per pooled frequency row.
 const CELL_W: i64 = 8;
@@ -38,7 +38,7 @@ fn colour(v: f32) -> Rgb {
 
 /// The picture of a 2 × 65 × 26 spectrogram (channels-first, as
 /// `SceneAudio::spectrogram` writes it).
-pub fn spectrogram_image(spec: &[f32]) -> Result<RgbImage> {
+pub fn spectrogram_image(spec: &[f32]) -> Result<Canvas> {
     if spec.len() != SPEC_LEN {
         return Err(SimError::config(
             "spectrogram length",
@@ -50,7 +50,7 @@ pub fn spectrogram_image(spec: &[f32]) -> Result<RgbImage> {
     let panel_h = SPEC_FREQ as i64 * CELL_H;
     let width = LEFT + 2 * panel_w + GAP + RIGHT;
     let height = TOP + panel_h + BOTTOM;
-    let mut img = RgbImage::new(width as u32, height as u32, [255, 255, 255]);
+    let mut img = Canvas::new(width as u32, height as u32, [255, 255, 255]);
     let max = spec.iter().fold(0.0f32, |m, &v| m.max(v));
     let scale = if max > 0.0 { 1.0 / max } else { 0.0 };
     // Hz per pooled row, seconds per pooled column.
@@ -73,8 +73,8 @@ pub fn spectrogram_image(spec: &[f32]) -> Result<RgbImage> {
             }
         }
         img.stroke_rect(x0 - 1, TOP - 1, x0 + panel_w + 1, TOP + panel_h + 1, 1, INK);
-        let w = RgbImage::text_width(name, 1);
-        img.text(x0 + (panel_w - w) / 2, 6, name, 1, INK);
+        let w = Canvas::text_width(name, SMALL);
+        img.text(x0 + (panel_w - w) / 2, 6, name, SMALL, INK);
         // Frequency ticks every 2 kHz.
         for khz in (0..=8).step_by(2) {
             let y =
@@ -83,10 +83,10 @@ pub fn spectrogram_image(spec: &[f32]) -> Result<RgbImage> {
             if ear == 0 {
                 let label = khz.to_string();
                 img.text(
-                    x0 - 6 - RgbImage::text_width(&label, 1),
+                    x0 - 6 - Canvas::text_width(&label, SMALL),
                     y - 4,
                     &label,
-                    1,
+                    SMALL,
                     INK,
                 );
             }
@@ -98,13 +98,13 @@ pub fn spectrogram_image(spec: &[f32]) -> Result<RgbImage> {
             img.fill_rect(x, TOP + panel_h + 1, x + 1, TOP + panel_h + 5, INK);
             if q % 2 == 0 {
                 let label = format!("{secs}");
-                let lw = RgbImage::text_width(&label, 1);
-                img.text(x - lw / 2, TOP + panel_h + 8, &label, 1, INK);
+                let lw = Canvas::text_width(&label, SMALL);
+                img.text(x - lw / 2, TOP + panel_h + 8, &label, SMALL, INK);
             }
         }
-        img.text(x0 + panel_w - 8, TOP + panel_h + 20, "s", 1, INK);
+        img.text(x0 + panel_w - 8, TOP + panel_h + 20, "s", SMALL, INK);
     }
-    img.text(2, TOP + panel_h / 2 - 4, "kHz", 1, INK);
+    img.text(2, TOP + panel_h / 2 - 4, "kHz", SMALL, INK);
     // Colour bar from 0 to the maximum.
     let bx = LEFT + 2 * panel_w + GAP + 10;
     for y in 0..panel_h {
@@ -112,8 +112,8 @@ pub fn spectrogram_image(spec: &[f32]) -> Result<RgbImage> {
         img.fill_rect(bx, TOP + y, bx + BAR_W, TOP + y + 1, colour(v));
     }
     img.stroke_rect(bx - 1, TOP - 1, bx + BAR_W + 1, TOP + panel_h + 1, 1, INK);
-    img.text(bx + BAR_W + 4, TOP - 3, &format!("{max:.2}"), 1, INK);
-    img.text(bx + BAR_W + 4, TOP + panel_h - 5, "0", 1, INK);
+    img.text(bx + BAR_W + 4, TOP - 3, &format!("{max:.2}"), SMALL, INK);
+    img.text(bx + BAR_W + 4, TOP + panel_h - 5, "0", SMALL, INK);
     Ok(img)
 }
 
@@ -134,6 +134,7 @@ mod tests {
         // The same cell of the left ear is the colour of zero.
         let xl = LEFT + 3 * CELL_W + CELL_W / 2;
         assert_eq!(img.get(xl as u32, y as u32), colour(0.0));
+        assert!(img.width() > 2 * panel_w as u32 && img.height() > SPEC_FREQ as u32 * 4);
         assert!(spectrogram_image(&spec[1..]).is_err());
     }
 }

@@ -9,27 +9,37 @@
 use super::frame::{grow, inside, shift_into, Frame, Taken};
 use super::palette::{category_colour, ink_on, room_colour, room_label_colour, short_name};
 use super::palette::{DISTRACTOR, GOAL, TEXT, WHITE};
-use crate::house::Object;
-use crate::image::RgbImage;
-use crate::scene::Scene;
+use crate::canvas::{Canvas, SMALL};
+use descrl_sim::house::Object;
+use descrl_sim::scene::Scene;
 
-/// One line of a label block: text and font scale.
-type Line = (String, i64);
+/// A room's name when it fits large (bold).
+const ROOM: f32 = 15.0;
+/// Space between the lines of a label block.
+const LINE_GAP: i64 = 1;
+
+/// One line of a label block: text and size (sizes above [`SMALL`] are bold).
+type Line = (String, f32);
+
+fn line_width((text, size): &Line) -> i64 {
+    if *size > SMALL {
+        Canvas::text_bold_width(text, *size)
+    } else {
+        Canvas::text_width(text, *size)
+    }
+}
 
 fn block_size(lines: &[Line]) -> (i64, i64) {
-    let w = lines
-        .iter()
-        .map(|(t, s)| RgbImage::text_width(t, *s) + if *s > 1 { 1 } else { 0 })
-        .max()
-        .unwrap_or(0);
-    let h = lines.iter().map(|(_, s)| 8 * s).sum::<i64>() + 3 * (lines.len() as i64 - 1).max(0);
+    let w = lines.iter().map(line_width).max().unwrap_or(0);
+    let h = lines.iter().map(|(_, s)| s.ceil() as i64).sum::<i64>()
+        + LINE_GAP * (lines.len() as i64 - 1).max(0);
     (w, h)
 }
 
 /// The room's name and id, centred on a horizontal cell edge inside the room (between
 /// two rows of node dots), as near the room's centre as objects allow.
 pub(super) fn rooms(
-    img: &mut RgbImage,
+    img: &mut Canvas,
     scene: &Scene,
     f: &Frame,
     taken: &mut Taken,
@@ -43,13 +53,13 @@ pub(super) fn rooms(
         let words = room.kind.words();
         let id = format!("#{}", room.id);
         let mut options: Vec<Vec<Line>> = vec![
-            vec![(words.to_string(), 2), (id.clone(), 1)],
-            vec![(words.to_string(), 1), (id.clone(), 1)],
+            vec![(words.to_string(), ROOM), (id.clone(), SMALL)],
+            vec![(words.to_string(), SMALL), (id.clone(), SMALL)],
         ];
-        let mut wrapped: Vec<Line> = words.split(' ').map(|w| (w.to_string(), 1)).collect();
-        wrapped.push((id.clone(), 1));
+        let mut wrapped: Vec<Line> = words.split(' ').map(|w| (w.to_string(), SMALL)).collect();
+        wrapped.push((id.clone(), SMALL));
         options.push(wrapped);
-        options.push(vec![(id, 1)]);
+        options.push(vec![(id, SMALL)]);
         // The largest label that fits clear of objects and the path; failing that, the
         // one covering least (objects first, then the path). The id alone is the last
         // resort, taken only when every name covers an object.
@@ -80,7 +90,7 @@ pub(super) fn rooms(
             continue;
         };
         let fill = room_colour(room.kind);
-        img.rounded_rect_aa(
+        img.rounded_rect(
             [
                 rect[0] as f32,
                 rect[1] as f32,
@@ -94,14 +104,15 @@ pub(super) fn rooms(
         let ink = room_label_colour(room.kind);
         let mut y = rect[1] + pad.1;
         let cx = (rect[0] + rect[2]) / 2;
-        for (text, scale) in &lines {
-            let tw = RgbImage::text_width(text, *scale);
-            if *scale > 1 {
-                img.text_bold(cx - tw / 2, y, text, *scale, ink);
+        for line in &lines {
+            let (text, size) = line;
+            let tw = line_width(line);
+            if *size > SMALL {
+                img.text_bold(cx - tw / 2, y, text, *size, ink);
             } else {
-                img.text(cx - tw / 2, y, text, *scale, ink);
+                img.text(cx - tw / 2, y, text, *size, ink);
             }
-            y += 8 * scale + 3;
+            y += size.ceil() as i64 + LINE_GAP;
         }
         taken.push(rect, Taken::SOLID);
     }
@@ -116,7 +127,7 @@ type Score = (i64, i64, i64, i64);
 /// (between two rows of node dots) or, failing that, on a row, at half-cell steps.
 fn best_spot(
     f: &Frame,
-    r: crate::house::CellRect,
+    r: descrl_sim::house::CellRect,
     bounds: [i64; 4],
     centre: [i64; 2],
     size: (i64, i64),
@@ -165,7 +176,7 @@ enum Role {
 
 /// Category labels: inside the footprint when they fit, else on a plate beside it.
 pub(super) fn objects(
-    img: &mut RgbImage,
+    img: &mut Canvas,
     scene: &Scene,
     f: &Frame,
     taken: &mut Taken,
@@ -220,11 +231,12 @@ pub(super) fn objects(
         let mut on_path: Option<([i64; 4], &str)> = None;
         let mut fallback: Option<((bool, i64), [i64; 4], &str)> = None;
         'texts: for text in &texts {
-            let tw = RgbImage::text_width(text, 1);
-            let (pw, ph) = (tw + 4, 8 + 4);
+            let tw = Canvas::text_width(text, SMALL);
+            let th = SMALL.ceil() as i64;
+            let (pw, ph) = (tw + 4, th + 3);
             let (cx, cy) = ((r[0] + r[2]) / 2, (r[1] + r[3]) / 2);
             // Inside the footprint, when it fits with a little room to spare.
-            if o.is_blocking() && tw + 4 <= r[2] - r[0] && 8 + 4 <= r[3] - r[1] {
+            if o.is_blocking() && pw <= r[2] - r[0] && ph <= r[3] - r[1] {
                 let rect = [cx - pw / 2, cy - ph / 2, cx - pw / 2 + pw, cy - ph / 2 + ph];
                 if taken.overlap(rect, own) == 0 {
                     // On its own object the label stays even where the path runs over it.
@@ -276,11 +288,11 @@ pub(super) fn objects(
         let [x0, y0, x1, y1] = rect.map(|v| v as f32);
         let ink = match (role, on_object) {
             (Role::Goal, _) => {
-                img.rounded_rect_aa([x0 - 1.0, y0 - 1.0, x1 + 1.0, y1 + 1.0], 3.0, GOAL, 1.0);
+                img.rounded_rect([x0 - 1.0, y0 - 1.0, x1 + 1.0, y1 + 1.0], 3.0, GOAL, 1.0);
                 WHITE
             }
             (Role::Distractor, _) => {
-                img.rounded_rect_aa(
+                img.rounded_rect(
                     [x0 - 1.0, y0 - 1.0, x1 + 1.0, y1 + 1.0],
                     3.0,
                     DISTRACTOR,
@@ -290,17 +302,17 @@ pub(super) fn objects(
             }
             (Role::Plain, true) => ink_on(category_colour(o.category)),
             (Role::Plain, false) => {
-                img.rounded_rect_aa([x0, y0, x1, y1], 2.0, WHITE, 0.8);
+                img.rounded_rect([x0, y0, x1, y1], 2.0, WHITE, 0.8);
                 TEXT
             }
         };
-        img.text(rect[0] + 2, rect[1] + 2, text, 1, ink);
+        img.text(rect[0] + 2, rect[1] + 1, text, SMALL, ink);
         taken.push(grow(rect, 1), Taken::SOLID);
     }
 }
 
 /// The part of a room's cells that its walls leave free, pixels.
-fn inner_bounds(f: &Frame, r: crate::house::CellRect) -> [i64; 4] {
+fn inner_bounds(f: &Frame, r: descrl_sim::house::CellRect) -> [i64; 4] {
     let inset = |outer: bool| {
         if outer {
             f.outer_wall / 2 + 1

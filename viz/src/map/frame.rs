@@ -2,8 +2,8 @@
 //! pixels, wall thickness, where a wall-mounted object's bar goes), and the
 //! rectangles labels must keep clear of.
 
-use crate::house::{Object, Side};
-use crate::scene::Scene;
+use descrl_sim::house::{Object, Side};
+use descrl_sim::scene::Scene;
 
 use super::{MapStyle, MAX_MAP_PX, MAX_PPM, MIN_PPM};
 

@@ -5,9 +5,9 @@
 //! neighbour, no blur) to at least [`MIN_PICTURE`] pixels a side. Not for training
 //! inputs: the sensors' own buffers are those.
 
-use crate::category::{Category, NUM_CATEGORIES};
-use crate::image::{Rgb, RgbImage};
-use crate::{Result, SimError};
+use crate::canvas::{Canvas, Rgb, SMALL};
+use descrl_sim::category::{Category, NUM_CATEGORIES};
+use descrl_sim::{Result, SimError};
 
 /// Pictures are at least this many pixels a side.
 pub const MIN_PICTURE: u32 = 256;
@@ -102,7 +102,7 @@ fn scale_of(resolution: u32) -> u32 {
 
 /// Draws a view scaled up by `scale` at `(x0, y0)` of `img`, one colour per pixel.
 fn blit(
-    img: &mut RgbImage,
+    img: &mut Canvas,
     x0: u32,
     y0: u32,
     resolution: u32,
@@ -119,11 +119,11 @@ fn blit(
 }
 
 /// The RGB view (H×W×3), scaled up.
-pub fn rgb_image(resolution: u32, rgb: &[u8]) -> Result<RgbImage> {
+pub fn rgb_image(resolution: u32, rgb: &[u8]) -> Result<Canvas> {
     check_len("rgb", rgb.len(), resolution, 3)?;
     let scale = scale_of(resolution);
     let side = resolution * scale;
-    let mut img = RgbImage::new(side, side, BACKGROUND);
+    let mut img = Canvas::new(side, side, BACKGROUND);
     blit(&mut img, 0, 0, resolution, scale, |i| {
         [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]
     });
@@ -132,12 +132,12 @@ pub fn rgb_image(resolution: u32, rgb: &[u8]) -> Result<RgbImage> {
 
 /// The depth view (H×W, normalised to [0, 1] over `max_depth` metres) as a colour ramp,
 /// with a scale bar in metres underneath.
-pub fn depth_image(resolution: u32, depth: &[f32], max_depth: f32) -> Result<RgbImage> {
+pub fn depth_image(resolution: u32, depth: &[f32], max_depth: f32) -> Result<Canvas> {
     check_len("depth", depth.len(), resolution, 1)?;
     let scale = scale_of(resolution);
     let side = resolution * scale;
     let bar = 44;
-    let mut img = RgbImage::new(side, side + bar, PAPER);
+    let mut img = Canvas::new(side, side + bar, PAPER);
     blit(&mut img, 0, 0, resolution, scale, |i| {
         depth_colour(depth[i])
     });
@@ -152,34 +152,44 @@ pub fn depth_image(resolution: u32, depth: &[f32], max_depth: f32) -> Result<Rgb
         img.fill_rect(x, y0 + 12, x + 1, y0 + 17, INK);
         let label = format!("{}", (max_depth * k as f32 / 4.0 * 10.0).round() / 10.0);
         let label = if k == 4 { format!("{label} m") } else { label };
-        let w = RgbImage::text_width(&label, 1);
+        let w = Canvas::text_width(&label, SMALL);
         let lx = (x - w / 2).clamp(0, side as i64 - w);
-        img.text(lx, y0 + 20, &label, 1, INK);
+        img.text(lx, y0 + 19, &label, SMALL, INK);
     }
     Ok(img)
 }
 
 /// The semantic view (H×W category ids) with a colour per category and, on the right, a
 /// legend of the categories in view (most pixels first).
-pub fn semantic_image(resolution: u32, semantic: &[u8]) -> Result<RgbImage> {
+pub fn semantic_image(resolution: u32, semantic: &[u8]) -> Result<Canvas> {
     check_len("semantic", semantic.len(), resolution, 1)?;
     let scale = scale_of(resolution);
     let side = resolution * scale;
     let seen = visible_categories(semantic);
-    let legend_w = 16 + 14 + 8 * (16 + 6) as u32;
+    let entry = |(category, count): &(Category, usize)| {
+        let share = (*count * 100).div_ceil(semantic.len().max(1));
+        format!("{} {share}%", category.name())
+    };
+    let widest = seen
+        .iter()
+        .map(|s| Canvas::text_width(&entry(s), SMALL))
+        .chain([Canvas::text_width("(no objects)", SMALL)])
+        .max()
+        .unwrap_or(0);
+    let legend_w = (10 + 14 + widest + 10) as u32;
     let line = 14u32;
     let height = side.max(12 + line * (seen.len() as u32 + 1));
-    let mut img = RgbImage::new(side + legend_w, height, PAPER);
+    let mut img = Canvas::new(side + legend_w, height, PAPER);
     blit(&mut img, 0, 0, resolution, scale, |i| {
         semantic_colour(semantic[i])
     });
     let x = side as i64 + 10;
-    img.text(x, 6, "in view:", 1, INK);
+    img.text(x, 5, "in view:", SMALL, INK);
     if seen.is_empty() {
-        img.text(x, 6 + line as i64, "(no objects)", 1, INK);
+        img.text(x, 5 + line as i64, "(no objects)", SMALL, INK);
     }
-    let total = semantic.len().max(1);
-    for (k, (category, count)) in seen.iter().enumerate() {
+    for (k, item) in seen.iter().enumerate() {
+        let category = item.0;
         let y = 6 + line as i64 * (k as i64 + 1);
         img.fill_rect(
             x,
@@ -189,14 +199,7 @@ pub fn semantic_image(resolution: u32, semantic: &[u8]) -> Result<RgbImage> {
             semantic_colour(category.semantic_id()),
         );
         img.stroke_rect(x, y, x + 10, y + 10, 1, INK);
-        let share = (*count * 100).div_ceil(total);
-        img.text(
-            x + 14,
-            y + 1,
-            &format!("{} {share}%", category.name()),
-            1,
-            INK,
-        );
+        img.text(x + 14, y, &entry(item), SMALL, INK);
     }
     Ok(img)
 }
@@ -217,7 +220,7 @@ mod tests {
         let img = semantic_image(16, &sem).unwrap();
         assert_eq!(img.get(0, 0), semantic_colour(7));
         assert_eq!(img.get(255, 255), BACKGROUND);
-        assert!(img.width > 256, "legend beside the view");
+        assert!(img.width() > 256, "legend beside the view");
         for a in 1..=21u8 {
             assert_ne!(semantic_colour(a), BACKGROUND);
             for b in a + 1..=21 {
@@ -237,7 +240,7 @@ mod tests {
                     < lum(depth_colour((i + 1) as f32 / 10.0)))
         );
         let img = depth_image(8, &[0.5; 64], 10.0).unwrap();
-        assert_eq!((img.width, img.height), (256, 300));
+        assert_eq!((img.width(), img.height()), (256, 300));
         let err = depth_image(8, &[0.5; 63], 10.0).unwrap_err().to_string();
         assert!(err.contains("depth") && err.contains("64"), "{err}");
         assert!(rgb_image(8, &[0; 64]).is_err());

@@ -1,8 +1,8 @@
 //! The map's colours: a pastel fill per room type, 21 far-apart colours for the
 //! object categories, and the colours of the walls, text and episode markers.
 
-use crate::category::{Category, RoomType, NUM_CATEGORIES};
-use crate::image::{darken, lerp_rgb, luminance, Rgb};
+use crate::canvas::{darken, lerp_rgb, luminance, Rgb};
+use descrl_sim::category::{Category, RoomType, NUM_CATEGORIES};
 
 pub(super) const BACKGROUND: Rgb = [250, 250, 247];
 pub(super) const TEXT: Rgb = [33, 35, 41];
