@@ -29,17 +29,23 @@ pub enum TensorError {
         got: String,
     },
     /// `bytes` is not `product(shape) * size(dtype)` long.
-    #[error("tensor `{field}`: shape {shape:?} of {dtype} needs {expected} bytes, got {got}")]
-    ByteLength {
-        field: String,
-        shape: Vec<u64>,
-        dtype: &'static str,
-        expected: u64,
-        got: u64,
-    },
+    #[error("tensor `{field}`: {0}", field = .0.field)]
+    ByteLength(ByteLength),
     /// The shape's element count does not fit in memory.
     #[error("tensor `{field}`: shape {shape:?} overflows")]
     Overflow { field: String, shape: Vec<u64> },
+}
+
+/// A tensor's bytes are not `product(shape) * size(dtype)` long: the codec's error and
+/// segment validation's (which names the field without "tensor").
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("shape {shape:?} of {dtype} needs {expected} bytes, got {got}")]
+pub struct ByteLength {
+    pub field: String,
+    pub shape: Vec<u64>,
+    pub dtype: &'static str,
+    pub expected: u64,
+    pub got: u64,
 }
 
 /// Name of a wire dtype for messages (`"u8"`, `"f32"`, `"i64"`, or the raw value).
@@ -232,13 +238,13 @@ pub fn check_byte_length(t: &Tensor, field: &str) -> Result<(), TensorError> {
             shape: t.shape.clone(),
         })?;
     if expected != t.bytes.len() as u64 {
-        return Err(TensorError::ByteLength {
+        return Err(TensorError::ByteLength(ByteLength {
             field: field.to_string(),
             shape: t.shape.clone(),
             dtype: sim_dtype_name(d),
             expected,
             got: t.bytes.len() as u64,
-        });
+        }));
     }
     Ok(())
 }

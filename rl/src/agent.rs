@@ -760,17 +760,11 @@ pub fn safetensors_to_tensors(bytes: &[u8]) -> Result<Vec<(String, Tensor)>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use descrl_sim::env::CartPoleEnv;
 
     #[test]
     fn weights_round_trip_and_bad_bytes_change_nothing() {
         let _torch = descrl_model::fixtures::torch_lock();
-        let config = RunConfig::default();
-        let spec = CartPoleEnv::spec();
-        tch::manual_seed(0);
-        let a = Agent::new(&config, &spec, 2, Device::Cpu).unwrap();
-        tch::manual_seed(1);
-        let mut b = Agent::new(&config, &spec, 2, Device::Cpu).unwrap();
+        let (a, mut b) = crate::test_configs::two_cartpole_agents();
         let before = b.weights_bytes().unwrap();
         assert!(b.load_weights_bytes(b"not weights").is_err());
         assert_eq!(b.weights_bytes().unwrap(), before);

@@ -99,4 +99,16 @@ every = 0
         );
         RunConfig::from_toml(&toml).unwrap()
     }
+
+    /// Two CartPole MLP agents of the default config with different weights (torch
+    /// seeds 0 and 1), for tests that move weights from one to the other.
+    pub fn two_cartpole_agents() -> (crate::agent::Agent, crate::agent::Agent) {
+        let config = RunConfig::default();
+        let spec = descrl_sim::env::CartPoleEnv::spec();
+        let new = |seed| {
+            tch::manual_seed(seed);
+            crate::agent::Agent::new(&config, &spec, 2, tch::Device::Cpu).unwrap()
+        };
+        (new(0), new(1))
+    }
 }

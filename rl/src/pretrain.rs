@@ -422,17 +422,11 @@ pub const RL_HEADS: [&str; 4] = ["actor.weight", "actor.bias", "critic.weight", 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use descrl_sim::env::CartPoleEnv;
 
     #[test]
     fn init_from_loads_checked_weights_and_refuses_damaged_ones() {
         let _torch = descrl_model::fixtures::torch_lock();
-        let config = RunConfig::default();
-        let spec = CartPoleEnv::spec();
-        tch::manual_seed(0);
-        let a = Agent::new(&config, &spec, 2, Device::Cpu).unwrap();
-        tch::manual_seed(1);
-        let mut b = Agent::new(&config, &spec, 2, Device::Cpu).unwrap();
+        let (a, mut b) = crate::test_configs::two_cartpole_agents();
         let dir = tempfile::tempdir().unwrap();
         let bytes = a.weights_bytes().unwrap();
         std::fs::write(dir.path().join(MODEL), &bytes).unwrap();

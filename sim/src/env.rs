@@ -11,7 +11,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::cartpole::{CartPole, CartPoleConfig};
-use crate::category::{Category, NUM_CATEGORIES};
+use crate::category::NUM_CATEGORIES;
 use crate::episode::Episode;
 use crate::graph::{Action, AgentState, NUM_ACTIONS};
 use crate::metrics::{self, EpisodeMetrics};
@@ -163,17 +163,13 @@ impl NavLayout {
     }
 }
 
-/// A finished episode: what the JSONL episode log holds.
+/// A finished episode: what the JSONL episode log holds — the episode as it was drawn
+/// (its fields at the top level of the record: id, scene, start, goal, sounds,
+/// instruction, d0, n*), then what the agent did.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeReport {
-    pub task: TaskKind,
-    pub scene_seed: u64,
-    pub episode_id: u64,
-    pub start: AgentState,
-    pub goal_category: Option<Category>,
-    pub goal_objects: Vec<u32>,
-    pub goal_nodes: Vec<u32>,
-    pub instruction: Option<String>,
+    #[serde(flatten)]
+    pub episode: Episode,
     /// States visited, the start first, one per action.
     pub path: Vec<AgentState>,
     pub actions: Vec<Action>,
@@ -187,17 +183,11 @@ impl EpisodeReport {
     /// episode a remote simulator reported).
     pub fn metrics_only(task: TaskKind, episode_id: u64, metrics: EpisodeMetrics) -> EpisodeReport {
         EpisodeReport {
-            task,
-            scene_seed: 0,
-            episode_id,
-            start: AgentState {
-                node: 0,
-                heading: 0,
+            episode: Episode {
+                geodesic: metrics.geodesic,
+                optimal_actions: metrics.optimal_actions,
+                ..Episode::empty(task, episode_id, 0)
             },
-            goal_category: None,
-            goal_objects: Vec::new(),
-            goal_nodes: Vec::new(),
-            instruction: None,
             path: Vec::new(),
             actions: Vec::new(),
             metrics,
@@ -494,14 +484,7 @@ impl NavEnv {
     /// The log record of the episode.
     pub fn report(&self) -> EpisodeReport {
         EpisodeReport {
-            task: self.episode.task,
-            scene_seed: self.episode.scene_seed,
-            episode_id: self.episode.id,
-            start: self.episode.start,
-            goal_category: self.episode.goal_category,
-            goal_objects: self.episode.goal_objects.clone(),
-            goal_nodes: self.episode.goal_nodes.clone(),
-            instruction: self.episode.instruction.clone(),
+            episode: self.episode.clone(),
             path: self.path.clone(),
             actions: self.actions.clone(),
             metrics: self.metrics(),

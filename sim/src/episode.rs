@@ -136,25 +136,28 @@ pub fn generate_episode(
     )))
 }
 
-fn empty_episode(task: TaskKind, scene: &Scene) -> Episode {
-    Episode {
-        id: 0,
-        task,
-        scene_seed: scene.seed,
-        start: AgentState {
-            node: 0,
-            heading: 0,
-        },
-        goal_category: None,
-        goal_objects: Vec::new(),
-        goal_nodes: Vec::new(),
-        source_node: None,
-        sound: None,
-        distractor: None,
-        instruction: None,
-        reference_path: Vec::new(),
-        geodesic: 0.0,
-        optimal_actions: 0,
+impl Episode {
+    /// An episode of `task` in scene `scene_seed` with no start, goal or sound yet.
+    pub fn empty(task: TaskKind, id: u64, scene_seed: u64) -> Episode {
+        Episode {
+            id,
+            task,
+            scene_seed,
+            start: AgentState {
+                node: 0,
+                heading: 0,
+            },
+            goal_category: None,
+            goal_objects: Vec::new(),
+            goal_nodes: Vec::new(),
+            source_node: None,
+            sound: None,
+            distractor: None,
+            instruction: None,
+            reference_path: Vec::new(),
+            geodesic: 0.0,
+            optimal_actions: 0,
+        }
     }
 }
 
@@ -172,7 +175,7 @@ fn object_goal(
         .filter(|o| categories.contains(&o.category))
         .collect();
     let object = *candidates.choose(rng)?;
-    let mut episode = empty_episode(task, scene);
+    let mut episode = Episode::empty(task, 0, scene.seed);
     episode.goal_category = Some(object.category);
     if task == TaskKind::ObjNav {
         // Any instance of the category is a goal.
@@ -196,7 +199,7 @@ fn object_goal(
 
 fn vln_goal(scene: &Scene, config: &TaskConfig, rng: &mut SimRng) -> Option<Episode> {
     // Most R2R paths end somewhere describable: next to an object when possible.
-    let mut episode = empty_episode(TaskKind::Vln, scene);
+    let mut episode = Episode::empty(TaskKind::Vln, 0, scene.seed);
     let objects = &scene.house.objects;
     if !objects.is_empty() && rng.random::<f32>() < 0.8 {
         let object = objects.choose(rng)?;

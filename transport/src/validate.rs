@@ -12,7 +12,7 @@ use descrl_proto::v1::{NamedTensor, Segment, Tensor};
 use descrl_sim::obs::{DType, FieldSpec};
 
 use crate::spec::SegmentSpec;
-use crate::tensor::{check_byte_length, dtype_name, sim_dtype_name, TensorError};
+use crate::tensor::{check_byte_length, dtype_name, sim_dtype_name, ByteLength, TensorError};
 
 /// Why a segment is refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -35,14 +35,8 @@ pub enum ValidationError {
         expected: Vec<u64>,
         got: Vec<u64>,
     },
-    #[error("{field}: shape {shape:?} of {dtype} needs {expected} bytes, got {got}")]
-    ByteLength {
-        field: String,
-        shape: Vec<u64>,
-        dtype: &'static str,
-        expected: u64,
-        got: u64,
-    },
+    #[error("{field}: {0}", field = .0.field)]
+    ByteLength(ByteLength),
     #[error("{field}: element {index} is {value}, expected a finite number")]
     NonFinite {
         field: String,
@@ -73,7 +67,7 @@ impl ValidationError {
             ValidationError::Duplicate { .. } => "duplicate",
             ValidationError::Dtype { .. } => "dtype",
             ValidationError::Shape { .. } => "shape",
-            ValidationError::ByteLength { .. } => "byte_length",
+            ValidationError::ByteLength(_) => "byte_length",
             ValidationError::NonFinite { .. } => "non_finite",
             ValidationError::OutOfRange { .. } => "out_of_range",
             ValidationError::Value { .. } => "value",
@@ -84,19 +78,7 @@ impl ValidationError {
 impl From<TensorError> for ValidationError {
     fn from(e: TensorError) -> Self {
         match e {
-            TensorError::ByteLength {
-                field,
-                shape,
-                dtype,
-                expected,
-                got,
-            } => ValidationError::ByteLength {
-                field,
-                shape,
-                dtype,
-                expected,
-                got,
-            },
+            TensorError::ByteLength(b) => ValidationError::ByteLength(b),
             TensorError::Dtype {
                 field,
                 expected,
