@@ -93,6 +93,11 @@ pub struct IlSection {
     /// β at `run.total_env_steps` (`beta_schedule = "linear"`).
     pub beta_final: f64,
     pub beta_schedule: Schedule,
+    /// Inflection weighting (Krantz et al. 2020, VLN-CE): L_IL weighs the steps where
+    /// the oracle's action changes from the step before (a turn after moves, STOP at
+    /// the end, an episode's first step) by this, the others by 1, and is the weighted
+    /// mean. 1 = off; VLN-CE uses 3.2, the inverse of its inflection frequency.
+    pub inflection_weight: f32,
 }
 
 impl Default for IlSection {
@@ -103,6 +108,7 @@ impl Default for IlSection {
             beta: 0.0,
             beta_final: 0.0,
             beta_schedule: Schedule::Constant,
+            inflection_weight: 1.0,
         }
     }
 }
@@ -994,6 +1000,14 @@ impl RunConfig {
                 return Err(bad(field, v, "must lie in [0, 1]"));
             }
         }
+        let iota = il.inflection_weight;
+        if !(iota.is_finite() && iota >= 1.0) {
+            return Err(bad(
+                "il.inflection_weight",
+                iota,
+                "must be a finite number >= 1 (1 = every step weighs the same; VLN-CE uses 3.2)",
+            ));
+        }
         if il.enabled() || il.beta > 0.0 || il.beta_final > 0.0 {
             let what = if il.enabled() { "il.coef" } else { "il.beta" };
             if self.env.task == TaskKind::CartPole {
@@ -1202,6 +1216,11 @@ mod tests {
         );
         let e = vln(&["il.beta=1.5"]).unwrap_err().to_string();
         assert!(e.contains("il.beta") && e.contains("[0, 1]"), "{e}");
+        let e = vln(&["il.inflection_weight=0.5"]).unwrap_err().to_string();
+        assert!(
+            e.contains("il.inflection_weight") && e.contains(">= 1"),
+            "{e}"
+        );
         let e = RunConfig::from_toml_with("", &["il.coef=1.0".to_string()])
             .unwrap_err()
             .to_string();

@@ -133,9 +133,11 @@ fn dagger_labels_are_the_oracles_actions_whatever_the_policy_did() {
 #[test]
 fn imitation_loss_falls_to_near_zero_on_a_fixed_batch() {
     let _torch = descrl_model::fixtures::torch_lock();
-    for preset in ["seq2seq", "cross_modal"] {
+    // Inflection weighting (VLN-CE's 3.2) reweighs the steps; it still fits them all.
+    for (preset, iota) in [("seq2seq", 1.0), ("cross_modal", 1.0), ("seq2seq", 3.2)] {
         let config = vln(&[
             &format!("model.preset=\"{preset}\""),
+            &format!("il.inflection_weight={iota}"),
             "ppo.lr=2e-3",
             "ppo.epochs=1",
             "ppo.minibatches=1",
@@ -152,7 +154,7 @@ fn imitation_loss_falls_to_near_zero_on_a_fixed_batch() {
         let (l0, l1) = (first.il_loss.unwrap(), last.il_loss.unwrap());
         assert!(
             l1 < 0.05 && l1 < l0 / 10.0,
-            "{preset}: L_IL {l0:.3} -> {l1:.3} after 150 steps on one batch"
+            "{preset} (inflection weight {iota}): L_IL {l0:.3} -> {l1:.3} after 150 steps on one batch"
         );
         assert!(
             last.il_accuracy.unwrap() > 0.98,

@@ -457,9 +457,42 @@ impl Batch {
     }
 }
 
+/// Inflection weighting of imitation's steps `[T, B]` (`oracle`: the oracle's actions,
+/// `not_done`: 0 where an episode begins): `iota` where the oracle's action differs from
+/// the step before in the same episode, or the step begins an episode; 1 elsewhere (also
+/// at a segment's first step inside an episode, whose step before is in the previous
+/// segment).
+pub fn inflection_weights(oracle: &Tensor, not_done: &Tensor, iota: f64) -> Tensor {
+    let starts = not_done.reshape(oracle.size()).eq(0.0);
+    let inflection = oracle.ne_tensor(&oracle.roll([1], [0])).logical_or(&starts);
+    // Row 0 was compared with the last row (roll wraps): only an episode start counts.
+    inflection.get(0).copy_(&starts.get(0));
+    inflection.to_kind(Kind::Float) * (iota - 1.0) + 1.0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Two envs over four steps: env 0 goes F F L STOP inside one episode; env 1 goes F F,
+    /// a new episode begins at step 2 (F again), then R.
+    #[test]
+    fn inflection_weights_mark_changes_and_episode_starts() {
+        let (f, l, r, stop) = (1i64, 2, 3, 0);
+        let oracle = Tensor::from_slice(&[f, f, f, f, l, f, stop, r]).reshape([4, 2]);
+        let not_done = Tensor::from_slice(&[1f32, 0., 1., 1., 1., 0., 1., 1.]).reshape([4, 2]);
+        let w = inflection_weights(&oracle, &not_done, 3.2);
+        let w: Vec<f32> = Vec::try_from(w.reshape([-1])).unwrap();
+        // Row by row (env 0, env 1): the segment's first step counts only where an
+        // episode begins; then the turn; the new episode; STOP and the right turn.
+        assert_eq!(w, [1.0, 3.2, 1.0, 1.0, 3.2, 3.2, 3.2, 3.2]);
+        assert!(
+            Vec::<f32>::try_from(inflection_weights(&oracle, &not_done, 1.0).reshape([-1]))
+                .unwrap()
+                .iter()
+                .all(|&v| v == 1.0)
+        );
+    }
 
     /// Hand-worked: γ = 0.5, λ = 1, rewards 1, 1, 1, values 0, bootstrap 2.
     #[test]

@@ -30,7 +30,7 @@ use crate::adam::{clip_grad_norm, zero_grad, Adam};
 use crate::agent::{Agent, AgentError, Forward};
 use crate::config::{PpoSection, RunConfig, Schedule};
 use aux_targets::{AuxTargets, HeadTargets};
-pub use batch::{gae, Batch, GaeParams, Trace};
+pub use batch::{gae, inflection_weights, Batch, GaeParams, Trace};
 
 /// Why an update could not run.
 #[derive(Debug, thiserror::Error)]
@@ -337,8 +337,10 @@ impl Trainer {
                 let mut loss = (&terms.pg_loss + &terms.v_loss * f64::from(p.value_coef)
                     - &terms.entropy * stats.entropy_coef)
                     * rl_weight;
-                if let Some(o) = &oracle {
-                    loss += il_loss(&logp_all, &pick(o), &mut sums) * f64::from(il.coef);
+                if let Some((o, w)) = &oracle {
+                    let w = w.as_ref().map(&pick);
+                    loss +=
+                        il_loss(&logp_all, &pick(o), w.as_ref(), &mut sums) * f64::from(il.coef);
                 }
                 for (l, coef) in self.extra_losses(&fwd, &batch, aux.as_ref(), &pick, &mut sums)? {
                     loss += l * coef;
@@ -442,15 +444,19 @@ impl Trainer {
     /// steps with a description, the auxiliary heads (`ppo.aux_coef`) and the goal
     /// descriptor's location and category (`ppo.goal_coef`). Their values go into
     /// `sums`.
-    /// Imitation's labels, the oracle's action at every step, when `[il]` is on.
-    fn imitation_labels(&self, batch: &Batch) -> Result<Option<Tensor>> {
-        if !self.config.il.enabled() {
+    /// Imitation's labels when `[il]` is on: the oracle's action at every step, and the
+    /// steps' weights when `il.inflection_weight` is above 1.
+    fn imitation_labels(&self, batch: &Batch) -> Result<Option<(Tensor, Option<Tensor>)>> {
+        let il = &self.config.il;
+        if !il.enabled() {
             return Ok(None);
         }
         let labels = batch
             .oracle_actions(self.agent.num_actions)
             .map_err(PpoError::Untrainable)?;
-        Ok(Some(labels))
+        let weights = (il.inflection_weight > 1.0)
+            .then(|| inflection_weights(&labels, &batch.not_done, f64::from(il.inflection_weight)));
+        Ok(Some((labels, weights)))
     }
 
     /// What a minibatch is drawn from (envs for a recurrent network, whose state runs
@@ -589,10 +595,15 @@ struct PpoTerms {
     log_ratio: Tensor,
 }
 
-/// Imitation's loss: cross-entropy to the oracle's actions `y`; its value and the
-/// share of steps where the policy's argmax is the oracle's go into `sums`.
-fn il_loss(logp_all: &Tensor, y: &Tensor, sums: &mut Sums) -> Tensor {
-    let l_il = -logp_all.gather(1, &y.unsqueeze(1), false).mean(Kind::Float);
+/// Imitation's loss: cross-entropy to the oracle's actions `y`, the mean over the steps
+/// or, with inflection weights `w`, their weighted mean; its value and the share of
+/// steps where the policy's argmax is the oracle's go into `sums`.
+fn il_loss(logp_all: &Tensor, y: &Tensor, w: Option<&Tensor>, sums: &mut Sums) -> Tensor {
+    let nll = -logp_all.gather(1, &y.unsqueeze(1), false).squeeze_dim(1);
+    let l_il = match w {
+        Some(w) => (&nll * w).sum(Kind::Float) / w.sum(Kind::Float),
+        None => nll.mean(Kind::Float),
+    };
     tch::no_grad(|| {
         sums.il += l_il.double_value(&[]);
         sums.il_hits += logp_all
