@@ -418,6 +418,23 @@ pub fn save_png(img: &RgbImage, path: &Path) -> std::io::Result<()> {
         })
 }
 
+/// Viridis at six stops, linearly interpolated: dark purple at 0, through blue and
+/// green, to yellow at 1 (values outside [0, 1] are clamped).
+pub fn viridis(v: f32) -> Rgb {
+    const STOPS: [[f32; 3]; 6] = [
+        [68.0, 1.0, 84.0],
+        [65.0, 68.0, 135.0],
+        [42.0, 120.0, 142.0],
+        [34.0, 168.0, 132.0],
+        [122.0, 209.0, 81.0],
+        [253.0, 231.0, 37.0],
+    ];
+    let x = v.clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
+    let i = (x.floor() as usize).min(STOPS.len() - 2);
+    let f = x - i as f32;
+    std::array::from_fn(|c| (STOPS[i][c] * (1.0 - f) + STOPS[i + 1][c] * f).round() as u8)
+}
+
 /// Linear blend from `a` (t = 0) to `b` (t = 1).
 pub fn lerp_rgb(a: Rgb, b: Rgb, t: f32) -> Rgb {
     let t = t.clamp(0.0, 1.0);

@@ -4,7 +4,7 @@
 //! through a viridis-like colour map scaled from 0 to the largest value, with the ears
 //! labelled, axis ticks and a colour bar. Not used by the agent.
 
-use crate::canvas::{Canvas, Rgb, SMALL};
+use crate::canvas::{viridis as colour, Canvas, Rgb, SMALL};
 use descrl_sim::audio::{HOP, N_FFT, POOL, SAMPLE_RATE, SPEC_FREQ, SPEC_LEN, SPEC_TIME};
 use descrl_sim::{Result, SimError};
 
@@ -19,22 +19,6 @@ const BAR_W: i64 = 12;
 const RIGHT: i64 = 64;
 
 const INK: Rgb = [20, 20, 20];
-
-/// Viridis at a few stops, linearly interpolated.
-fn colour(v: f32) -> Rgb {
-    const STOPS: [[f32; 3]; 6] = [
-        [68.0, 1.0, 84.0],
-        [65.0, 68.0, 135.0],
-        [42.0, 120.0, 142.0],
-        [34.0, 168.0, 132.0],
-        [122.0, 209.0, 81.0],
-        [253.0, 231.0, 37.0],
-    ];
-    let x = v.clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
-    let i = (x.floor() as usize).min(STOPS.len() - 2);
-    let f = x - i as f32;
-    std::array::from_fn(|c| (STOPS[i][c] * (1.0 - f) + STOPS[i + 1][c] * f).round() as u8)
-}
 
 /// The picture of a 2 × 65 × 26 spectrogram (channels-first, as
 /// `SceneAudio::spectrogram` writes it).

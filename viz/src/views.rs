@@ -5,7 +5,7 @@
 //! neighbour, no blur) to at least [`MIN_PICTURE`] pixels a side. Not for training
 //! inputs: the sensors' own buffers are those.
 
-use crate::canvas::{Canvas, Rgb, SMALL};
+use crate::canvas::{viridis, Canvas, Rgb, SMALL};
 use descrl_sim::category::{Category, NUM_CATEGORIES};
 use descrl_sim::{Result, SimError};
 
@@ -50,23 +50,9 @@ pub fn semantic_colour(id: u8) -> Rgb {
     }
 }
 
-/// A viridis-like ramp: dark purple at 0, through blue and green, to yellow at 1.
+/// Depth's colour: viridis, dark purple at 0 (near) to yellow at 1 (far or no hit).
 pub fn depth_colour(v: f32) -> Rgb {
-    const STOPS: [[f32; 3]; 5] = [
-        [68.0, 1.0, 84.0],
-        [59.0, 82.0, 139.0],
-        [33.0, 145.0, 140.0],
-        [94.0, 201.0, 98.0],
-        [253.0, 231.0, 37.0],
-    ];
-    let x = if v.is_finite() {
-        v.clamp(0.0, 1.0)
-    } else {
-        1.0
-    } * (STOPS.len() - 1) as f32;
-    let i = (x as usize).min(STOPS.len() - 2);
-    let f = x - i as f32;
-    std::array::from_fn(|c| (STOPS[i][c] + (STOPS[i + 1][c] - STOPS[i][c]) * f).round() as u8)
+    viridis(if v.is_finite() { v } else { 1.0 })
 }
 
 /// The categories in a semantic view with their pixel counts, most pixels first.
