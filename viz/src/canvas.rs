@@ -245,13 +245,25 @@ impl Canvas {
     pub fn rounded_rect(&mut self, rect: [f32; 4], radius: f32, c: Rgb, alpha: f32) {
         let [x0, y0, x1, y1] = rect;
         let r = radius.min((x1 - x0) / 2.0).min((y1 - y0) / 2.0).max(0.0);
-        // The shape as a mask first, so an alpha below 1 blends each pixel once.
+        // The shape as a mask of its box first (a whole picture pixel of margin, so the
+        // drawing grid stays aligned), so an alpha below 1 blends each pixel once.
+        let (ox, oy) = (x0.floor() as i64 - 1, y0.floor() as i64 - 1);
+        let (w, h) = (x1.ceil() as i64 + 1 - ox, y1.ceil() as i64 + 1 - oy);
+        if w <= 0 || h <= 0 {
+            return;
+        }
         let mut mask = Canvas {
-            width: self.width,
-            height: self.height,
+            width: w as u32,
+            height: h as u32,
             scale: self.scale,
-            buf: RgbImage::new(self.buf.width(), self.buf.height()),
+            buf: RgbImage::new(w as u32 * self.scale, h as u32 * self.scale),
         };
+        let [x0, y0, x1, y1] = [
+            x0 - ox as f32,
+            y0 - oy as f32,
+            x1 - ox as f32,
+            y1 - oy as f32,
+        ];
         let on = [255, 255, 255];
         mask.polygon(
             &[[x0 + r, y0], [x1 - r, y0], [x1 - r, y1], [x0 + r, y1]],
@@ -269,16 +281,12 @@ impl Canvas {
         ] {
             mask.disc(cx, cy, r, on);
         }
-        let s = self.s();
-        let bx0 = ((x0 - 1.0) * s).floor().max(0.0) as u32;
-        let by0 = ((y0 - 1.0) * s).floor().max(0.0) as u32;
-        let bx1 = (((x1 + 1.0) * s).ceil() as u32).min(self.buf.width());
-        let by1 = (((y1 + 1.0) * s).ceil() as u32).min(self.buf.height());
-        for y in by0..by1 {
-            for x in bx0..bx1 {
-                if mask.buf.get_pixel(x, y).0[0] != 0 {
-                    self.blend_px(x, y, c, alpha);
-                }
+        let s = self.scale as i64;
+        let (bw, bh) = (self.buf.width() as i64, self.buf.height() as i64);
+        for (mx, my, p) in mask.buf.enumerate_pixels() {
+            let (x, y) = (ox * s + mx as i64, oy * s + my as i64);
+            if p.0[0] != 0 && (0..bw).contains(&x) && (0..bh).contains(&y) {
+                self.blend_px(x as u32, y as u32, c, alpha);
             }
         }
     }
