@@ -40,30 +40,22 @@ const METRICS: [(&str, &str, bool); 5] = [
     ("sws", "SWS", true),
 ];
 
-/// One run's curve: (env steps, value) per evaluation, for each metric.
-pub(crate) struct Curve {
-    label: String,
-    points: Vec<Vec<[f64; 2]>>,
-}
-
-impl Curve {
-    /// The mean of several runs' curves, evaluation by evaluation (as far as the
-    /// shortest goes; the runs evaluate at the same update counts).
-    pub(crate) fn mean(label: String, runs: &[Curve]) -> Curve {
-        let metrics = runs.first().map_or(0, |r| r.points.len());
-        let points = (0..metrics)
-            .map(|k| {
-                let n = runs.iter().map(|r| r.points[k].len()).min().unwrap_or(0);
-                (0..n)
-                    .map(|i| {
-                        let y = runs.iter().map(|r| r.points[k][i][1]).sum::<f64>();
-                        [runs[0].points[k][i][0], y / runs.len() as f64]
-                    })
-                    .collect()
-            })
-            .collect();
-        Curve { label, points }
-    }
+/// The mean of several runs' curves, evaluation by evaluation (as far as the shortest
+/// goes; the runs evaluate at the same update counts).
+pub(crate) fn mean_curve(label: String, runs: &[Run]) -> Run {
+    let metrics = runs.first().map_or(0, |r| r.points.len());
+    let points = (0..metrics)
+        .map(|k| {
+            let n = runs.iter().map(|r| r.points[k].len()).min().unwrap_or(0);
+            (0..n)
+                .map(|i| {
+                    let y = runs.iter().map(|r| r.points[k][i][1]).sum::<f64>();
+                    [runs[0].points[k][i][0], y / runs.len() as f64]
+                })
+                .collect()
+        })
+        .collect();
+    Run { label, points }
 }
 
 fn split_label(arg: &str, what: &str) -> anyhow::Result<(String, PathBuf)> {
@@ -79,7 +71,7 @@ pub(crate) fn read_curve(
     dir: &Path,
     split: &str,
     metrics: &[String],
-) -> anyhow::Result<Curve> {
+) -> anyhow::Result<Run> {
     let path = dir.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("cannot read {}", path.display()))?;
@@ -103,7 +95,7 @@ pub(crate) fn read_curve(
             path.display()
         );
     }
-    Ok(Curve { label, points })
+    Ok(Run { label, points })
 }
 
 fn read_baseline(file: &Path, split: &str, metrics: &[String]) -> anyhow::Result<Vec<f64>> {
@@ -141,22 +133,21 @@ pub fn command(args: &PlotArgs) -> anyhow::Result<()> {
     let mut baselines = Vec::new();
     for b in &args.baselines {
         let (label, file) = split_label(b, "baseline")?;
-        baselines.push((label, read_baseline(&file, &args.split, &args.metrics)?));
+        let values = read_baseline(&file, &args.split, &args.metrics)?;
+        baselines.push(Baseline { label, values });
     }
-    let img = draw(args, &curves, &baselines)?;
-    descrl_viz::canvas::save_png(&img, &args.out)
-        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    write(args, curves, baselines)?;
     eprintln!("descrl-learner: wrote {}", args.out.display());
     Ok(())
 }
 
-/// The figure of `curves` and `baselines`: a panel per metric of `args`, drawn by
-/// `descrl_viz::curves` (plotters).
-pub(crate) fn draw(
+/// Draws `runs` and `baselines`, a panel per metric of `args`, with
+/// `descrl_viz::curves` (plotters), and writes the PNG to `args.out`.
+pub(crate) fn write(
     args: &PlotArgs,
-    curves: &[Curve],
-    baselines: &[(String, Vec<f64>)],
-) -> anyhow::Result<descrl_viz::RgbImage> {
+    runs: Vec<Run>,
+    baselines: Vec<Baseline>,
+) -> anyhow::Result<()> {
     let panels = args
         .metrics
         .iter()
@@ -169,10 +160,10 @@ pub(crate) fn draw(
             let y_max = if unit {
                 1.0
             } else {
-                let top = curves
+                let top = runs
                     .iter()
                     .flat_map(|c| c.points[k].iter().map(|p| p[1]))
-                    .chain(baselines.iter().map(|b| b.1[k]))
+                    .chain(baselines.iter().map(|b| b.values[k]))
                     .fold(1.0f64, f64::max);
                 (top * 1.1).ceil()
             };
@@ -185,20 +176,10 @@ pub(crate) fn draw(
     let figure = Figure {
         title: args.title.clone(),
         panels,
-        runs: curves
-            .iter()
-            .map(|c| Run {
-                label: c.label.clone(),
-                points: c.points.clone(),
-            })
-            .collect(),
-        baselines: baselines
-            .iter()
-            .map(|(label, values)| Baseline {
-                label: label.clone(),
-                values: values.clone(),
-            })
-            .collect(),
+        runs,
+        baselines,
     };
-    Ok(descrl_viz::curves::draw(&figure)?)
+    let img = descrl_viz::curves::draw(&figure)?;
+    descrl_viz::canvas::save_png(&img, &args.out)
+        .with_context(|| format!("cannot write {}", args.out.display()))
 }

@@ -11,6 +11,7 @@ use super::run::{score, state, State};
 use super::stats::{bootstrap_diff, bootstrap_mean, Interval};
 use super::{Experiment, Target};
 use crate::plot;
+use descrl_viz::curves::{Baseline, Run};
 
 /// `descrl-learner experiment report`.
 #[derive(clap::Args)]
@@ -267,15 +268,18 @@ fn curves(exp: &Experiment, rows: &[RowResult], path: &Path) -> anyhow::Result<b
             continue;
         }
         if row.random {
-            flat.push((r.name.clone(), vec![r.values(0)[0], r.values(1)[0]]));
+            flat.push(Baseline {
+                label: r.name.clone(),
+                values: vec![r.values(0)[0], r.values(1)[0]],
+            });
             continue;
         }
-        let runs: Vec<plot::Curve> = r
+        let runs: Vec<Run> = r
             .dirs
             .iter()
             .map(|d| plot::read_curve(r.name.clone(), d, &exp.eval.split, &metrics))
             .collect::<anyhow::Result<_>>()?;
-        lines.push(plot::Curve::mean(
+        lines.push(plot::mean_curve(
             format!(
                 "{} ({} seed{})",
                 r.name,
@@ -296,9 +300,7 @@ fn curves(exp: &Experiment, rows: &[RowResult], path: &Path) -> anyhow::Result<b
         title: format!("{}: mean over seeds", exp.name),
         out: path.to_path_buf(),
     };
-    let img = plot::draw(&args, &lines, &flat)?;
-    descrl_viz::canvas::save_png(&img, path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
+    plot::write(&args, lines, flat)?;
     Ok(true)
 }
 
