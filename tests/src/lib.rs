@@ -177,6 +177,25 @@ pub fn summary(run_dir: &Path) -> serde_json::Value {
 }
 
 /// Waits until `cond` holds, polling.
+/// The finished checkpoint directories under `root`, oldest first (as the learner
+/// names them: `ckpt-<updates>`; one being written is a hidden `.tmp-` directory until
+/// it is renamed). None when `root` does not exist yet.
+pub fn checkpoints(root: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(root)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("ckpt-"))
+        })
+        .collect();
+    v.sort();
+    v
+}
+
 pub fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
     let start = Instant::now();
     while start.elapsed() < timeout {

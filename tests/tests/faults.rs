@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use descrl_e2e::{actor, metric_value, repo_root, wait_until, Learner};
+use descrl_e2e::{actor, checkpoints, metric_value, repo_root, wait_until, Learner};
 use descrl_proto::v1::learner_client::LearnerClient;
 use descrl_proto::v1::{AckCode, DataPlane, HealthRequest, NamedTensor, RegisterRequest, Segment};
 use descrl_transport::tensor::{from_f32, from_i64, from_u8};
@@ -317,7 +317,7 @@ fn the_learner_killed_and_resumed_goes_on_from_its_checkpoint_and_actors_reconne
     first.service.signal("KILL");
     first.service.wait_timeout(Duration::from_secs(10));
     // Corrupt the newest checkpoint: it must be refused and the one before used.
-    let ckpts = descrl_rl_list(&dir.path().join("checkpoints"));
+    let ckpts = checkpoints(&dir.path().join("checkpoints"));
     assert!(ckpts.len() >= 2, "{ckpts:?}");
     let newest = ckpts.last().unwrap();
     let model = newest.join("model.safetensors");
@@ -376,22 +376,4 @@ fn the_learner_killed_and_resumed_goes_on_from_its_checkpoint_and_actors_reconne
             a.log_text()
         );
     }
-}
-
-/// Checkpoint directories, oldest first (as the learner names them).
-fn descrl_rl_list(root: &std::path::Path) -> Vec<std::path::PathBuf> {
-    let mut v: Vec<_> = std::fs::read_dir(root)
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.file_name()
-                .unwrap()
-                .to_str()
-                .unwrap()
-                .starts_with("ckpt-")
-        })
-        .collect();
-    v.sort();
-    v
 }

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use descrl_e2e::{bin, metric_value, repo_root, scrape_at, wait_until, Service};
+use descrl_e2e::{bin, checkpoints, metric_value, repo_root, scrape_at, wait_until, Service};
 
 /// The hosts, in address order: 10.77.0.1 is the learner, .2 the teacher, ...
 const HOSTS: [&str; 5] = ["learner", "teacher", "a0", "a1", "stranger"];
@@ -413,10 +413,10 @@ fn across_namespaces_with_tls_it_trains_refuses_a_stranger_survives_a_cut_link_a
     let _b0 = run.actor("a0", 0, &run.certs.token);
     let _b1 = run.actor("a1", 1, &run.certs.token);
     assert!(
-        wait_until(Duration::from_secs(300), || run_b
-            .join("checkpoints")
-            .read_dir()
-            .is_ok_and(|mut d| d.next().is_some())),
+        wait_until(Duration::from_secs(300), || !checkpoints(
+            &run_b.join("checkpoints")
+        )
+        .is_empty()),
         "no checkpoint:\n{}",
         learner.log_text()
     );
