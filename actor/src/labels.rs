@@ -20,6 +20,7 @@ use descrl_rl::config::{DescrlSection, Variant};
 use descrl_rl::rollout::StepHook;
 use descrl_sim::obs::{names, Buffer, ObsSpec};
 use descrl_sim::vec_env::BatchEnv;
+use descrl_transport::journal::Journal;
 use descrl_transport::label::{read_label, Label};
 use descrl_transport::tensor::{from_f32, from_i64, from_u8, observation_window};
 
@@ -66,6 +67,15 @@ impl LabelStats {
 
 fn count(outcome: &'static str) {
     metrics::counter!("descrl_actor_labels_total", "outcome" => outcome).increment(1);
+}
+
+/// Books a label request's step in the journal: `requested`, then `sent` (with its
+/// request id) or why not (`unavailable`, `busy`, `failed`), then for a sent one its
+/// end (`ok`, `failed`, `timed_out`, `reset`; `late` for an answer after its end).
+fn book(journal: &Option<Journal>, out: &str, req: Option<u64>) {
+    if let Some(j) = journal {
+        j.write(serde_json::json!({"ev": "label", "out": out, "req": req}));
+    }
 }
 
 /// The last `w` frames of one env, written in place.
@@ -196,6 +206,8 @@ pub struct Labeler {
     /// Seconds per step (EMA), to tell the teacher when a label comes too late.
     step_s: f64,
     last_step: Option<Instant>,
+    /// Where every request and segment drop is booked (`--journal`).
+    pub journal: Option<Journal>,
 }
 
 /// Soft targets as (K', ids `[n·K']`, probabilities `[n·K']`).
@@ -250,6 +262,7 @@ impl Labeler {
             warned: 0,
             step_s: 0.005,
             last_step: None,
+            journal: None,
         })
     }
 
@@ -258,6 +271,17 @@ impl Labeler {
     pub fn reset(&mut self, actor_id: u64) {
         self.actor_id = actor_id;
         let (lost, dropped) = (self.in_flight.len() as u64, self.finished.len() as u64);
+        for &req in self.in_flight.keys() {
+            book(&self.journal, "reset", Some(req));
+        }
+        if let Some(j) = self.journal.as_ref().filter(|_| dropped > 0) {
+            let segs: Vec<_> = self
+                .finished
+                .iter()
+                .map(|f| serde_json::json!([f.segment.actor_id, f.segment.segment_id]))
+                .collect();
+            j.write(serde_json::json!({"ev": "dropped", "why": "reconnect", "segs": segs}));
+        }
         if lost + dropped > 0 {
             self.stats.reset += lost;
             self.stats.segments_dropped += dropped;
@@ -281,6 +305,19 @@ impl Labeler {
     /// Segments waiting for labels.
     pub fn waiting(&self) -> usize {
         self.finished.len()
+    }
+
+    /// The (actor, segment) ids of the segments waiting for labels.
+    pub fn waiting_ids(&self) -> Vec<[u64; 2]> {
+        self.finished
+            .iter()
+            .map(|f| [f.segment.actor_id, f.segment.segment_id])
+            .collect()
+    }
+
+    /// Label requests sent and not answered.
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.len()
     }
 
     /// A segment has its last step: it waits for its labels from now.
@@ -312,7 +349,14 @@ impl Labeler {
                 self.stats.timed_out += outstanding as u64;
                 metrics::counter!("descrl_actor_labels_total", "outcome" => "timed_out")
                     .increment(outstanding as u64);
-                self.in_flight.retain(|_, (s, _, _)| *s != id);
+                let journal = &self.journal;
+                self.in_flight.retain(|&req, (s, _, _)| {
+                    let keep = *s != id;
+                    if !keep {
+                        book(journal, "timed_out", Some(req));
+                    }
+                    keep
+                });
             }
             if let Some(s) = self.slots.remove(&id) {
                 f.segment.labels = self.slots_to_wire(s);
@@ -350,14 +394,19 @@ impl Labeler {
     }
 
     fn answer(&mut self, a: LabelResponse) {
+        let req = Some(a.request_id);
         let Some((seg, step, env)) = self.in_flight.remove(&a.request_id) else {
             self.stats.late += 1;
             count("late");
+            book(&self.journal, "late", req);
             return;
         };
         let Some(slots) = self.slots.get_mut(&seg) else {
+            // In flight, but its segment's slots are gone (they go together in
+            // `ready` and `reset`, so this should not happen): booked as its end.
             self.stats.late += 1;
             count("late");
+            book(&self.journal, "orphaned", req);
             return;
         };
         slots.outstanding -= 1;
@@ -365,7 +414,7 @@ impl Labeler {
         let Label { tokens, soft } = match read_label(a, self.vocab, k) {
             Ok(label) => label,
             Err(why) => {
-                self.fail(&why);
+                self.fail(&why, req);
                 return;
             }
         };
@@ -395,11 +444,15 @@ impl Labeler {
         }
         self.stats.labelled += 1;
         count("ok");
+        book(&self.journal, "ok", req);
     }
 
-    fn fail(&mut self, why: &str) {
+    /// A label that failed: the teacher's answer `req` could not be read, or (`None`)
+    /// the window could not be made.
+    fn fail(&mut self, why: &str, req: Option<u64>) {
         self.stats.failed += 1;
         count("failed");
+        book(&self.journal, "failed", req);
         if self.warned < 5 {
             self.warned += 1;
             tracing::warn!(reason = %why, "label failed; the step stays masked");
@@ -415,14 +468,17 @@ impl Labeler {
         vec: &dyn BatchEnv,
     ) -> Result<(), String> {
         self.stats.requested += 1;
+        book(&self.journal, "requested", None);
         if !self.link.connected() {
             self.stats.unavailable += 1;
             count("unavailable");
+            book(&self.journal, "unavailable", None);
             return Ok(());
         }
         if self.in_flight.len() >= self.max_in_flight {
             self.stats.busy += 1;
             count("busy");
+            book(&self.journal, "busy", None);
             return Ok(());
         }
         let mut frames = std::mem::take(&mut self.scratch);
@@ -439,8 +495,9 @@ impl Labeler {
             &frames.actions,
             mode,
         )
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| e.to_string());
         self.scratch = frames;
+        let window = window.inspect_err(|_| book(&self.journal, "failed", None))?;
         let id = self.next_request;
         self.next_request += 1;
         let req = LabelRequest {
@@ -481,7 +538,7 @@ impl Labeler {
                     self.rings[env].copy_into(frames);
                 }
                 if let Err(why) = self.future_into(env, vec, frames, past_too) {
-                    self.fail(&format!("look-ahead: {why}"));
+                    self.fail(&format!("look-ahead: {why}"), None);
                     return None;
                 }
                 Some(if past_too {
@@ -503,14 +560,17 @@ impl Labeler {
                 if let Some(s) = self.slots.get_mut(&seg) {
                     s.outstanding += 1;
                 }
+                book(&self.journal, "sent", Some(id));
             }
             Err(NotSent::Unavailable) => {
                 self.stats.unavailable += 1;
                 count("unavailable");
+                book(&self.journal, "unavailable", None);
             }
             Err(NotSent::Busy) => {
                 self.stats.busy += 1;
                 count("busy");
+                book(&self.journal, "busy", None);
             }
         }
     }

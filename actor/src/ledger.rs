@@ -8,6 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use descrl_proto::v1::{Ack, Segment};
+use descrl_transport::journal::Journal;
 use descrl_transport::{SegmentSender, TransportError};
 
 /// The counts of one actor's life (all its sessions).
@@ -22,22 +23,37 @@ pub struct Ledger {
 
 /// A segment sender that books every send and ack in a shared [`Ledger`]; what is
 /// still in flight when it is dropped (the session ended) is booked as unacked.
+/// With a journal, each send is booked before it is tried (`sent`, or `send_failed`
+/// after), and each ack as it comes (`ack`), by actor and segment id.
 pub struct Counted {
     inner: Box<dyn SegmentSender>,
     ledger: Arc<Mutex<Ledger>>,
     in_flight: u64,
+    journal: Option<Journal>,
 }
 
 impl Counted {
-    pub fn new(inner: Box<dyn SegmentSender>, ledger: Arc<Mutex<Ledger>>) -> Counted {
+    pub fn new(
+        inner: Box<dyn SegmentSender>,
+        ledger: Arc<Mutex<Ledger>>,
+        journal: Option<Journal>,
+    ) -> Counted {
         Counted {
             inner,
             ledger,
             in_flight: 0,
+            journal,
+        }
+    }
+
+    fn note(&self, ev: &str, actor: u64, seg: u64, ok: Option<bool>) {
+        if let Some(j) = &self.journal {
+            j.write(serde_json::json!({"ev": ev, "actor": actor, "seg": seg, "ok": ok}));
         }
     }
 
     fn book(&mut self, ack: &Ack) {
+        self.note("ack", ack.actor_id, ack.segment_id, Some(ack.accepted));
         self.in_flight = self.in_flight.saturating_sub(1);
         let mut l = self.ledger.lock().unwrap_or_else(|p| p.into_inner());
         if ack.accepted {
@@ -50,7 +66,12 @@ impl Counted {
 
 impl SegmentSender for Counted {
     fn send(&mut self, segment: Segment) -> Result<(), TransportError> {
-        self.inner.send(segment)?;
+        let (actor, seg) = (segment.actor_id, segment.segment_id);
+        self.note("sent", actor, seg, None);
+        if let Err(e) = self.inner.send(segment) {
+            self.note("send_failed", actor, seg, None);
+            return Err(e);
+        }
         self.in_flight += 1;
         self.ledger.lock().unwrap_or_else(|p| p.into_inner()).sent += 1;
         metrics::counter!("descrl_actor_segments_sent_total").increment(1);
@@ -124,6 +145,7 @@ mod tests {
                 ..Default::default()
             }),
             ledger.clone(),
+            None,
         );
         for id in 0..5 {
             c.send(Segment {

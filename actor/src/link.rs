@@ -78,6 +78,7 @@ pub fn connect(
     num_envs: u32,
     stop: &Arc<AtomicBool>,
     ledger: &Arc<std::sync::Mutex<crate::ledger::Ledger>>,
+    journal: &Option<descrl_transport::journal::Journal>,
 ) -> anyhow::Result<Link> {
     let reg = register(runtime, cli, num_envs)?;
     let learner_started = unix_s().saturating_sub(health_uptime(runtime, cli)?);
@@ -120,7 +121,11 @@ pub fn connect(
         reg,
         learner_started,
         registered: Instant::now(),
-        sender: Box::new(crate::ledger::Counted::new(sender, ledger.clone())),
+        sender: Box::new(crate::ledger::Counted::new(
+            sender,
+            ledger.clone(),
+            journal.clone(),
+        )),
         weights,
     })
 }

@@ -27,6 +27,7 @@ use descrl_rl::rollout::{Collector, StepHook};
 use descrl_rl::{Agent, RunConfig};
 use descrl_sim::vec_env::{BatchEnv, VecEnv};
 use descrl_simserver::remote::{RemoteEnv, RemoteOptions};
+use descrl_transport::journal::Journal;
 use descrl_transport::{SegmentSender, TransportError};
 use labels::Labeler;
 use link::{connect, health_uptime, unix_s, with_backoff, Fatal, Link};
@@ -72,6 +73,11 @@ struct Cli {
     /// the run config's `env.remote[index % len]`.
     #[arg(long = "sim")]
     sim: Vec<String>,
+    /// Book every segment this actor makes, sends and has acked, and every label
+    /// request, in this JSON-lines file, appended (it outlives a kill; `descrl-soak`
+    /// balances it against the learner's `--journal`).
+    #[arg(long)]
+    journal: Option<std::path::PathBuf>,
     /// Protocol version to announce (for testing the learner's refusal only).
     #[arg(long, default_value_t = PROTOCOL_VERSION, hide = true)]
     protocol_version: u32,
@@ -122,11 +128,22 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     // The first Register gives the run config; envs and network are built once and
     // kept across reconnects.
     let ledger = Arc::new(std::sync::Mutex::new(ledger::Ledger::default()));
-    let Some(mut link) = with_backoff(cli, &stop, || connect(&runtime, cli, 0, &stop, &ledger))?
+    let journal = match &cli.journal {
+        Some(path) => {
+            let j = Journal::open(path)
+                .with_context(|| format!("--journal: {}", path.display()))?;
+            j.write(serde_json::json!({"ev": "start", "pid": std::process::id(), "name": cli.name}));
+            Some(j)
+        }
+        None => None,
+    };
+    let Some(mut link) = with_backoff(cli, &stop, || {
+        connect(&runtime, cli, 0, &stop, &ledger, &journal)
+    })?
     else {
         return Ok(());
     };
-    let mut actor = Actor::build(cli, &runtime, &link)?;
+    let mut actor = Actor::build(cli, &runtime, &link, journal.clone())?;
     let started = Instant::now();
     let probe = || health_uptime(&runtime, cli);
     let control = Control {
@@ -146,7 +163,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                 actor.version = None;
                 let num_envs = actor.collector.num_envs() as u32;
                 match with_backoff(cli, &stop, || {
-                    connect(&runtime, cli, num_envs, &stop, &ledger)
+                    connect(&runtime, cli, num_envs, &stop, &ledger, &journal)
                 })? {
                     Some(l) => link = l,
                     None => break,
@@ -159,6 +176,14 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     drop(link);
     let l = *ledger.lock().unwrap_or_else(|p| p.into_inner());
     actor.report(&cli.name, started, l);
+    if let Some(j) = &journal {
+        // What never got an end: segments waiting for labels, requests in flight.
+        let (waiting, in_flight) = actor
+            .labeler
+            .as_ref()
+            .map_or((Vec::new(), 0), |l| (l.waiting_ids(), l.in_flight()));
+        j.write(serde_json::json!({"ev": "end", "waiting": waiting, "labels_in_flight": in_flight}));
+    }
     Ok(())
 }
 
@@ -179,12 +204,18 @@ struct Actor {
     version: Option<u64>,
     /// The learner's run config (the imitation schedule's β is read from it).
     config: RunConfig,
+    journal: Option<Journal>,
 }
 
 impl Actor {
     /// The envs, the network and (with a description variant) the labeler and its
     /// teacher link, from the run config the learner handed over.
-    fn build(cli: &Cli, runtime: &tokio::runtime::Runtime, link: &Link) -> anyhow::Result<Actor> {
+    fn build(
+        cli: &Cli,
+        runtime: &tokio::runtime::Runtime,
+        link: &Link,
+        journal: Option<Journal>,
+    ) -> anyhow::Result<Actor> {
         let config = RunConfig::from_toml(&link.reg.run_config)
             .map_err(|e| anyhow::Error::new(Fatal(format!("the learner's run config: {e}"))))?;
         tch::set_num_threads(config.actor.torch_threads);
@@ -192,14 +223,18 @@ impl Actor {
         let agent = Agent::for_run(&config, tch::Device::Cpu)?;
         let labeler = match config.descrl.variant {
             Variant::None => None,
-            _ => Some(labeler(
-                cli,
-                runtime,
-                &config,
-                &agent,
-                env.as_ref(),
-                link.reg.actor_id,
-            )?),
+            _ => {
+                let mut l = labeler(
+                    cli,
+                    runtime,
+                    &config,
+                    &agent,
+                    env.as_ref(),
+                    link.reg.actor_id,
+                )?;
+                l.journal = journal.clone();
+                Some(l)
+            }
         };
         let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
         let collector = Collector::from_boxed(env, config.actor.segment_steps, seed, &agent);
@@ -215,6 +250,7 @@ impl Actor {
             labeler,
             version: None,
             config,
+            journal,
         })
     }
 
@@ -315,6 +351,9 @@ impl Actor {
                 segment
             }
         };
+        if let Some(j) = &self.journal {
+            j.write(serde_json::json!({"ev": "made", "actor": actor_id, "seg": segment.segment_id}));
+        }
         metrics::histogram!("descrl_actor_segment_seconds").record(t.elapsed().as_secs_f64());
         metrics::counter!("descrl_instructions_cut_total")
             .absolute(descrl_model::encoder::instruction::instructions_cut());

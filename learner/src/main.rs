@@ -103,6 +103,11 @@ enum Command {
         /// Do not open the shared-memory services (gRPC actors only).
         #[arg(long)]
         no_shm: bool,
+        /// Book every segment's receipt and fate in <run-dir>/journal.jsonl, one line
+        /// each, appended (it outlives a kill; `descrl-soak` balances it against the
+        /// actors' journals).
+        #[arg(long)]
+        journal: bool,
         #[command(flatten)]
         security: descrl_security::SecurityArgs,
     },
@@ -215,6 +220,7 @@ fn main() {
             grpc_addr,
             shm_prefix,
             no_shm,
+            journal,
             security,
         } => descrl_security::Security::from_args(&security)
             .map_err(anyhow::Error::from)
@@ -223,6 +229,7 @@ fn main() {
                     grpc_addr,
                     shm_prefix,
                     use_shm: !no_shm,
+                    journal,
                     security,
                 };
                 serve::train(&run, listen)

@@ -18,6 +18,7 @@ use descrl_rl::segment_spec;
 use descrl_transport::grpc::{self, GrpcLimits, LearnerService, WeightBroadcast};
 use descrl_transport::ingest::SegmentReceiver;
 use descrl_transport::shm::{self, ShmConfig, ShmIngest, ShmWeightPublisher};
+use descrl_transport::journal::Journal;
 use descrl_transport::spec::obs_spec_to_proto;
 use descrl_transport::{
     Ingest, Registry, RegistryLimits, RunInfo, SegmentGate, Via, WeightPublisher, Weights,
@@ -42,6 +43,8 @@ pub struct Listen {
     pub use_shm: bool,
     /// TLS and the run's token on the gRPC service.
     pub security: descrl_security::Security,
+    /// Whether to keep `<run-dir>/journal.jsonl` (`--journal`).
+    pub journal: bool,
 }
 
 /// Serves actors and trains until `run.total_env_steps`, the wall budget, or a signal.
@@ -59,7 +62,21 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
         stop,
         deadline,
     } = run_dir::start(args, &config, "learner")?;
-    let mut server = Server::start(&runtime, &trainer, listen)?;
+    let journal = if listen.journal {
+        let path = run_dir.root.join("journal.jsonl");
+        let j = Journal::open(&path).with_context(|| format!("--journal: {}", path.display()))?;
+        j.write(json!({
+            "ev": "start",
+            "pid": std::process::id(),
+            "update": trainer.counters.updates,
+            "policy_version": trainer.counters.policy_version,
+        }));
+        Some(j)
+    } else {
+        None
+    };
+    let journal_end = journal.clone();
+    let mut server = Server::start(&runtime, &trainer, listen, journal)?;
     eprintln!(
         "descrl-learner: serving gRPC on {}{}; run directory {}",
         server.bound,
@@ -90,12 +107,14 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
             Err(PpoError::Untrainable(why)) => {
                 report::refused_batch(&why, batch.len());
                 server.times.dropped_untrainable += batch.len() as u64;
+                server.book("dropped", json!({"why": "untrainable"}), &batch);
                 batch.clear();
                 continue;
             }
             Err(e) => return Err(e.into()),
         };
         server.times.trained += batch.len() as u64;
+        server.book("trained", json!({"update": trainer.counters.updates}), &batch);
         batch.clear();
         server.publish(&trainer)?;
         let dt = t.elapsed().as_secs_f64();
@@ -104,10 +123,11 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
         progress.update(&trainer, &stats, server.update_line())?;
         schedule.after_update(&trainer, &run_dir, &mut progress)?;
     }
-    let mut leftover = batch.len() as u64;
-    while server.receiver.recv_timeout(Duration::ZERO).is_some() {
-        leftover += 1;
+    while let Some(rec) = server.receiver.recv_timeout(Duration::ZERO) {
+        batch.push(rec.segment);
     }
+    let leftover = batch.len() as u64;
+    server.book("dropped", json!({"why": "shutdown"}), &batch);
     server.times.dropped_shutdown = leftover;
     if leftover > 0 {
         metrics::counter!("descrl_segments_dropped_total", "reason" => "shutdown")
@@ -121,6 +141,9 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
     )?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     server.shutdown(runtime);
+    if let Some(j) = &journal_end {
+        j.write(json!({"ev": "end", "update": trainer.counters.updates}));
+    }
     eprintln!("descrl-learner: run directory {}", run_dir.root.display());
     Ok(())
 }
@@ -156,6 +179,7 @@ struct Server {
     max_lag: u64,
     last_dead_check: Instant,
     times: Times,
+    journal: Option<Journal>,
 }
 
 impl Server {
@@ -165,12 +189,14 @@ impl Server {
         runtime: &tokio::runtime::Runtime,
         trainer: &descrl_rl::Trainer,
         listen: Listen,
+        journal: Option<Journal>,
     ) -> anyhow::Result<Server> {
         let Listen {
             grpc_addr,
             shm_prefix,
             use_shm,
             security,
+            journal: _,
         } = listen;
         let config = &trainer.config;
         let spec = segment_spec(config, &trainer.agent);
@@ -198,6 +224,7 @@ impl Server {
         registry.set_policy_version(trainer.counters.policy_version);
         let gate: Arc<dyn SegmentGate> = registry.clone();
         let (ingest, receiver) = Ingest::new(spec, Some(gate), config.learner.queue_capacity);
+        let ingest = ingest.with_journal(journal.clone());
 
         let mut broadcast = WeightBroadcast::new();
         let weights = current_weights(trainer)?;
@@ -238,6 +265,7 @@ impl Server {
             max_lag: config.learner.max_policy_lag,
             last_dead_check: Instant::now(),
             times: Times::default(),
+            journal,
         })
     }
 
@@ -270,6 +298,11 @@ impl Server {
             let lag = now - rec.segment.policy_version.min(now);
             if lag > self.max_lag {
                 self.times.dropped_stale += 1;
+                self.book(
+                    "dropped",
+                    json!({"why": "stale_in_queue"}),
+                    std::slice::from_ref(&rec.segment),
+                );
                 metrics::counter!("descrl_segments_dropped_total", "reason" => "stale_in_queue")
                     .increment(1);
                 tracing::debug!(
@@ -297,7 +330,35 @@ impl Server {
             .set_policy_version(trainer.counters.policy_version);
         self.updates
             .store(trainer.counters.updates, Ordering::Relaxed);
+        if let Some(j) = &self.journal {
+            let finite = trainer
+                .agent
+                .vs
+                .trainable_variables()
+                .iter()
+                .all(|t| t.isfinite().all().int64_value(&[]) != 0);
+            j.write(json!({
+                "ev": "weights",
+                "version": trainer.counters.policy_version,
+                "finite": finite,
+            }));
+        }
         Ok(())
+    }
+
+    /// Books what became of `segments` in the journal: `{"ev": event, ...fields,
+    /// "segs": [[actor, segment], ...]}`.
+    fn book(&self, event: &str, mut fields: serde_json::Value, segments: &[Segment]) {
+        let Some(j) = &self.journal else { return };
+        if segments.is_empty() {
+            return;
+        }
+        fields["ev"] = json!(event);
+        fields["segs"] = segments
+            .iter()
+            .map(|s| json!([s.actor_id, s.segment_id]))
+            .collect();
+        j.write(fields);
     }
 
     /// The serving figures of an update's `metrics.jsonl` line.

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use descrl_proto::v1::{Ack, AckCode, Segment};
 
+use crate::journal::Journal;
 use crate::spec::SegmentSpec;
 use crate::validate::validate_segment;
 
@@ -86,6 +87,8 @@ pub struct Ingest {
     gate: Option<Arc<dyn SegmentGate>>,
     queue: flume::Sender<Received>,
     stats: Arc<IngestStats>,
+    /// Every receipt's outcome, one line each (`--journal`).
+    journal: Option<Journal>,
 }
 
 /// Where the learner reads accepted segments.
@@ -110,9 +113,16 @@ impl Ingest {
                 gate,
                 queue: tx,
                 stats: stats.clone(),
+                journal: None,
             },
             SegmentReceiver { queue: rx, stats },
         )
+    }
+
+    /// Books every receipt in `journal`: `{"ev":"in","actor","seg","ok","kind"}`.
+    pub fn with_journal(mut self, journal: Option<Journal>) -> Ingest {
+        self.journal = journal;
+        self
     }
 
     /// The spec segments are checked against.
@@ -142,7 +152,7 @@ impl Ingest {
         let (actor_id, segment_id) = (seg.actor_id, seg.segment_id);
         let outcome = match self.check(&seg) {
             Ok(()) => {
-                self.count_in();
+                self.count_in(&seg);
                 let sent = self.queue.send_async(received(seg, via)).await;
                 self.settle(sent.map_err(|_| closed()))
             }
@@ -153,17 +163,32 @@ impl Ingest {
 
     /// Counts a segment accepted before it enters the queue: the learner may take it
     /// out (and count it trained or dropped) before the sender's thread runs again,
-    /// and its ledger must never see more segments out than in.
-    fn count_in(&self) {
+    /// and its ledger must never see more segments out than in. The journal books it
+    /// then too, for the same reason.
+    fn count_in(&self, seg: &Segment) {
         self.stats.accepted.fetch_add(1, Ordering::Relaxed);
+        self.book(seg.actor_id, seg.segment_id, None);
     }
 
-    /// Takes the count back when the queue refused the segment after all.
+    /// Takes the count back when the queue refused the segment after all (the
+    /// journal's later line for it says so: the last line of a segment counts).
     fn settle(&self, sent: Result<(), Rejection>) -> Result<(), Rejection> {
         if sent.is_err() {
             self.stats.accepted.fetch_sub(1, Ordering::Relaxed);
         }
         sent
+    }
+
+    fn book(&self, actor_id: u64, segment_id: u64, refused: Option<&'static str>) {
+        if let Some(j) = &self.journal {
+            j.write(serde_json::json!({
+                "ev": "in",
+                "actor": actor_id,
+                "seg": segment_id,
+                "ok": refused.is_none(),
+                "kind": refused.unwrap_or(""),
+            }));
+        }
     }
 
     /// Checks and queues a segment, blocking while the queue is full (thread side)
@@ -174,7 +199,7 @@ impl Ingest {
         let (actor_id, segment_id) = (seg.actor_id, seg.segment_id);
         let outcome = match self.check(&seg) {
             Ok(()) => {
-                self.count_in();
+                self.count_in(&seg);
                 let mut item = received(seg, via);
                 let sent = loop {
                     match self.queue.send_timeout(item, Duration::from_millis(50)) {
@@ -214,6 +239,7 @@ impl Ingest {
             Err(r) => {
                 metrics::counter!("descrl_segments_rejected_total", "reason" => r.kind)
                     .increment(1);
+                self.book(actor_id, segment_id, Some(r.kind));
                 (r.code, r.reason)
             }
         };

@@ -14,6 +14,8 @@
 //! - [`shm`]: iceoryx2 publish-subscribe with event wake-ups, for actors on the
 //!   learner's host.
 //! - [`weights`]: chunking and checked reassembly of weight blobs.
+//! - [`journal`]: an append-only JSON-lines record of what happened to each segment
+//!   and label request, which outlives a killed process (the chaos soak's ledger).
 //! - [`fixture`]: well-formed example segments (tests, benchmark).
 //!
 //! Not here: what the learner does with segments (PPO), how an actor fills them.
@@ -24,6 +26,7 @@ pub mod fixture;
 pub mod grpc;
 pub mod ingest;
 pub mod interface;
+pub mod journal;
 pub mod label;
 pub mod registry;
 pub mod shm;
