@@ -130,9 +130,11 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     let ledger = Arc::new(std::sync::Mutex::new(ledger::Ledger::default()));
     let journal = match &cli.journal {
         Some(path) => {
-            let j = Journal::open(path)
-                .with_context(|| format!("--journal: {}", path.display()))?;
-            j.write(serde_json::json!({"ev": "start", "pid": std::process::id(), "name": cli.name}));
+            let j =
+                Journal::open(path).with_context(|| format!("--journal: {}", path.display()))?;
+            j.write(
+                serde_json::json!({"ev": "start", "pid": std::process::id(), "name": cli.name}),
+            );
             Some(j)
         }
         None => None,
@@ -182,7 +184,9 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             .labeler
             .as_ref()
             .map_or((Vec::new(), 0), |l| (l.waiting_ids(), l.in_flight()));
-        j.write(serde_json::json!({"ev": "end", "waiting": waiting, "labels_in_flight": in_flight}));
+        j.write(
+            serde_json::json!({"ev": "end", "waiting": waiting, "labels_in_flight": in_flight}),
+        );
     }
     Ok(())
 }
@@ -352,7 +356,9 @@ impl Actor {
             }
         };
         if let Some(j) = &self.journal {
-            j.write(serde_json::json!({"ev": "made", "actor": actor_id, "seg": segment.segment_id}));
+            j.write(
+                serde_json::json!({"ev": "made", "actor": actor_id, "seg": segment.segment_id}),
+            );
         }
         metrics::histogram!("descrl_actor_segment_seconds").record(t.elapsed().as_secs_f64());
         metrics::counter!("descrl_instructions_cut_total")

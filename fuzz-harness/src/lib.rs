@@ -15,10 +15,7 @@
 //! | `config` | TOML text, then override lines | `RunConfig::from_toml_with` and `validate` |
 //! | `label_response` | protobuf bytes | `LabelResponse` decode and the actor's `read_label` |
 //! | `simulator` | selector byte + protobuf bytes | the `Simulator` server's Step/Reset/LookAhead on requests; the actor's `RemoteEnv` readers on Step/LookAhead/Spec answers |
-//!
-//! Over shared memory the same protobuf messages travel (a segment or label request
-//! per sample, the actor id in the user header), so `segment` and `label_request`
-//! cover what an iceoryx2 peer can send too.
+//! | `shm_sample` | selector byte + 8-byte user header + payload | a shared-memory sample as the learner's segment ingest (decode, the header's actor against the segment's, the checked queue) or the teacher's label server reads it |
 //!
 //! `tests/regressions.rs` runs every target on its seeds and on every kept input in
 //! `fuzz/regressions/<target>/` (crashes found and fixed), in `scripts/test`.
@@ -30,6 +27,7 @@ mod config;
 mod label;
 pub mod seeds;
 mod segment;
+mod shm;
 mod simulator;
 mod tensor;
 mod vlm;
@@ -39,6 +37,7 @@ pub use chunks::{weight_chunks, ChunkEdit, ChunkStream};
 pub use config::config;
 pub use label::label_response;
 pub use segment::{receivers, segment, segment_edits, Edit, Receiver, SegmentEdits};
+pub use shm::shm_sample;
 pub use simulator::{sim_table, simulator, SIM_ENVS};
 pub use tensor::tensor;
 pub use vlm::vlm_response;
@@ -55,6 +54,7 @@ pub const TARGETS: &[&str] = &[
     "config",
     "simulator",
     "label_response",
+    "shm_sample",
 ];
 
 /// Runs target `name` on one input, as libFuzzer would hand it over (structured
@@ -78,6 +78,7 @@ pub fn run(name: &str, data: &[u8]) {
         "config" => config(data),
         "simulator" => simulator(data),
         "label_response" => label_response(data),
+        "shm_sample" => shm_sample(data),
         other => panic!("no fuzz target {other}; the targets are {TARGETS:?}"),
     }
 }

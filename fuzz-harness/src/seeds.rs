@@ -263,6 +263,7 @@ pub fn inputs(name: &str) -> Result<Vec<Vec<u8>>> {
         }
         "simulator" => crate::simulator::seeds(),
         "label_response" => crate::label::seeds()?,
+        "shm_sample" => crate::shm::seeds()?,
         "label_request" => label_requests()?
             .iter()
             .map(Message::encode_to_vec)

@@ -54,7 +54,7 @@ pub fn segment(data: &[u8]) {
 }
 
 /// A segment the learner accepts must become a batch; one it refuses must say why.
-fn check_segment(seg: &Segment, receiver: &Receiver) {
+pub(crate) fn check_segment(seg: &Segment, receiver: &Receiver) {
     let _ = payload_bytes(seg);
     match validate_segment(seg, &receiver.spec) {
         Ok(()) => {

@@ -28,9 +28,14 @@ pub fn adgen_window_spec() -> WindowSpec {
 /// A label request on the wire, checked as the teacher checks it; a window it
 /// accepts must pack into the generator's input tensors with the shapes it promised.
 pub fn label_request(data: &[u8]) {
-    let Ok(req) = LabelRequest::decode(data) else {
-        return;
-    };
+    if let Ok(req) = LabelRequest::decode(data) {
+        check_request(&req);
+    }
+}
+
+/// The teacher's check of a decoded request's window, and the packing of one it
+/// accepts.
+pub(crate) fn check_request(req: &LabelRequest) {
     let Some(w) = req.window.as_ref() else {
         return;
     };

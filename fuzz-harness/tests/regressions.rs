@@ -54,3 +54,32 @@ fn kept_crash_inputs_no_longer_crash() {
     }
     eprintln!("{replayed} kept inputs replayed");
 }
+
+#[test]
+fn a_real_segment_over_shared_memory_is_accepted_under_its_actors_header_only() {
+    use descrl_transport::shm::ingest_sample;
+    use prost::Message;
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    for (receiver, seg) in descrl_fuzz_harness::receivers()
+        .iter()
+        .zip(seeds::segments())
+    {
+        let (ingest, queue) = descrl_transport::Ingest::new(receiver.spec.clone(), None, 2);
+        let bytes = bytes::Bytes::from(seg.encode_to_vec());
+        let ack = ingest_sample(seg.actor_id, bytes.clone(), &ingest, &stop);
+        assert!(ack.accepted, "{}: {}", receiver.name, ack.reason);
+        assert!(queue.recv_timeout(std::time::Duration::ZERO).is_some());
+        let ack = ingest_sample(seg.actor_id + 1, bytes, &ingest, &stop);
+        assert!(
+            !ack.accepted && ack.reason.contains("the sender"),
+            "{}",
+            ack.reason
+        );
+        assert_eq!(
+            ack.actor_id,
+            seg.actor_id + 1,
+            "the refusal goes to the header's actor"
+        );
+        assert!(queue.recv_timeout(std::time::Duration::ZERO).is_none());
+    }
+}

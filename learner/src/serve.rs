@@ -17,8 +17,8 @@ use descrl_rl::ppo::PpoError;
 use descrl_rl::segment_spec;
 use descrl_transport::grpc::{self, GrpcLimits, LearnerService, WeightBroadcast};
 use descrl_transport::ingest::SegmentReceiver;
-use descrl_transport::shm::{self, ShmConfig, ShmIngest, ShmWeightPublisher};
 use descrl_transport::journal::Journal;
+use descrl_transport::shm::{self, ShmConfig, ShmIngest, ShmWeightPublisher};
 use descrl_transport::spec::obs_spec_to_proto;
 use descrl_transport::{
     Ingest, Registry, RegistryLimits, RunInfo, SegmentGate, Via, WeightPublisher, Weights,
@@ -114,7 +114,11 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
             Err(e) => return Err(e.into()),
         };
         server.times.trained += batch.len() as u64;
-        server.book("trained", json!({"update": trainer.counters.updates}), &batch);
+        server.book(
+            "trained",
+            json!({"update": trainer.counters.updates}),
+            &batch,
+        );
         batch.clear();
         server.publish(&trainer)?;
         let dt = t.elapsed().as_secs_f64();

@@ -117,7 +117,11 @@ impl Services {
             bail!(
                 "the learner did not listen on {} within 120 s; see {}",
                 self.learner_port,
-                self.learner.lives.last().map_or(PathBuf::new(), |l| l.log.clone()).display()
+                self.learner
+                    .lives
+                    .last()
+                    .map_or(PathBuf::new(), |l| l.log.clone())
+                    .display()
             );
         }
         Ok(())
@@ -151,8 +155,11 @@ fn build(s: &Settings, epoch: Instant) -> anyhow::Result<Services> {
     let journals = s.out.join("journals");
     std::fs::create_dir_all(&logs)?;
     std::fs::create_dir_all(&journals)?;
-    let (learner_port, teacher_port, metrics_port) =
-        (procs::free_port()?, procs::free_port()?, procs::free_port()?);
+    let (learner_port, teacher_port, metrics_port) = (
+        procs::free_port()?,
+        procs::free_port()?,
+        procs::free_port()?,
+    );
     let mut largs: Vec<String> = [
         "train",
         "--config",
@@ -258,34 +265,38 @@ pub fn run(s: &Settings) -> anyhow::Result<Outcome> {
     }
     let mut unexpected = Vec::new();
     let mut last_sample = None;
-    let mut tick = |sv: &mut Services, unexpected: &mut Vec<(String, f64, String)>| -> anyhow::Result<()> {
-        let now = epoch.elapsed().as_secs_f64();
-        if last_sample.is_none_or(|t: f64| now - t >= 10.0) {
-            last_sample = Some(now);
-            for p in sv.all() {
-                p.sample_rss();
-            }
-        }
-        let mut restart = Vec::new();
-        for (i, p) in sv.all().enumerate() {
-            if let Some(how) = p.exited() {
-                eprintln!("descrl-soak: {} {how} at {now:.0} s; starting it again", p.name);
-                unexpected.push((p.name.clone(), now, how));
-                restart.push(i);
-            }
-        }
-        for i in restart {
-            match (i, sv.teacher.is_some()) {
-                (0, _) => sv.start_learner(true)?,
-                (1, true) => sv.start_teacher()?,
-                _ => {
-                    let a = i - 1 - usize::from(sv.teacher.is_some());
-                    sv.actors[a].start(&[])?;
+    let mut tick =
+        |sv: &mut Services, unexpected: &mut Vec<(String, f64, String)>| -> anyhow::Result<()> {
+            let now = epoch.elapsed().as_secs_f64();
+            if last_sample.is_none_or(|t: f64| now - t >= 10.0) {
+                last_sample = Some(now);
+                for p in sv.all() {
+                    p.sample_rss();
                 }
             }
-        }
-        Ok(())
-    };
+            let mut restart = Vec::new();
+            for (i, p) in sv.all().enumerate() {
+                if let Some(how) = p.exited() {
+                    eprintln!(
+                        "descrl-soak: {} {how} at {now:.0} s; starting it again",
+                        p.name
+                    );
+                    unexpected.push((p.name.clone(), now, how));
+                    restart.push(i);
+                }
+            }
+            for i in restart {
+                match (i, sv.teacher.is_some()) {
+                    (0, _) => sv.start_learner(true)?,
+                    (1, true) => sv.start_teacher()?,
+                    _ => {
+                        let a = i - 1 - usize::from(sv.teacher.is_some());
+                        sv.actors[a].start(&[])?;
+                    }
+                }
+            }
+            Ok(())
+        };
     // Let the run get going before the first fault.
     let warm = Instant::now();
     let metrics = s.out.join("run").join("metrics.jsonl");
@@ -329,7 +340,10 @@ pub fn run(s: &Settings) -> anyhow::Result<Outcome> {
     }
     for a in &mut sv.actors {
         if !a.stop(Duration::from_secs(60)) {
-            eprintln!("descrl-soak: {} did not stop within 60 s of SIGTERM", a.name);
+            eprintln!(
+                "descrl-soak: {} did not stop within 60 s of SIGTERM",
+                a.name
+            );
         }
     }
     if !sv.learner.stop(Duration::from_secs(600)) {

@@ -263,15 +263,28 @@ fn read_actor_life(life: &[Value], name: &str, ledger: &mut Ledger) -> ActorLife
             "dropped" => a.dropped.extend(keys(e)),
             "end" => {
                 a.ended = true;
-                a.waiting_at_end.extend(keys(&serde_json::json!({"segs": e["waiting"]})));
+                a.waiting_at_end
+                    .extend(keys(&serde_json::json!({"segs": e["waiting"]})));
             }
             "label" => {
                 let req = e["req"].as_u64();
                 match (e["out"].as_str().unwrap_or(""), req) {
                     ("requested", _) => a.labels_requested += 1,
-                    ("unavailable", None) => *a.labels_unsent.entry("not sent: no teacher link").or_default() += 1,
-                    ("busy", None) => *a.labels_unsent.entry("not sent: too many in flight").or_default() += 1,
-                    ("failed", None) => *a.labels_unsent.entry("not sent: no window (look-ahead failed)").or_default() += 1,
+                    ("unavailable", None) => {
+                        *a.labels_unsent
+                            .entry("not sent: no teacher link")
+                            .or_default() += 1
+                    }
+                    ("busy", None) => {
+                        *a.labels_unsent
+                            .entry("not sent: too many in flight")
+                            .or_default() += 1
+                    }
+                    ("failed", None) => {
+                        *a.labels_unsent
+                            .entry("not sent: no window (look-ahead failed)")
+                            .or_default() += 1
+                    }
                     ("sent", Some(id)) => {
                         if a.labels_sent.insert(id, None).is_some() {
                             ledger.fault(format!("{name}: label request {id} sent twice"));
@@ -289,7 +302,9 @@ fn read_actor_life(life: &[Value], name: &str, ledger: &mut Ledger) -> ActorLife
                             )),
                         }
                     }
-                    (out, _) => ledger.fault(format!("{name}: a label line `{out}` with request {req:?}")),
+                    (out, _) => {
+                        ledger.fault(format!("{name}: a label line `{out}` with request {req:?}"))
+                    }
                 }
             }
             _ => {}
@@ -302,7 +317,9 @@ fn read_actor_life(life: &[Value], name: &str, ledger: &mut Ledger) -> ActorLife
 fn segment_fate(a: &ActorLife, k: Key, book: &LearnerBook) -> Result<String, String> {
     if let Some((life, refused)) = book.receipts.get(&k) {
         if !a.sent.contains(&k) {
-            return Err(format!("segment {k:?} received by the learner but never sent"));
+            return Err(format!(
+                "segment {k:?} received by the learner but never sent"
+            ));
         }
         if let Some(&ok) = a.acks.get(&k) {
             if ok != refused.is_none() {
@@ -317,7 +334,9 @@ fn segment_fate(a: &ActorLife, k: Key, book: &LearnerBook) -> Result<String, Str
         };
     }
     if a.acks.contains_key(&k) {
-        return Err(format!("segment {k:?} acked, but not in the learner's journal"));
+        return Err(format!(
+            "segment {k:?} acked, but not in the learner's journal"
+        ));
     }
     Ok(if a.send_failed.contains(&k) {
         "not delivered: its send failed (the link was down)"
@@ -419,7 +438,9 @@ pub fn balance(learner: &[Value], actors: &[(String, Vec<Value>)]) -> Ledger {
         .copied()
         .collect();
     for k in strangers {
-        ledger.fault(format!("segment {k:?} in the learner's journal, sent by no actor"));
+        ledger.fault(format!(
+            "segment {k:?} in the learner's journal, sent by no actor"
+        ));
     }
     ledger
 }
@@ -508,8 +529,14 @@ mod tests {
         assert_eq!(c("dropped by the learner: in its queue at the end"), 1);
         assert_eq!(c("in flight when its actor was killed"), 1);
         assert_eq!(c("held by the actor when it was killed"), 1);
-        assert_eq!(c("dropped by the actor: waiting for labels at a reconnect"), 1);
-        assert_eq!(c("held by the actor: waiting for labels when it stopped"), 1);
+        assert_eq!(
+            c("dropped by the actor: waiting for labels at a reconnect"),
+            1
+        );
+        assert_eq!(
+            c("held by the actor: waiting for labels when it stopped"),
+            1
+        );
         assert_eq!(l.labels_requested, 3);
         assert_eq!(l.labels["labelled"], 1);
         assert_eq!(l.labels["not sent: too many in flight"], 1);
@@ -533,13 +560,21 @@ mod tests {
         a.insert(a.len() - 1, json!({"ev": "sent", "actor": 2, "seg": 9}));
         let l = balance(&lost, &[("a0".into(), a)]);
         assert!(!l.balances());
-        assert!(l.unaccounted[0].contains("neither trained nor dropped"), "{:?}", l.unaccounted);
+        assert!(
+            l.unaccounted[0].contains("neither trained nor dropped"),
+            "{:?}",
+            l.unaccounted
+        );
 
         // A segment trained twice.
         let mut twice = learner.clone();
         twice.insert(4, json!({"ev": "trained", "update": 2, "segs": [[1, 0]]}));
         let l = balance(&twice, &[("a0".into(), actor.clone())]);
-        assert!(l.unaccounted[0].contains("trained twice"), "{:?}", l.unaccounted);
+        assert!(
+            l.unaccounted[0].contains("trained twice"),
+            "{:?}",
+            l.unaccounted
+        );
         assert!(!l.updates_continuous);
 
         // The actor was told "accepted", the learner's journal says refused.
@@ -552,7 +587,9 @@ mod tests {
         assert!(!l.balances());
         assert_eq!(l.weight_versions_non_finite, 1);
         assert!(
-            l.unaccounted.iter().any(|u| u.contains("ack says accepted = true")),
+            l.unaccounted
+                .iter()
+                .any(|u| u.contains("ack says accepted = true")),
             "{:?}",
             l.unaccounted
         );
@@ -562,13 +599,24 @@ mod tests {
         vanished.insert(2, json!({"ev": "label", "out": "requested", "req": null}));
         let l = balance(&learner, &[("a0".into(), vanished)]);
         assert!(!l.balances());
-        assert!(l.unaccounted[0].contains("label requests"), "{:?}", l.unaccounted);
+        assert!(
+            l.unaccounted[0].contains("label requests"),
+            "{:?}",
+            l.unaccounted
+        );
 
         // A segment the learner got that no actor sent.
         let mut stranger = learner.clone();
-        stranger.insert(1, json!({"ev": "in", "actor": 7, "seg": 0, "ok": false, "kind": "shape"}));
+        stranger.insert(
+            1,
+            json!({"ev": "in", "actor": 7, "seg": 0, "ok": false, "kind": "shape"}),
+        );
         let l = balance(&stranger, &[("a0".into(), actor)]);
-        assert!(l.unaccounted[0].contains("sent by no actor"), "{:?}", l.unaccounted);
+        assert!(
+            l.unaccounted[0].contains("sent by no actor"),
+            "{:?}",
+            l.unaccounted
+        );
     }
 
     #[test]

@@ -159,7 +159,9 @@ fn read_ledger(run_dir: &Path, journals: &Path) -> anyhow::Result<Ledger> {
     for p in driver::actor_journals(journals) {
         let (events, b) = descrl_transport::journal::read(&p)?;
         broken += b;
-        let name = p.file_stem().map_or(String::new(), |s| s.to_string_lossy().into_owned());
+        let name = p
+            .file_stem()
+            .map_or(String::new(), |s| s.to_string_lossy().into_owned());
         actors.push((name, events));
     }
     let mut ledger = ledger::balance(&learner, &actors);
@@ -335,7 +337,11 @@ fn learning(metrics: &Path) -> Option<Learning> {
     };
     Some(Learning {
         lines: rows.len(),
-        env_steps: rows.iter().filter_map(|r| r["env_steps"].as_u64()).max().unwrap_or(0),
+        env_steps: rows
+            .iter()
+            .filter_map(|r| r["env_steps"].as_u64())
+            .max()
+            .unwrap_or(0),
         first: mean(&rows[..n]),
         last: mean(&rows[rows.len() - n..]),
     })

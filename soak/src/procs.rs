@@ -37,7 +37,13 @@ pub struct Proc {
 }
 
 impl Proc {
-    pub fn new(name: &str, program: &Path, args: Vec<String>, log_dir: &Path, epoch: Instant) -> Proc {
+    pub fn new(
+        name: &str,
+        program: &Path,
+        args: Vec<String>,
+        log_dir: &Path,
+        epoch: Instant,
+    ) -> Proc {
         Proc {
             name: name.to_string(),
             program: program.to_path_buf(),

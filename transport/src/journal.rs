@@ -7,7 +7,7 @@
 //! had done before it was killed is in its journal (the kernel has it; no fsync is
 //! needed against a process kill, only against a machine's crash). `descrl-soak` reads
 //! the journals of every actor and the learner and balances them segment by segment
-//! (`docs/ARCHITECTURE.md` §5, "What is counted").
+//! (`docs/ARCHITECTURE.md` §6, "Journals").
 //!
 //! Not here: what the events mean for the ledger (the soak's reader), metrics (the
 //! services' counters stay what Prometheus sees).
@@ -98,7 +98,9 @@ mod tests {
                 let j = j.clone();
                 std::thread::spawn(move || {
                     for i in 0..500 {
-                        j.write(json!({"ev": "sent", "thread": t, "seg": i, "pad": "x".repeat(i % 97)}));
+                        j.write(
+                            json!({"ev": "sent", "thread": t, "seg": i, "pad": "x".repeat(i % 97)}),
+                        );
                     }
                 })
             })
@@ -107,9 +109,7 @@ mod tests {
             h.join().unwrap();
         }
         drop(j);
-        Journal::open(&path)
-            .unwrap()
-            .write(json!({"ev": "start"}));
+        Journal::open(&path).unwrap().write(json!({"ev": "start"}));
         let (events, broken) = read(&path).unwrap();
         assert_eq!(broken, 0);
         assert_eq!(events.len(), 2001);

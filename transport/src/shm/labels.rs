@@ -185,6 +185,18 @@ pub struct Unreadable {
     pub reason: String,
 }
 
+/// One shared-memory label request: `actor_id` from the sample's user header,
+/// `payload` its bytes.
+pub fn read_request(actor_id: u64, payload: &[u8]) -> Result<(u64, LabelRequest), Unreadable> {
+    match LabelRequest::decode(payload) {
+        Ok(r) => Ok((actor_id, r)),
+        Err(e) => Err(Unreadable {
+            actor_id,
+            reason: format!("not a LabelRequest: {e}"),
+        }),
+    }
+}
+
 impl ShmLabelServer {
     pub fn new(cfg: ShmConfig) -> Result<Self, TransportError> {
         let node = open_node("descrl-teacher")?;
@@ -225,14 +237,7 @@ impl ShmLabelServer {
             .receive()
             .map_err(|e| shm_err("receive label request", e))?
         {
-            let actor_id = *sample.user_header();
-            out.push(match LabelRequest::decode(sample.payload()) {
-                Ok(r) => Ok((actor_id, r)),
-                Err(e) => Err(Unreadable {
-                    actor_id,
-                    reason: format!("not a LabelRequest: {e}"),
-                }),
-            });
+            out.push(read_request(*sample.user_header(), sample.payload()));
         }
         Ok(out)
     }

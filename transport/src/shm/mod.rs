@@ -52,8 +52,8 @@ use prost::Message;
 
 use crate::interface::TransportError;
 
-pub use labels::{ShmLabelClient, ShmLabelServer, Unreadable};
-pub use segment_ingest::ShmIngest;
+pub use labels::{read_request, ShmLabelClient, ShmLabelServer, Unreadable};
+pub use segment_ingest::{ingest_sample, ShmIngest};
 pub use segments::ShmSegmentSender;
 pub use weights::{ShmWeightPublisher, ShmWeightSubscriber};
 

@@ -175,21 +175,7 @@ fn run_ingest(
                     copy
                 }
             };
-            let ack = match Segment::decode(bytes.clone()) {
-                Ok(seg) if seg.actor_id != actor => ingest.undecodable(format!(
-                    "segment {}: actor_id: expected {actor} (the sender), got {}",
-                    seg.segment_id, seg.actor_id
-                )),
-                Ok(seg) => ingest.offer_blocking(seg, Via::Shm, stop),
-                Err(e) => ingest.undecodable(format!(
-                    "segment from actor {actor}: cannot decode {} bytes: {e}",
-                    bytes.remaining()
-                )),
-            };
-            let ack = Ack {
-                actor_id: actor,
-                ..ack
-            };
+            let ack = ingest_sample(actor, bytes, ingest, stop);
             if ack.code() == AckCode::Unavailable {
                 return Ok(());
             }
@@ -199,6 +185,27 @@ fn run_ingest(
         }
     }
     Ok(())
+}
+
+/// One shared-memory sample: `actor` from its user header, `bytes` its payload. Decodes
+/// the segment, checks it came from the actor the header names, and offers it to the
+/// ingest; the ack goes to the header's actor (the only address a sample has).
+pub fn ingest_sample(actor: u64, bytes: Bytes, ingest: &Ingest, stop: &AtomicBool) -> Ack {
+    let ack = match Segment::decode(bytes.clone()) {
+        Ok(seg) if seg.actor_id != actor => ingest.undecodable(format!(
+            "segment {}: actor_id: expected {actor} (the sender), got {}",
+            seg.segment_id, seg.actor_id
+        )),
+        Ok(seg) => ingest.offer_blocking(seg, Via::Shm, stop),
+        Err(e) => ingest.undecodable(format!(
+            "segment from actor {actor}: cannot decode {} bytes: {e}",
+            bytes.remaining()
+        )),
+    };
+    Ack {
+        actor_id: actor,
+        ..ack
+    }
 }
 
 fn send_ack(
