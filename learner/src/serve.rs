@@ -127,9 +127,9 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
         progress.update(&trainer, &stats, server.update_line())?;
         schedule.after_update(&trainer, &run_dir, &mut progress)?;
     }
-    while let Some(rec) = server.receiver.recv_timeout(Duration::ZERO) {
-        batch.push(rec.segment);
-    }
+    // Closed before it is emptied: a transport could otherwise slip a segment in (and
+    // ack it) after the last look, and no one would train or count it.
+    batch.extend(server.receiver.close().into_iter().map(|r| r.segment));
     let leftover = batch.len() as u64;
     server.book("dropped", json!({"why": "shutdown"}), &batch);
     server.times.dropped_shutdown = leftover;

@@ -364,7 +364,13 @@ fn book_labels(a: &ActorLife, name: &str, ledger: &mut Ledger) {
     ledger.labels_requested += a.labels_requested;
     ledger.labels_late += a.labels_late;
     let unsent: u64 = a.labels_unsent.values().sum();
-    let booked = unsent + a.labels_sent.len() as u64;
+    let mut booked = unsent + a.labels_sent.len() as u64;
+    // A request and its outcome are two lines of one call: a SIGKILL between them
+    // leaves one request of a killed life with neither.
+    if !a.ended && a.labels_requested == booked + 1 {
+        ledger.label("being made when the actor was killed", 1);
+        booked += 1;
+    }
     if booked != a.labels_requested {
         for _ in 0..booked.abs_diff(a.labels_requested) {
             ledger.fault(format!(
@@ -499,7 +505,9 @@ mod tests {
             json!({"ev": "made", "actor": 1, "seg": 6}),
             json!({"ev": "sent", "actor": 1, "seg": 6}),
             json!({"ev": "made", "actor": 1, "seg": 7}),
-            // killed: request 1 in flight, segment 6 in flight, 7 held
+            json!({"ev": "label", "out": "requested", "req": null}),
+            // killed: request 1 in flight, request 2 being made, segment 6 in flight,
+            // 7 held
             json!({"ev": "start"}),
             json!({"ev": "made", "actor": 2, "seg": 0}),
             json!({"ev": "sent", "actor": 2, "seg": 0}),
@@ -537,7 +545,8 @@ mod tests {
             c("held by the actor: waiting for labels when it stopped"),
             1
         );
-        assert_eq!(l.labels_requested, 3);
+        assert_eq!(l.labels_requested, 4);
+        assert_eq!(l.labels["being made when the actor was killed"], 1);
         assert_eq!(l.labels["labelled"], 1);
         assert_eq!(l.labels["not sent: too many in flight"], 1);
         assert_eq!(l.labels["in flight when the actor was killed"], 1);
@@ -596,7 +605,10 @@ mod tests {
 
         // A label request that vanished: requested, never sent nor refused.
         let mut vanished = actor.clone();
-        vanished.insert(2, json!({"ev": "label", "out": "requested", "req": null}));
+        vanished.insert(
+            vanished.len() - 1,
+            json!({"ev": "label", "out": "requested", "req": null}),
+        );
         let l = balance(&learner, &[("a0".into(), vanished)]);
         assert!(!l.balances());
         assert!(

@@ -8,7 +8,7 @@
 //! stops reading, and the actors' sends wait in turn. The learner reads accepted
 //! segments from the [`SegmentReceiver`]. Every segment gets an [`Ack`].
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -80,6 +80,34 @@ impl IngestStats {
     }
 }
 
+/// Whether the queue still takes segments, and how many offers are on their way in
+/// (see [`SegmentReceiver::close`]).
+#[derive(Debug, Default)]
+struct Door {
+    closed: AtomicBool,
+    offering: AtomicUsize,
+}
+
+/// An offer on its way in, from before the door's check until its segment is queued
+/// or refused.
+struct Entering<'a>(&'a Door);
+
+impl Door {
+    /// `None` once the door is closed: the offer is refused. The count goes up before
+    /// the check, so [`SegmentReceiver::close`] sees every offer that passed it.
+    fn enter(&self) -> Option<Entering<'_>> {
+        self.offering.fetch_add(1, Ordering::SeqCst);
+        let e = Entering(self);
+        (!self.closed.load(Ordering::SeqCst)).then_some(e)
+    }
+}
+
+impl Drop for Entering<'_> {
+    fn drop(&mut self) {
+        self.0.offering.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
 /// The checking front of the ingest queue. Cheap to clone; one per transport.
 #[derive(Clone)]
 pub struct Ingest {
@@ -87,6 +115,7 @@ pub struct Ingest {
     gate: Option<Arc<dyn SegmentGate>>,
     queue: flume::Sender<Received>,
     stats: Arc<IngestStats>,
+    door: Arc<Door>,
     /// Every receipt's outcome, one line each (`--journal`).
     journal: Option<Journal>,
 }
@@ -95,6 +124,7 @@ pub struct Ingest {
 pub struct SegmentReceiver {
     queue: flume::Receiver<Received>,
     stats: Arc<IngestStats>,
+    door: Arc<Door>,
 }
 
 impl Ingest {
@@ -107,15 +137,21 @@ impl Ingest {
     ) -> (Ingest, SegmentReceiver) {
         let (tx, rx) = flume::bounded(capacity.max(1));
         let stats = Arc::new(IngestStats::default());
+        let door = Arc::new(Door::default());
         (
             Ingest {
                 spec: Arc::new(spec),
                 gate,
                 queue: tx,
                 stats: stats.clone(),
+                door: door.clone(),
                 journal: None,
             },
-            SegmentReceiver { queue: rx, stats },
+            SegmentReceiver {
+                queue: rx,
+                stats,
+                door,
+            },
         )
     }
 
@@ -150,6 +186,9 @@ impl Ingest {
     /// Checks and queues a segment, waiting while the queue is full (async side).
     pub async fn offer(&self, seg: Segment, via: Via) -> Ack {
         let (actor_id, segment_id) = (seg.actor_id, seg.segment_id);
+        let Some(_entering) = self.door.enter() else {
+            return self.ack(actor_id, segment_id, Err(closed()));
+        };
         let outcome = match self.check(&seg) {
             Ok(()) => {
                 self.count_in(&seg);
@@ -197,6 +236,9 @@ impl Ingest {
     /// of waiting for a reader that never comes.
     pub fn offer_blocking(&self, seg: Segment, via: Via, stop: &AtomicBool) -> Ack {
         let (actor_id, segment_id) = (seg.actor_id, seg.segment_id);
+        let Some(_entering) = self.door.enter() else {
+            return self.ack(actor_id, segment_id, Err(closed()));
+        };
         let outcome = match self.check(&seg) {
             Ok(()) => {
                 self.count_in(&seg);
@@ -294,6 +336,22 @@ impl SegmentReceiver {
         self.queue.recv_async().await.ok()
     }
 
+    /// Closes the door and takes out everything that got in: from here on every offer
+    /// is refused ("closed", `Unavailable`), and the offers already past the door are
+    /// waited for. What comes back is every accepted segment no one has taken, so a
+    /// learner that stops can book each one (nothing is accepted after it looked).
+    pub fn close(&self) -> Vec<Received> {
+        self.door.closed.store(true, Ordering::SeqCst);
+        let mut out = Vec::new();
+        loop {
+            out.extend(self.queue.try_iter());
+            if self.door.offering.load(Ordering::SeqCst) == 0 && self.queue.is_empty() {
+                return out;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
     /// Segments waiting in the queue (a metric: queue depth).
     pub fn len(&self) -> usize {
         self.queue.len()
@@ -345,6 +403,45 @@ mod tests {
         let ack = blocked.join().unwrap();
         assert!(!ack.accepted);
         assert_eq!(ack.code(), AckCode::Unavailable);
+    }
+
+    /// Found by the chaos soak: the learner emptied the queue at its end while the
+    /// transports still ran, and a segment offered in between was accepted, acked and
+    /// then neither trained nor counted. Closing takes everything in, waits for an offer
+    /// already past the door (here one blocked on a full queue), and refuses the rest.
+    #[test]
+    fn close_takes_every_accepted_segment_and_refuses_all_after_it() {
+        let spec = spec_of_size(2048, 2, 1);
+        let (ingest, rx) = Ingest::new(spec.clone(), None, 1);
+        let no_stop = Arc::new(AtomicBool::new(false));
+        let seg = |id| segment_for(&spec, 1, id).unwrap();
+        assert!(ingest.offer_blocking(seg(0), Via::Shm, &no_stop).accepted);
+        let (i, s, second) = (ingest.clone(), no_stop.clone(), seg(1));
+        let waiting = std::thread::spawn(move || i.offer_blocking(second, Via::Shm, &s));
+        std::thread::sleep(Duration::from_millis(100));
+        assert!(
+            !waiting.is_finished(),
+            "the queue is full: the second offer waits"
+        );
+        let drained: Vec<u64> = rx.close().iter().map(|r| r.segment.segment_id).collect();
+        assert!(waiting.join().unwrap().accepted);
+        assert_eq!(drained, [0, 1], "both accepted segments come out");
+        for via in [Via::Shm, Via::Grpc] {
+            let ack = ingest.offer_blocking(seg(2), via, &no_stop);
+            assert!(!ack.accepted);
+            assert_eq!(ack.code(), AckCode::Unavailable);
+        }
+        let late = block_on(ingest.offer(seg(3), Via::Grpc));
+        assert_eq!(late.code(), AckCode::Unavailable);
+        assert!(rx.recv_timeout(Duration::ZERO).is_none());
+        assert_eq!(rx.stats().accepted.load(Ordering::Relaxed), 2);
+    }
+
+    fn block_on<F: std::future::Future>(f: F) -> F::Output {
+        tokio::runtime::Builder::new_current_thread()
+            .build()
+            .unwrap()
+            .block_on(f)
     }
 
     #[test]
