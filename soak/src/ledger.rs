@@ -385,7 +385,7 @@ fn book_labels(a: &ActorLife, name: &str, ledger: &mut Ledger) {
     for end in a.labels_sent.values() {
         let what = match end.as_deref() {
             Some("ok") => "labelled",
-            Some("failed") => "failed: the teacher's answer could not be read",
+            Some("failed") => "failed: the teacher answered an error (e.g. its deadline passed) or an unreadable label",
             Some("timed_out") => "timed out: its segment shipped without it",
             Some("reset") => "forgotten at a reconnect to the learner",
             Some("orphaned") => "answered after its segment was gone",

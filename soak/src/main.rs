@@ -120,7 +120,7 @@ fn real_main(cli: &Cli) -> anyhow::Result<bool> {
     let ledger = read_ledger(&outcome.run_dir, &outcome.journals)?;
     let learning = learning(&outcome.run_dir.join("metrics.jsonl"));
     let mut md = format!(
-        "# Chaos soak: {} for {:.0} min (seed {}), {} actors over shared memory + {} over gRPC{}\n\n",
+        "# Chaos soak: {} for {:.0} min (seed {}); actors: {} over shared memory, {} over gRPC{}\n\n",
         cli.config.display(),
         cli.minutes,
         cli.seed,
