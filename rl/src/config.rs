@@ -588,6 +588,7 @@ impl RunConfig {
         for arg in overrides {
             apply_override(&mut value, arg)?;
         }
+        check_depth(&value, "", 0)?;
         let config: RunConfig = toml::Value::Table(value)
             .try_into()
             .map_err(|e: toml::de::Error| field_error(&e.to_string()))?;
@@ -1128,6 +1129,42 @@ fn merge(base: &mut toml::Table, over: &toml::Table) {
     }
 }
 
+/// How deep tables may nest in a run config: the deepest real key is 4 deep
+/// (`model.preset_overrides.memory.memory_size`); the TOML reader refuses a config
+/// nested about 80 deep, so a deeper one (from `--set` keys or `model.preset_overrides`)
+/// would be accepted here, then refused by every actor reading the learner's copy.
+const MAX_DEPTH: usize = 16;
+
+/// Refuses tables nested deeper than [`MAX_DEPTH`], naming the first key too deep.
+fn check_depth(table: &toml::Table, path: &str, depth: usize) -> Result<(), ConfigError> {
+    for (k, v) in table {
+        let key = if path.is_empty() {
+            k.clone()
+        } else {
+            format!("{path}.{k}")
+        };
+        if depth + 1 > MAX_DEPTH {
+            return Err(bad(
+                &key.chars().take(200).collect::<String>(),
+                "(a table)",
+                &format!("tables nest at most {MAX_DEPTH} deep in a run config"),
+            ));
+        }
+        match v {
+            toml::Value::Table(t) => check_depth(t, &key, depth + 1)?,
+            toml::Value::Array(items) => {
+                for item in items {
+                    if let toml::Value::Table(t) = item {
+                        check_depth(t, &key, depth + 1)?;
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// Sets `a.b.c = value` in a TOML table, creating tables on the way.
 fn apply_override(root: &mut toml::Table, arg: &str) -> Result<(), ConfigError> {
     let err = |reason: &str| ConfigError::Override {
@@ -1169,6 +1206,26 @@ mod tests {
         c.validate().unwrap();
         let back = RunConfig::from_toml(&c.to_toml()).unwrap();
         assert_eq!(back, c);
+    }
+
+    /// Found by the `config` fuzz target: a `--set` key 100 tables deep was accepted,
+    /// and the config's own TOML (what the learner hands its actors) did not read back.
+    #[test]
+    fn a_config_nested_too_deep_is_refused_by_name_and_a_real_depth_is_not() {
+        let deep = format!("model.preset_overrides.{}x=1", "m.".repeat(100));
+        let e = RunConfig::from_toml_with("", &[deep])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("model.preset_overrides.m.m") && e.contains("at most 16 deep"),
+            "{e}"
+        );
+        let ok = RunConfig::from_toml_with(
+            "[model]\nkind = \"policy\"\n[env]\ntask = \"savnav\"\n",
+            &["model.preset_overrides.memory.memory_size=4".into()],
+        )
+        .unwrap();
+        assert!(RunConfig::from_toml(&ok.to_toml()).is_ok());
     }
 
     #[test]
