@@ -65,10 +65,6 @@ impl LabelStats {
     }
 }
 
-fn count(outcome: &'static str) {
-    metrics::counter!("descrl_actor_labels_total", "outcome" => outcome).increment(1);
-}
-
 /// Books a label request's step in the journal: `requested`, then `sent` (with its
 /// request id) or why not (`unavailable`, `busy`, `failed`), then for a sent one its
 /// end (`ok`, `failed`, `timed_out`, `reset`; `late` for an answer after its end).
@@ -266,6 +262,13 @@ impl Labeler {
         })
     }
 
+    /// One label outcome: counted (`descrl_actor_labels_total{outcome}`) and booked in
+    /// the journal under the same name, for request `req` where it has one.
+    fn count(&self, outcome: &'static str, req: Option<u64>) {
+        metrics::counter!("descrl_actor_labels_total", "outcome" => outcome).increment(1);
+        book(&self.journal, outcome, req);
+    }
+
     /// A new session with the learner: segments not shipped are dropped (their actor
     /// id is gone), windows start afresh.
     pub fn reset(&mut self, actor_id: u64) {
@@ -397,15 +400,14 @@ impl Labeler {
         let req = Some(a.request_id);
         let Some((seg, step, env)) = self.in_flight.remove(&a.request_id) else {
             self.stats.late += 1;
-            count("late");
-            book(&self.journal, "late", req);
+            self.count("late", req);
             return;
         };
         let Some(slots) = self.slots.get_mut(&seg) else {
             // In flight, but its segment's slots are gone (they go together in
             // `ready` and `reset`, so this should not happen): booked as its end.
             self.stats.late += 1;
-            count("late");
+            metrics::counter!("descrl_actor_labels_total", "outcome" => "late").increment(1);
             book(&self.journal, "orphaned", req);
             return;
         };
@@ -443,16 +445,14 @@ impl Labeler {
             }
         }
         self.stats.labelled += 1;
-        count("ok");
-        book(&self.journal, "ok", req);
+        self.count("ok", req);
     }
 
     /// A label that failed: the teacher's answer `req` could not be read, or (`None`)
     /// the window could not be made.
     fn fail(&mut self, why: &str, req: Option<u64>) {
         self.stats.failed += 1;
-        count("failed");
-        book(&self.journal, "failed", req);
+        self.count("failed", req);
         if self.warned < 5 {
             self.warned += 1;
             tracing::warn!(reason = %why, "label failed; the step stays masked");
@@ -471,14 +471,12 @@ impl Labeler {
         book(&self.journal, "requested", None);
         if !self.link.connected() {
             self.stats.unavailable += 1;
-            count("unavailable");
-            book(&self.journal, "unavailable", None);
+            self.count("unavailable", None);
             return Ok(());
         }
         if self.in_flight.len() >= self.max_in_flight {
             self.stats.busy += 1;
-            count("busy");
-            book(&self.journal, "busy", None);
+            self.count("busy", None);
             return Ok(());
         }
         let mut frames = std::mem::take(&mut self.scratch);
@@ -564,13 +562,11 @@ impl Labeler {
             }
             Err(NotSent::Unavailable) => {
                 self.stats.unavailable += 1;
-                count("unavailable");
-                book(&self.journal, "unavailable", None);
+                self.count("unavailable", None);
             }
             Err(NotSent::Busy) => {
                 self.stats.busy += 1;
-                count("busy");
-                book(&self.journal, "busy", None);
+                self.count("busy", None);
             }
         }
     }

@@ -340,7 +340,7 @@ impl Server {
                 .vs
                 .trainable_variables()
                 .iter()
-                .all(|t| t.isfinite().all().int64_value(&[]) != 0);
+                .all(descrl_rl::ppo::batch::all_finite);
             j.write(json!({
                 "ev": "weights",
                 "version": trainer.counters.policy_version,

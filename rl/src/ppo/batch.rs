@@ -290,7 +290,7 @@ fn start_state(seg: &Segment, device: Device) -> Result<Option<Tensor>> {
 }
 
 /// Whether every element of `t` is finite.
-pub(super) fn all_finite(t: &Tensor) -> bool {
+pub fn all_finite(t: &Tensor) -> bool {
     t.isfinite().all().int64_value(&[]) != 0
 }
 
