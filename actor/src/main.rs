@@ -78,6 +78,17 @@ struct Cli {
     /// balances it against the learner's `--journal`).
     #[arg(long)]
     journal: Option<std::path::PathBuf>,
+    /// Measure instead of joining a run: collect this many segments (after one to
+    /// warm up) with a fresh network of `--config`, without a learner, and print the
+    /// env steps/s as one JSON line (e.g. to compare `--set actor.overlap_steps=false`).
+    #[arg(long, value_name = "SEGMENTS", requires = "config")]
+    bench: Option<u32>,
+    /// The run config of `--bench`.
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
+    /// Overrides of `--bench`'s config, TOML: --set actor.num_envs=4 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
     /// Protocol version to announce (for testing the learner's refusal only).
     #[arg(long, default_value_t = PROTOCOL_VERSION, hide = true)]
     protocol_version: u32,
@@ -120,6 +131,9 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             .add_global_label("actor", cli.name.clone())
             .install()
             .with_context(|| format!("cannot serve metrics on {addr}"))?;
+    }
+    if let Some(segments) = cli.bench {
+        return bench(cli, segments);
     }
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -191,6 +205,42 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--bench`: the collection's env steps/s with this config's envs and network.
+fn bench(cli: &Cli, segments: u32) -> anyhow::Result<()> {
+    let path = cli.config.as_ref().context("--bench needs --config")?;
+    let config =
+        RunConfig::load(path, &cli.sets).with_context(|| format!("config {}", path.display()))?;
+    tch::set_num_threads(config.actor.torch_threads);
+    tch::manual_seed(config.run.seed as i64);
+    let agent = Agent::for_run(&config, tch::Device::Cpu)?;
+    let env = envs(cli, &config, config.actor.num_envs)?;
+    let groups = env.step_groups().len();
+    let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
+    let mut collector = Collector::from_boxed(env, config.actor.segment_steps, seed, &agent);
+    collector.set_overlap(config.actor.overlap_steps);
+    collector.collect(&agent, 0, 0)?;
+    let t = Instant::now();
+    for _ in 0..segments {
+        collector.collect(&agent, 0, 0)?;
+    }
+    let wall = t.elapsed().as_secs_f64();
+    let steps =
+        u64::from(segments) * u64::from(config.actor.segment_steps) * collector.num_envs() as u64;
+    println!(
+        "{}",
+        serde_json::json!({
+            "segments": segments,
+            "num_envs": collector.num_envs(),
+            "step_groups": groups,
+            "overlap": collector.overlaps(),
+            "env_steps": steps,
+            "wall_s": wall,
+            "env_steps_per_s": steps as f64 / wall.max(1e-9),
+        })
+    );
+    Ok(())
+}
+
 /// How a session is steered from outside.
 struct Control<'a> {
     stop: &'a AtomicBool,
@@ -241,7 +291,16 @@ impl Actor {
             }
         };
         let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
-        let collector = Collector::from_boxed(env, config.actor.segment_steps, seed, &agent);
+        let mut collector = Collector::from_boxed(env, config.actor.segment_steps, seed, &agent);
+        collector.set_overlap(config.actor.overlap_steps);
+        if collector.overlaps() {
+            let why = if labeler.is_some() {
+                "off: descriptions need every env at the same step"
+            } else {
+                "on: one server steps while the policy chooses the next one's actions"
+            };
+            tracing::info!("overlapping the servers' steps with inference: {why}");
+        }
         tracing::info!(
             actor_id = link.reg.actor_id,
             num_envs = link.reg.num_envs,
@@ -445,10 +504,24 @@ fn envs(cli: &Cli, config: &RunConfig, num_envs: usize) -> anyhow::Result<Box<dy
                     "env.backend = \"remote\" needs servers: list them in env.remote or pass --sim host:port".into(),
                 ));
             } else {
-                let r = &config.env.remote;
-                vec![r[cli.index as usize % r.len()].clone()]
+                let (r, k) = (&config.env.remote, config.env.servers_per_actor);
+                (0..k)
+                    .map(|j| r[(cli.index as usize * k + j) % r.len()].clone())
+                    .collect()
             };
+            if let Some(a) = addrs
+                .iter()
+                .enumerate()
+                .find_map(|(i, a)| addrs[..i].contains(a).then_some(a))
+            {
+                return Err(fatal(format!(
+                    "this actor would step the Simulator server {a} twice (servers {addrs:?}): list more servers in env.remote or lower env.servers_per_actor"
+                )));
+            }
             let mut options = RemoteOptions::new(config.env.task);
+            if config.env.task == descrl_sim::task::TaskKind::External {
+                options.task_name = config.env.external.name.clone();
+            }
             options.security = cli.creds.security.clone();
             options.seed = Some(descrl_sim::rng::mix_seed(config.run.seed, 1000 + cli.index));
             tracing::info!(servers = ?addrs, "connecting to the Simulator servers");

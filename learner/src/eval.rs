@@ -315,8 +315,11 @@ pub fn command(args: &EvalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("the config inside {}", l.dir.display()))?,
         (None, None) => anyhow::bail!("--random needs --config"),
     };
-    if config.env.task == descrl_sim::task::TaskKind::CartPole {
-        anyhow::bail!("eval scores navigation tasks; CartPole has no episode sets");
+    if !config.env.task.is_navigation() {
+        anyhow::bail!(
+            "eval scores the embedded navigation tasks; {} has no episode sets",
+            config.env.task
+        );
     }
     let evaluator = Evaluator::new(&config)?;
     std::fs::create_dir_all(&args.out)

@@ -1,7 +1,10 @@
 //! `descrl-learner plot`: learning curves as a PNG. One panel per evaluation metric
 //! (val SR and SPL by default) against env steps, one line per run read from its
 //! `metrics.jsonl`, and flat dashed lines for baselines scored by `descrl-learner
-//! eval` (e.g. the Random baseline).
+//! eval` (e.g. the Random baseline). `return` is the training episodes' mean return
+//! (the last 20 episodes, every update once 20 have ended), for tasks without
+//! episode sets (CartPole, an external simulator); its baselines are JSON lines with
+//! `"split": "train"` and a `return`.
 
 use std::path::{Path, PathBuf};
 
@@ -21,7 +24,8 @@ pub struct PlotArgs {
     /// The evaluation split to draw.
     #[arg(long, default_value = "val")]
     pub split: String,
-    /// Metrics, one panel each (keys of the evaluation: sr, spl, sna, dtg, sws).
+    /// Metrics, one panel each (keys of the evaluation: sr, spl, sna, dtg, sws; or
+    /// return, the training episodes' mean return, with `--split train`).
     #[arg(long, value_delimiter = ',', default_value = "sr,spl")]
     pub metrics: Vec<String>,
     /// Title above the panels.
@@ -32,13 +36,18 @@ pub struct PlotArgs {
     pub out: PathBuf,
 }
 
-const METRICS: [(&str, &str, bool); 5] = [
+/// (key, panel name, on a 0–1 scale).
+const METRICS: [(&str, &str, bool); 6] = [
     ("sr", "success rate (SR)", true),
     ("spl", "SPL", true),
     ("sna", "SNA", true),
     ("dtg", "distance to goal (m)", false),
     ("sws", "SWS", true),
+    ("return", "mean return (last 20 episodes)", false),
 ];
+
+/// The training metric (a top-level key of every update's line) behind `return`.
+const TRAIN_RETURN: &str = "mean_return_20";
 
 /// The mean of several runs' curves, evaluation by evaluation (as far as the shortest
 /// goes; the runs evaluate at the same update counts).
@@ -79,19 +88,24 @@ pub(crate) fn read_curve(
     for (n, line) in text.lines().enumerate() {
         let v: serde_json::Value = serde_json::from_str(line)
             .with_context(|| format!("{} line {}: not JSON", path.display(), n + 1))?;
-        let Some(ev) = v.get("eval").and_then(|e| e.get(split)) else {
-            continue;
-        };
         let steps = v["env_steps"].as_f64().unwrap_or(0.0);
+        let ev = v.get("eval").and_then(|e| e.get(split));
         for (k, m) in metrics.iter().enumerate() {
-            if let Some(y) = ev.get(m).and_then(|y| y.as_f64()) {
+            let y = if m == "return" {
+                // A mean over fewer than its 20 episodes is one lucky episode.
+                let episodes = v["episodes"].as_u64().unwrap_or(0);
+                v.get(TRAIN_RETURN).filter(|_| episodes >= 20)
+            } else {
+                ev.and_then(|ev| ev.get(m))
+            };
+            if let Some(y) = y.and_then(|y| y.as_f64()) {
                 points[k].push([steps, y]);
             }
         }
     }
     if points.iter().all(|p| p.is_empty()) {
         bail!(
-            "{}: no `{split}` evaluation lines (is eval.every > 0, and {split} in eval.splits?)",
+            "{}: no `{split}` evaluation lines nor training returns (is eval.every > 0, and {split} in eval.splits?)",
             path.display()
         );
     }
@@ -122,7 +136,7 @@ fn read_baseline(file: &Path, split: &str, metrics: &[String]) -> anyhow::Result
 pub fn command(args: &PlotArgs) -> anyhow::Result<()> {
     for m in &args.metrics {
         if !METRICS.iter().any(|(k, _, _)| k == m) {
-            bail!("--metrics: unknown `{m}`; allowed: sr, spl, sna, dtg, sws");
+            bail!("--metrics: unknown `{m}`; allowed: sr, spl, sna, dtg, sws, return");
         }
     }
     let mut curves = Vec::new();
@@ -159,6 +173,18 @@ pub(crate) fn write(
                 .expect("checked");
             let y_max = if unit {
                 1.0
+            } else if metric == "return" {
+                // Returns may be of any scale (CartPole 500, MiniWorld ≤ 1): fit them.
+                let top = runs
+                    .iter()
+                    .flat_map(|c| c.points[k].iter().map(|p| p[1]))
+                    .chain(baselines.iter().map(|b| b.values[k]))
+                    .fold(f64::MIN, f64::max);
+                if top > 0.0 {
+                    top * 1.1
+                } else {
+                    1.0
+                }
             } else {
                 let top = runs
                     .iter()
@@ -167,8 +193,13 @@ pub(crate) fn write(
                     .fold(1.0f64, f64::max);
                 (top * 1.1).ceil()
             };
+            let what = if metric == "return" {
+                "training"
+            } else {
+                args.split.as_str()
+            };
             Panel {
-                title: format!("{} {name}", args.split),
+                title: format!("{what} {name}"),
                 y_max,
             }
         })
@@ -182,4 +213,29 @@ pub(crate) fn write(
     let img = descrl_viz::curves::draw(&figure)?;
     descrl_viz::canvas::save_png(&img, &args.out)
         .with_context(|| format!("cannot write {}", args.out.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn curves_read_training_returns_once_20_episodes_ended_and_evaluations_by_split() {
+        let dir = std::env::temp_dir().join(format!("descrl-plot-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let lines = [
+            r#"{"env_steps": 100, "episodes": 3, "mean_return_20": 0.9}"#,
+            r#"{"env_steps": 200, "episodes": 20, "mean_return_20": 0.2}"#,
+            r#"{"env_steps": 300, "episodes": 41, "mean_return_20": 0.5, "eval": {"val": {"sr": 0.4}}}"#,
+        ];
+        std::fs::write(dir.join("metrics.jsonl"), lines.join("\n")).unwrap();
+        let metrics = ["return".to_string(), "sr".to_string()];
+        let run = read_curve("r".into(), &dir, "val", &metrics).unwrap();
+        assert_eq!(run.points[0], [[200.0, 0.2], [300.0, 0.5]]);
+        assert_eq!(run.points[1], [[300.0, 0.4]]);
+        // A split no line has, and no returns asked for: nothing to draw, said so.
+        let e = read_curve("r".into(), &dir, "test", &["sr".to_string()]).unwrap_err();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(e.to_string().contains("no `test` evaluation lines"), "{e}");
+    }
 }

@@ -166,10 +166,10 @@ impl Progress {
             .is_none_or(|p| p.elapsed().as_secs_f64() >= self.every_s);
         if due {
             self.last_print = Some(Instant::now());
-            let cartpole = trainer.config.env.task == descrl_sim::task::TaskKind::CartPole;
+            let no_success = !trainer.config.env.task.is_navigation();
             eprintln!(
                 "{}",
-                terminal_line(trainer, self.episodes, stats, &now, cartpole)
+                terminal_line(trainer, self.episodes, stats, &now, no_success)
             );
         }
         Ok(())
@@ -331,7 +331,7 @@ fn terminal_line(
     episodes: u64,
     stats: &UpdateStats,
     now: &Figures,
-    cartpole: bool,
+    no_success: bool,
 ) -> String {
     let c = trainer.counters;
     let mut msg = format!(
@@ -341,7 +341,7 @@ fn terminal_line(
     if let Some(r) = now.mean_return {
         msg += &format!("  return(20) {r:>7.2}");
     }
-    if let Some(s) = now.success.filter(|_| !cartpole) {
+    if let Some(s) = now.success.filter(|_| !no_success) {
         msg += &format!("  SR(20) {s:.2}");
     }
     if let Some(l) = now.episode_length {

@@ -317,7 +317,7 @@ class Policy:
             return self._mlp("actor", x), self._mlp("critic", x)[:, 0]
         flat = {k: np.asarray(v).reshape((t * b,) + np.shape(v)[2:]) for k, v in obs.items()}
         if self.memory == "gru":
-            return self._gru_forward(flat, state, nd, t, b)
+            return self._gru_forward(flat, state, nd, t, b)[:2]
         if self.memory_size > 1:
             return self._smt_segment(flat, state, nd, t, b)
         entries = self._entries(flat)
@@ -331,6 +331,28 @@ class Policy:
     ) -> np.ndarray:
         """Action probabilities `[T·B, A]`: the softmax of `forward`'s logits."""
         return softmax(self.forward(obs, state, not_done)[0])
+
+    def step(
+        self,
+        obs: Mapping[str, np.ndarray],
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """One step of B envs, for acting in an env: `obs` fields `[B, ...]`, `state`
+        the previous step's (`[L, B, H]`; None: zeros), `episode_start [B]` true where
+        an episode begins (its state is cleared). Returns the action probabilities
+        `[B, A]` and the state to pass next time. MLP and GRU policies (an SMT policy
+        acts from its window of past steps: `forward`)."""
+        batch = {k: np.asarray(v)[None] for k, v in obs.items()}
+        t, b = _leading(batch)
+        nd = np.ones((t, b)) if episode_start is None else 1.0 - np.asarray(episode_start, dtype=np.float64)[None]
+        if self.kind == "mlp":
+            return self.probs(batch), None
+        if self.memory != "gru":
+            raise ValueError(f"step() runs MLP and GRU policies; this one's memory is {self.memory!r}: use forward() over its window")
+        flat = {k: v.reshape((b,) + v.shape[2:]) for k, v in batch.items()}
+        logits, _, h = self._gru_forward(flat, state, nd, t, b)
+        return softmax(logits), h
 
     def _field(self, obs: Mapping[str, np.ndarray], name: str) -> np.ndarray:
         if name not in obs:
@@ -443,7 +465,8 @@ class Policy:
             h = np.stack(new, 0)
             outs.append(x)
         q = np.stack(outs, 0).reshape(t * b, hidden)
-        return self._heads(q, q[:, None, :], np.ones((t * b, 1), dtype=bool))
+        logits, values = self._heads(q, q[:, None, :], np.ones((t * b, 1), dtype=bool))
+        return logits, values, h
 
     def _entries(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Memory entries `[N, E]`: step features, pose (zeros without the field), 1."""

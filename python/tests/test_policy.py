@@ -111,6 +111,13 @@ def test_numpy_policy_gives_the_rust_policys_probabilities_and_values(probed):
     # cached SMT entries, that matter.
     if name.startswith("gru"):
         assert np.abs(state).max() > 0
+    # Acting one step at a time (`step`, the state carried, cleared at episode starts)
+    # gives the same probabilities as the segment at once.
+    if name == "mlp" or name.startswith("gru"):
+        h = state
+        for i in range(t):
+            probs, h = policy.step({k: v[i] for k, v in obs.items()}, h, probe["not_done"][i] == 0)
+            assert np.abs(probs - probe["probs"][i * b:(i + 1) * b]).max() < 1e-5, (name, i)
     if name == "smt-memory-16":
         assert (state[..., policy.step_dim + 4] > 0.5).any(), "some cached entries are valid"
         fresh, _ = policy.forward(obs, np.zeros_like(state), probe["not_done"])

@@ -11,6 +11,7 @@ use descrl_model::PolicyConfig;
 use descrl_sim::cartpole::CartPoleConfig;
 use descrl_sim::env::ObsConfig;
 use descrl_sim::house::HouseConfig;
+use descrl_sim::obs::{DType, FieldSpec, ObsSpec};
 use descrl_sim::sound::SoundSplit;
 use descrl_sim::split::Split;
 use descrl_sim::task::{TaskConfig, TaskKind};
@@ -153,7 +154,8 @@ pub struct RunSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnvSection {
-    /// cartpole, savnav, audionav, objnav, vln.
+    /// cartpole, savnav, audionav, objnav, vln; or external (a simulator of its own
+    /// behind the `Simulator` service, declared in `env.external`).
     pub task: TaskKind,
     /// House size preset: tiny, small, medium, large.
     pub house: String,
@@ -170,10 +172,116 @@ pub struct EnvSection {
     /// simulator; their observation spec must be the one this section describes).
     pub backend: EnvBackend,
     /// Addresses (`host:port` or `http://host:port`) of the `Simulator` servers when
-    /// `backend = "remote"`: actor i steps `remote[i % len]`, unless its own `--sim`
-    /// flags name its servers.
+    /// `backend = "remote"`: actor i steps `remote[i % len]` (with
+    /// `servers_per_actor = k`: `remote[(i·k + j) % len]`, j < k), unless its own
+    /// `--sim` flags name its servers.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub remote: Vec<String>,
+    /// How many of `remote` each actor steps (its envs are theirs together; with two
+    /// or more, `actor.overlap_steps` overlaps their steps with inference).
+    pub servers_per_actor: usize,
+    /// `task = "external"`: what its servers observe and how many actions they take.
+    #[serde(skip_serializing_if = "ExternalSection::is_empty")]
+    pub external: ExternalSection,
+}
+
+/// A simulator outside this project (`env.task = "external"`, `env.backend =
+/// "remote"`): what its `Simulator` servers must answer at connect. The learner builds
+/// the network from it without a server; each actor checks its servers against it.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExternalSection {
+    /// The task name the servers give (`SpecResponse.task`), e.g. `miniworld`.
+    pub name: String,
+    /// Discrete actions `0..num_actions`.
+    pub num_actions: u32,
+    /// The observation fields, in the order the servers send them.
+    pub fields: Vec<ExternalField>,
+}
+
+/// One observation field of an external simulator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExternalField {
+    /// The name the network reads it by (`rgb` `[H, W, 3]` u8 and `depth` `[H, W, 1]`
+    /// f32 feed the navigation policy's visual encoder).
+    pub name: String,
+    /// u8, f32 or i64.
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+}
+
+impl ExternalSection {
+    fn is_empty(&self) -> bool {
+        *self == ExternalSection::default()
+    }
+
+    /// The observation spec the servers must have.
+    pub fn spec(&self) -> ObsSpec {
+        ObsSpec {
+            fields: self
+                .fields
+                .iter()
+                .map(|f| FieldSpec::new(&f.name, &f.shape, f.dtype, false, "external simulator"))
+                .collect(),
+        }
+    }
+
+    /// Name, action count and fields, each in its bounds.
+    fn validate(&self) -> Result<(), ConfigError> {
+        let e = "env.external";
+        if self.name.is_empty() || self.name.len() > 128 {
+            return Err(bad(
+                &format!("{e}.name"),
+                format!("{:?}", self.name),
+                "the task name the Simulator servers give, 1 to 128 characters",
+            ));
+        }
+        if !(1..=1024).contains(&self.num_actions) {
+            return Err(bad(
+                &format!("{e}.num_actions"),
+                self.num_actions,
+                "must be in 1..=1024 (discrete actions)",
+            ));
+        }
+        if self.fields.is_empty() || self.fields.len() > 64 {
+            return Err(bad(
+                &format!("{e}.fields"),
+                self.fields.len(),
+                "list 1 to 64 fields: { name, dtype, shape }",
+            ));
+        }
+        for (i, f) in self.fields.iter().enumerate() {
+            let at = format!("{e}.fields[{i}]");
+            if f.name.is_empty() || f.name.len() > 64 {
+                return Err(bad(
+                    &format!("{at}.name"),
+                    format!("{:?}", f.name),
+                    "1 to 64 characters",
+                ));
+            }
+            if self.fields[..i].iter().any(|g| g.name == f.name) {
+                return Err(bad(
+                    &format!("{at}.name"),
+                    &f.name,
+                    "is listed twice; field names are unique",
+                ));
+            }
+            let elems = f.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+            if f.shape.is_empty()
+                || f.shape.len() > 4
+                || f.shape.contains(&0)
+                || elems.is_none_or(|n| n > 1 << 24)
+            {
+                return Err(bad(
+                    &format!("{at}.shape"),
+                    format!("{:?}", f.shape),
+                    "1 to 4 dims, each >= 1, at most 2^24 elements per env",
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Where an actor's envs run (`env.backend`).
@@ -287,6 +395,11 @@ pub struct ActorSection {
     /// would go stale; with A actors, `segments_per_update / A` (rounded up) makes
     /// the actors send what the learner uses.
     pub max_segments_per_version: u32,
+    /// With remote envs on two or more `Simulator` servers (`env.servers_per_actor`),
+    /// choose one server's next actions while the others step, instead of stepping
+    /// all and then thinking. Runs with descriptions step every env at once (the
+    /// labeler sees every env at the same step).
+    pub overlap_steps: bool,
 }
 
 /// The learner's loop.
@@ -478,6 +591,8 @@ impl Default for EnvSection {
             cartpole: CartPoleConfig::default(),
             backend: EnvBackend::Embedded,
             remote: Vec::new(),
+            servers_per_actor: 1,
+            external: ExternalSection::default(),
         }
     }
 }
@@ -533,6 +648,7 @@ impl Default for ActorSection {
             segment_steps: 128,
             torch_threads: 1,
             max_segments_per_version: 0,
+            overlap_steps: true,
         }
     }
 }
@@ -618,13 +734,17 @@ impl RunConfig {
         if let Some(p) = &self.model.policy {
             return Ok(p.clone());
         }
-        let preset = PolicyConfig::preset(&self.model.preset).map_err(|_| {
+        let mut preset = PolicyConfig::preset(&self.model.preset).map_err(|_| {
             bad(
                 "model.preset",
                 &self.model.preset,
                 "allowed are savi (= paper), av_nav, tiny",
             )
         })?;
+        if self.env.task == TaskKind::External {
+            // The presets are sized for the embedded tasks' 4 actions.
+            preset.num_actions = i64::from(self.env.external.num_actions);
+        }
         if self.model.preset_overrides.is_empty() {
             return Ok(preset);
         }
@@ -677,6 +797,7 @@ impl RunConfig {
 
     /// Checks every value; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_external()?;
         self.validate_ppo()?;
         self.validate_actor_learner()?;
         if self.run.total_env_steps == 0 {
@@ -887,7 +1008,29 @@ impl RunConfig {
         Ok(())
     }
 
-    /// The house, the task's values, the sensors, the scene count.
+    /// `env.task = "external"` and its `env.external` table, before anything that
+    /// builds on its spec (the network).
+    fn validate_external(&self) -> Result<(), ConfigError> {
+        if self.env.task == TaskKind::External {
+            if self.env.backend != EnvBackend::Remote {
+                return Err(bad(
+                    "env.backend",
+                    "embedded",
+                    "task = \"external\" runs in Simulator servers of its own: set env.backend = \"remote\"",
+                ));
+            }
+            self.env.external.validate()?;
+        } else if !self.env.external.is_empty() {
+            return Err(bad(
+                "env.external",
+                "(set)",
+                "is read only with env.task = \"external\"; set that, or drop env.external",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The house, the task's values, the sensors, the scene count, the servers.
     fn validate_env(&self) -> Result<(), ConfigError> {
         self.house()?;
         self.env
@@ -913,6 +1056,13 @@ impl RunConfig {
                 "is read only with env.backend = \"remote\"; set that, or drop env.remote",
             ));
         }
+        if !(1..=64).contains(&self.env.servers_per_actor) {
+            return Err(bad(
+                "env.servers_per_actor",
+                self.env.servers_per_actor,
+                "must be in 1..=64",
+            ));
+        }
         if let Some(a) = self
             .env
             .remote
@@ -936,11 +1086,11 @@ impl RunConfig {
             if self.eval.num_envs == 0 {
                 return Err(bad("eval.num_envs", 0, "must be >= 1"));
             }
-            if self.env.task == TaskKind::CartPole {
+            if !self.env.task.is_navigation() {
                 return Err(bad(
                     "eval.every",
                     self.eval.every,
-                    "evaluation on episode sets needs a navigation task; use 0 for cartpole",
+                    "evaluation on episode sets needs an embedded navigation task; use 0 for cartpole and external",
                 ));
             }
         }
@@ -1011,7 +1161,7 @@ impl RunConfig {
         }
         if il.enabled() || il.beta > 0.0 || il.beta_final > 0.0 {
             let what = if il.enabled() { "il.coef" } else { "il.beta" };
-            if self.env.task == TaskKind::CartPole {
+            if !self.env.task.is_navigation() {
                 return Err(bad(
                     what,
                     "> 0",
@@ -1366,6 +1516,65 @@ mod tests {
             let m = RunConfig::from_toml(text).unwrap_err().to_string();
             assert!(m.contains(field), "{text}: {m}");
         }
+    }
+
+    #[test]
+    fn an_external_task_gives_its_declared_spec_and_actions_and_misuses_are_refused() {
+        let file =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/miniworld.toml");
+        let c = RunConfig::load(&file, &[]).unwrap();
+        assert_eq!(c.env.task, TaskKind::External);
+        assert_eq!(crate::num_actions(&c), 3);
+        let spec = crate::obs_spec(&c);
+        let fields: Vec<_> = spec
+            .fields
+            .iter()
+            .map(|f| (f.name.as_str(), f.dtype, f.shape.clone()))
+            .collect();
+        assert_eq!(
+            fields,
+            [
+                ("depth", DType::F32, vec![60, 80, 1]),
+                ("rgb", DType::U8, vec![60, 80, 3])
+            ]
+        );
+        // The learner builds the network from the declared spec alone.
+        let agent = crate::Agent::new(&c, &spec, 3, tch::Device::Cpu).unwrap();
+        assert!(agent.ad_dims().is_none());
+        let load = |sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+            RunConfig::load(&file, &sets)
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default()
+        };
+        for (sets, field) in [
+            (&["env.backend=\"embedded\"", "env.remote=[]"][..], "env.backend"),
+            (&["eval.every=10"], "eval.every"),
+            (&["env.external.num_actions=0"], "env.external.num_actions"),
+            (&["env.external.name=\"\""], "env.external.name"),
+            (
+                &["env.external.fields=[{name=\"rgb\",dtype=\"u8\",shape=[0,4,3]}]"],
+                "env.external.fields[0].shape",
+            ),
+            (
+                &["env.external.fields=[{name=\"rgb\",dtype=\"u8\",shape=[4,4,3]},{name=\"rgb\",dtype=\"f32\",shape=[1]}]"],
+                "env.external.fields[1].name",
+            ),
+            (&["env.external.fields=[]"], "env.external.fields"),
+            (&["il.coef=1.0", "env.obs.privileged=true"], "il.coef"),
+        ] {
+            let m = load(sets);
+            assert!(m.contains(&format!("`{field}`")), "{sets:?}: {m:?}");
+        }
+        // A dtype the wire does not have is a parse error naming the choices.
+        let m = load(&["env.external.fields=[{name=\"x\",dtype=\"f16\",shape=[1]}]"]);
+        assert!(m.contains("f16") && m.contains("u8"), "{m}");
+        // The table is read only by the external task.
+        let m = RunConfig::from_toml("[env]\ntask = \"savnav\"\n[env.external]\nname = \"x\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(m.contains("`env.external`"), "{m}");
     }
 
     #[test]

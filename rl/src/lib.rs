@@ -33,6 +33,7 @@ pub use ppo::{Trainer, UpdateStats};
 pub fn obs_spec(config: &RunConfig) -> ObsSpec {
     match config.env.task {
         TaskKind::CartPole => CartPoleEnv::spec(),
+        TaskKind::External => config.env.external.spec(),
         task => nav_spec(task, &config.env.obs, &config.env.task_config),
     }
 }
@@ -41,6 +42,7 @@ pub fn obs_spec(config: &RunConfig) -> ObsSpec {
 pub fn num_actions(config: &RunConfig) -> i64 {
     match config.env.task {
         TaskKind::CartPole => 2,
+        TaskKind::External => i64::from(config.env.external.num_actions),
         _ => 4,
     }
 }

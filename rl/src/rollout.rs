@@ -290,6 +290,9 @@ pub struct Collector {
     next_segment_id: u64,
     /// The oracle's share of the acting (imitation runs; None: the policy acts).
     oracle_mix: Option<OracleMix>,
+    /// Overlap one step group's step with another's inference, where the env has
+    /// groups (`actor.overlap_steps`).
+    overlap: bool,
 }
 
 impl Collector {
@@ -314,7 +317,23 @@ impl Collector {
             env_steps: 0,
             next_segment_id: 0,
             oracle_mix: None,
+            overlap: false,
         }
+    }
+
+    /// From the next segment on, overlap the envs' step groups (one per `Simulator`
+    /// server) with inference: while one group's servers step, the policy chooses the
+    /// next group's actions. Each env's trajectory is the same as without it (the
+    /// same draws in the same order); only when its step runs differs. Segments with
+    /// a step hook (descriptions: the labeler sees every env at the same step) and
+    /// envs of one group step as a whole.
+    pub fn set_overlap(&mut self, on: bool) {
+        self.overlap = on;
+    }
+
+    /// Whether segments collected without a step hook overlap steps with inference.
+    pub fn overlaps(&self) -> bool {
+        self.overlap && self.env.step_groups().len() >= 2
     }
 
     /// From the next step on, each env acts as the oracle with probability
@@ -355,6 +374,9 @@ impl Collector {
         policy_version: u64,
         mut hook: Option<&mut dyn StepHook>,
     ) -> Result<Segment> {
+        if hook.is_none() && self.overlaps() {
+            return self.collect_overlapped(agent, actor_id, policy_version);
+        }
         let t_len = self.steps as usize;
         let initial_state = self.start_state(agent)?;
         let mut traj = Trajectory::new(&self.env.obs().buffers, t_len, self.env.num_envs());
@@ -382,6 +404,7 @@ impl Collector {
             let out = self.env.step(&acted.actions)?;
             let done = track_episodes(
                 out,
+                0..out.rewards.len(),
                 step,
                 &mut self.ep_return,
                 &mut self.ep_len,
@@ -398,7 +421,104 @@ impl Collector {
                 h.after_step(&done);
             }
         }
-        self.env_steps += (t_len * self.env.num_envs()) as u64;
+        self.finish_segment(agent, traj, initial_state, actor_id, policy_version)
+    }
+
+    /// [`Collector::collect`] over the env's step groups, each group's step overlapped
+    /// with the next group's inference. Row-major `[T, N]` as ever: at every step the
+    /// groups come in env order, and so do the action draws.
+    fn collect_overlapped(
+        &mut self,
+        agent: &Agent,
+        actor_id: u64,
+        policy_version: u64,
+    ) -> Result<Segment> {
+        let groups = self.env.step_groups();
+        let t_len = self.steps as usize;
+        let initial_state = self.start_state(agent)?;
+        let mut traj = Trajectory::new(&self.env.obs().buffers, t_len, self.env.num_envs());
+        let mut states: Vec<Option<Tensor>> = groups
+            .iter()
+            .map(|r| {
+                self.state
+                    .as_ref()
+                    .map(|s| s.narrow(1, r.start as i64, r.len() as i64))
+            })
+            .collect();
+        let mut in_flight: Vec<Option<Acted>> = groups.iter().map(|_| None).collect();
+        // Every group's first step.
+        for (g, rows) in groups.iter().enumerate() {
+            in_flight[g] = Some(self.start_group(agent, g, rows, &mut traj, &states[g])?);
+        }
+        for step in 0..t_len {
+            for (g, rows) in groups.iter().enumerate() {
+                let acted = in_flight[g].take().expect("every group's step was started");
+                let out = self.env.finish_group_step(g)?;
+                let done = track_episodes(
+                    out,
+                    rows.clone(),
+                    step,
+                    &mut self.ep_return,
+                    &mut self.ep_len,
+                    &mut traj.episodes,
+                );
+                traj.rewards.extend_from_slice(&out.rewards[rows.clone()]);
+                traj.terminated
+                    .extend_from_slice(&out.terminated[rows.clone()]);
+                traj.truncated
+                    .extend_from_slice(&out.truncated[rows.clone()]);
+                traj.actions.extend_from_slice(&acted.actions);
+                traj.log_probs.extend_from_slice(&acted.log_probs);
+                traj.values.extend_from_slice(&acted.values);
+                states[g] = acted.hidden.map(|h| reset_done(&h, &done));
+                // While this group's servers step, the loop goes on to the next group.
+                if step + 1 < t_len {
+                    in_flight[g] = Some(self.start_group(agent, g, rows, &mut traj, &states[g])?);
+                }
+            }
+        }
+        if self.state.is_some() {
+            let parts: Vec<Tensor> = states.into_iter().flatten().collect();
+            self.state = Some(Tensor::cat(&parts, 1));
+        }
+        self.finish_segment(agent, traj, initial_state, actor_id, policy_version)
+    }
+
+    /// Records group `g`'s observations, chooses its actions and sends its step.
+    fn start_group(
+        &mut self,
+        agent: &Agent,
+        g: usize,
+        rows: &std::ops::Range<usize>,
+        traj: &mut Trajectory,
+        state: &Option<Tensor>,
+    ) -> Result<Acted> {
+        let obs = self.env.obs().rows(rows.clone());
+        for (c, b) in traj.columns.iter_mut().zip(&obs.buffers) {
+            c.push(b);
+        }
+        let (acted, _) = act_mixed(
+            agent,
+            &obs,
+            state.as_ref(),
+            false,
+            self.oracle_mix,
+            &mut self.rng,
+        )?;
+        self.env.start_group_step(g, &acted.actions)?;
+        Ok(acted)
+    }
+
+    /// The bootstrap value of every env and the wire segment of `traj`.
+    fn finish_segment(
+        &mut self,
+        agent: &Agent,
+        traj: Trajectory,
+        initial_state: Vec<NamedTensor>,
+        actor_id: u64,
+        policy_version: u64,
+    ) -> Result<Segment> {
+        self.env_steps += (self.steps as usize * self.env.num_envs()) as u64;
         let boot = act(
             agent,
             self.env.obs(),
@@ -441,18 +561,19 @@ impl Collector {
     }
 }
 
-/// Adds one step's rewards to the running episodes and, for each env whose episode
-/// ended on it, files its summary and starts the count again. Returns which envs
-/// ended an episode (terminated or truncated).
+/// Adds one step's rewards of envs `rows` to the running episodes and, for each of
+/// them whose episode ended on it, files its summary and starts the count again.
+/// Returns which of `rows` ended an episode (terminated or truncated).
 fn track_episodes(
     out: &StepBatch,
+    rows: std::ops::Range<usize>,
     step: usize,
     ep_return: &mut [f32],
     ep_len: &mut [u32],
     episodes: &mut Vec<EpisodeSummary>,
 ) -> Vec<bool> {
-    let mut done = vec![false; ep_return.len()];
-    for (i, d) in done.iter_mut().enumerate() {
+    let mut done = vec![false; rows.len()];
+    for (i, d) in rows.zip(done.iter_mut()) {
         ep_return[i] += out.rewards[i];
         ep_len[i] += 1;
         *d = out.terminated[i] || out.truncated[i];

@@ -202,6 +202,29 @@ impl ObsBatch {
         Ok(&self.buffers[i])
     }
 
+    /// A copy of envs `envs` (a range of this batch's), in order.
+    pub fn rows(&self, envs: std::ops::Range<usize>) -> ObsBatch {
+        let buffers = self
+            .spec
+            .fields
+            .iter()
+            .zip(&self.buffers)
+            .map(|(f, b)| {
+                let (from, to) = (envs.start * f.numel(), envs.end * f.numel());
+                match b {
+                    Buffer::U8(v) => Buffer::U8(v[from..to].to_vec()),
+                    Buffer::F32(v) => Buffer::F32(v[from..to].to_vec()),
+                    Buffer::I64(v) => Buffer::I64(v[from..to].to_vec()),
+                }
+            })
+            .collect();
+        ObsBatch {
+            spec: self.spec.clone(),
+            num_envs: envs.len(),
+            buffers,
+        }
+    }
+
     /// Splits the buffers into chunks of consecutive envs (`chunk_envs` each, the last
     /// may be shorter), so threads can write disjoint envs at once.
     pub fn chunks(&mut self, chunk_envs: usize) -> Vec<ObsChunk<'_>> {

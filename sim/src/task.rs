@@ -13,7 +13,9 @@
 //! end. Every episode ends at STOP or after `max_steps` actions (500). SAVi pays the
 //! success bonus only when the agent stops on the sound-source node, the view point
 //! nearest the object — stricter than the success metric. CartPole-v1 is in
-//! `cartpole`.
+//! `cartpole`. `External` is a task of a simulator outside this crate, reached
+//! through the `Simulator` service (e.g. a Python gymnasium env): its rewards and ends
+//! are the server's, and the embedded vector env refuses it.
 
 use serde::{Deserialize, Serialize};
 
@@ -29,15 +31,19 @@ pub enum TaskKind {
     ObjNav,
     Vln,
     CartPole,
+    /// A simulator of its own behind the `Simulator` service; the run config declares
+    /// its observations and actions (`env.external`).
+    External,
 }
 
 impl TaskKind {
-    pub const ALL: [TaskKind; 5] = [
+    pub const ALL: [TaskKind; 6] = [
         TaskKind::SavNav,
         TaskKind::AudioNav,
         TaskKind::ObjNav,
         TaskKind::Vln,
         TaskKind::CartPole,
+        TaskKind::External,
     ];
 
     pub fn name(self) -> &'static str {
@@ -47,10 +53,11 @@ impl TaskKind {
             TaskKind::ObjNav => "objnav",
             TaskKind::Vln => "vln",
             TaskKind::CartPole => "cartpole",
+            TaskKind::External => "external",
         }
     }
 
-    /// Parses a task name (`savnav`, `audionav`, `objnav`, `vln`, `cartpole`).
+    /// Parses a task name (`savnav`, `audionav`, `objnav`, `vln`, `cartpole`, `external`).
     pub fn from_name(name: &str) -> Result<TaskKind> {
         TaskKind::ALL
             .into_iter()
@@ -67,9 +74,10 @@ impl TaskKind {
         matches!(self, TaskKind::SavNav | TaskKind::AudioNav)
     }
 
-    /// Whether this is a navigation task (all but CartPole).
+    /// Whether this is one of the embedded navigation tasks (all but CartPole and an
+    /// external simulator's task).
     pub fn is_navigation(self) -> bool {
-        self != TaskKind::CartPole
+        !matches!(self, TaskKind::CartPole | TaskKind::External)
     }
 
     /// Reward terms of the task.
@@ -89,6 +97,11 @@ impl TaskKind {
             },
             TaskKind::CartPole => RewardSpec {
                 slack: 1.0,
+                success: 0.0,
+            },
+            // The server pays its own rewards.
+            TaskKind::External => RewardSpec {
+                slack: 0.0,
                 success: 0.0,
             },
         }

@@ -80,6 +80,13 @@ impl VecEnvConfig {
         if self.num_scenes == 0 {
             return Err(SimError::config("num_scenes", 0, "must be >= 1"));
         }
+        if self.task == TaskKind::External {
+            return Err(SimError::config(
+                "task",
+                "external",
+                "is run by a simulator of its own behind the Simulator service; the embedded simulator runs savnav, audionav, objnav, vln, cartpole",
+            ));
+        }
         Ok(())
     }
 }
@@ -150,6 +157,34 @@ pub trait BatchEnv: Send {
     fn obs(&self) -> &ObsBatch;
     /// Steps every env with its action; envs whose episode ended start the next.
     fn step(&mut self, actions: &[i64]) -> Result<&StepBatch>;
+    /// Groups of envs that step apart: contiguous ranges, in order, covering every
+    /// env. Remote envs have one per `Simulator` server, so the actor can choose one
+    /// group's next actions while another's servers step
+    /// ([`BatchEnv::start_group_step`], [`BatchEnv::finish_group_step`]). One group
+    /// (the default): the envs step as a whole.
+    #[allow(clippy::single_range_in_vec_init)] // one group of every env
+    fn step_groups(&self) -> Vec<std::ops::Range<usize>> {
+        vec![0..self.num_envs()]
+    }
+    /// Sends group `g`'s actions (one per env of the group) and returns without
+    /// waiting for the step. Envs of one group do not implement it.
+    fn start_group_step(&mut self, g: usize, _actions: &[i64]) -> Result<()> {
+        Err(SimError::config(
+            "step group",
+            g,
+            "this env steps as a whole (one group): use step",
+        ))
+    }
+    /// Waits for group `g`'s step; then its envs' rows of [`BatchEnv::obs`] and of
+    /// the returned batch are those after it (the other groups' rows are whatever
+    /// their own last step left).
+    fn finish_group_step(&mut self, g: usize) -> Result<&StepBatch> {
+        Err(SimError::config(
+            "step group",
+            g,
+            "this env steps as a whole (one group): use step",
+        ))
+    }
     /// The embedded navigation env behind env `index`, where there is one (the
     /// F-DescRL oracle look-ahead renders from it); None for remote envs.
     fn nav_env(&self, _index: usize) -> Option<&NavEnv> {

@@ -184,3 +184,23 @@ fn following_the_oracle_observation_succeeds_with_spl_one() {
         assert_eq!(r.actions.last(), Some(&descrl_sim::graph::Action::Stop));
     }
 }
+
+#[test]
+fn the_embedded_vector_env_refuses_an_external_task_and_says_where_it_runs() {
+    let config = VecEnvConfig {
+        task: TaskKind::External,
+        ..VecEnvConfig::default()
+    };
+    let e = VecEnv::new(
+        config,
+        HouseConfig::preset("tiny").unwrap(),
+        TaskConfig::default(),
+        CartPoleConfig::default(),
+    )
+    .err()
+    .expect("an external task has no embedded simulator");
+    let m = e.to_string();
+    assert!(m.contains("task") && m.contains("Simulator service"), "{m}");
+    assert_eq!(TaskKind::from_name("external").unwrap(), TaskKind::External);
+    assert!(!TaskKind::External.is_navigation());
+}

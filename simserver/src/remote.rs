@@ -42,9 +42,11 @@ pub const MAX_BATCH_BYTES: u64 = 4 << 30;
 /// How a remote batch connects and what it expects.
 #[derive(Debug, Clone)]
 pub struct RemoteOptions {
-    /// The task the servers must run (`SpecResponse.task`): the learner's network is
-    /// built for it.
+    /// The task the run trains: the learner's network is built for it.
     pub task: TaskKind,
+    /// The name the servers must give for it (`SpecResponse.task`): the task's own
+    /// name, or an external simulator's (`env.external.name`).
+    pub task_name: String,
     /// Seed of the first reset; server k gets `mix_seed(seed, k)`. None keeps each
     /// server's own stream.
     pub seed: Option<u64>,
@@ -62,6 +64,7 @@ impl RemoteOptions {
     pub fn new(task: TaskKind) -> RemoteOptions {
         RemoteOptions {
             task,
+            task_name: task.name().to_string(),
             seed: None,
             connect_timeout: Duration::from_secs(30),
             reconnect_timeout: Duration::from_secs(120),
@@ -81,9 +84,15 @@ struct Server {
 }
 
 /// N envs over the `Simulator` servers of `addrs`.
+/// A step call on its way: the server's answer, or why the call failed.
+type PendingStep = tokio::task::JoinHandle<std::result::Result<StepResponse, tonic::Status>>;
+
 pub struct RemoteEnv {
+    /// One worker thread: a group's step call goes on while the actor runs inference.
     runtime: tokio::runtime::Runtime,
     servers: Vec<Server>,
+    /// Server k's step call, between `start_group_step(k)` and `finish_group_step(k)`.
+    pending: Vec<Option<PendingStep>>,
     num_actions: usize,
     task: TaskKind,
     obs: ObsBatch,
@@ -443,7 +452,9 @@ impl RemoteEnv {
                 "name at least one Simulator server (host:port)",
             ));
         }
-        let runtime = tokio::runtime::Builder::new_current_thread()
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .thread_name("descrl-remote-env")
             .enable_all()
             .build()
             .map_err(|e| remote(&addrs[0], format!("starting the client runtime: {e}")))?;
@@ -454,13 +465,12 @@ impl RemoteEnv {
         for addr in addrs {
             let (client, spec) =
                 runtime.block_on(connect(addr, &options, options.connect_timeout))?;
-            if spec.task != options.task.name() {
+            if spec.task != options.task_name {
                 return Err(remote(
                     addr,
                     format!(
                         "serves task `{}`, the run trains `{}`: serve the run's task",
-                        spec.task,
-                        options.task.name()
+                        spec.task, options.task_name
                     ),
                 ));
             }
@@ -502,6 +512,7 @@ impl RemoteEnv {
         }
         let mut env = RemoteEnv {
             runtime,
+            pending: (0..servers.len()).map(|_| None).collect(),
             num_actions: num_actions as usize,
             task: options.task,
             obs: ObsBatch::new(spec, offset),
@@ -577,6 +588,80 @@ impl RemoteEnv {
         metrics::counter!("descrl_actor_remote_env_resets_total").increment(n as u64);
         tracing::info!(server = %addr, envs = n, "simulator server back; its envs were reset");
         Ok(())
+    }
+
+    /// Server `g` as a step group (the envs step as one group when there is one server).
+    fn group_server(&self, g: usize) -> Result<&Server> {
+        if self.servers.len() < 2 || g >= self.servers.len() {
+            return Err(SimError::config(
+                "step group",
+                g,
+                &format!(
+                    "these remote envs have {} step groups (one per server, when there are two or more)",
+                    self.step_groups().len()
+                ),
+            ));
+        }
+        Ok(&self.servers[g])
+    }
+
+    /// Sends server k's step call with its envs' `actions`, without waiting.
+    fn send_step(&mut self, k: usize, actions: &[i64]) -> Result<()> {
+        let s = &self.servers[k];
+        if self.pending[k].is_some() {
+            return Err(remote(
+                &s.addr,
+                "a step was started before the last one was taken",
+            ));
+        }
+        let tensor =
+            from_i64(&[s.num_envs], actions).map_err(|e| remote(&s.addr, e.to_string()))?;
+        let mut client = s.client.clone();
+        self.pending[k] = Some(self.runtime.spawn(async move {
+            client
+                .step(StepRequest {
+                    actions: Some(tensor),
+                })
+                .await
+                .map(|r| r.into_inner())
+        }));
+        Ok(())
+    }
+
+    /// Waits for server k's step call and files its answer (or recovers the server).
+    fn take_step(&mut self, k: usize) -> Result<()> {
+        let call = self.pending[k]
+            .take()
+            .ok_or_else(|| remote(&self.servers[k].addr, "no step was started"))?;
+        let reply = self
+            .runtime
+            .block_on(call)
+            .map_err(|e| remote(&self.servers[k].addr, format!("the step call failed: {e}")))?;
+        match reply {
+            // An answer from another instance than before: the server restarted
+            // since the last call (the channel reconnected by itself) and the
+            // episodes its envs were in are gone.
+            Ok(r) if r.instance != 0 && r.instance != self.servers[k].spec.instance => {
+                let why = tonic::Status::aborted("it restarted since the last call");
+                self.recover(k, &why)
+            }
+            Ok(r) => {
+                let ended = self.absorb(k, r)?;
+                if !ended.is_empty() {
+                    self.reset_server(k, ended, None)?;
+                }
+                Ok(())
+            }
+            Err(status) if is_fault(&status) => self.recover(k, &status),
+            Err(status) => Err(remote(
+                &self.servers[k].addr,
+                format!(
+                    "refused the step ({:?}): {}",
+                    status.code(),
+                    status.message()
+                ),
+            )),
+        }
     }
 
     /// Files server k's step answer into the batch; returns the envs it did not
@@ -655,58 +740,50 @@ impl BatchEnv for RemoteEnv {
             });
         }
         // Every server's call at once.
-        let mut calls = Vec::with_capacity(self.servers.len());
-        for s in &self.servers {
+        for k in 0..self.servers.len() {
+            let s = &self.servers[k];
             let slice = &actions[s.offset..s.offset + s.num_envs];
-            let tensor =
-                from_i64(&[s.num_envs], slice).map_err(|e| remote(&s.addr, e.to_string()))?;
-            let mut client = s.client.clone();
-            calls.push(self.runtime.spawn(async move {
-                client
-                    .step(StepRequest {
-                        actions: Some(tensor),
-                    })
-                    .await
-                    .map(|r| r.into_inner())
-            }));
+            self.send_step(k, slice)?;
         }
-        let replies: Vec<_> = self.runtime.block_on(async {
-            let mut out = Vec::with_capacity(calls.len());
-            for c in calls {
-                out.push(c.await);
-            }
-            out
-        });
-        for (k, reply) in replies.into_iter().enumerate() {
-            let reply = reply
-                .map_err(|e| remote(&self.servers[k].addr, format!("the step call failed: {e}")))?;
-            match reply {
-                // An answer from another instance than before: the server restarted
-                // since the last call (the channel reconnected by itself) and the
-                // episodes its envs were in are gone.
-                Ok(r) if r.instance != 0 && r.instance != self.servers[k].spec.instance => {
-                    let why = tonic::Status::aborted("it restarted since the last call");
-                    self.recover(k, &why)?
-                }
-                Ok(r) => {
-                    let ended = self.absorb(k, r)?;
-                    if !ended.is_empty() {
-                        self.reset_server(k, ended, None)?;
-                    }
-                }
-                Err(status) if is_fault(&status) => self.recover(k, &status)?,
-                Err(status) => {
-                    return Err(remote(
-                        &self.servers[k].addr,
-                        format!(
-                            "refused the step ({:?}): {}",
-                            status.code(),
-                            status.message()
-                        ),
-                    ))
-                }
+        // Every call is taken, so none is left pending after an error.
+        let mut first_error = None;
+        for k in 0..self.servers.len() {
+            if let Err(e) = self.take_step(k) {
+                first_error.get_or_insert(e);
             }
         }
+        match first_error {
+            Some(e) => Err(e),
+            None => Ok(&self.batch),
+        }
+    }
+
+    /// One group per server when there are several (they step apart); else one.
+    #[allow(clippy::single_range_in_vec_init)] // one group of every env
+    fn step_groups(&self) -> Vec<std::ops::Range<usize>> {
+        if self.servers.len() < 2 {
+            return vec![0..self.obs.num_envs];
+        }
+        self.servers
+            .iter()
+            .map(|s| s.offset..s.offset + s.num_envs)
+            .collect()
+    }
+
+    fn start_group_step(&mut self, g: usize, actions: &[i64]) -> Result<()> {
+        let s = self.group_server(g)?;
+        if actions.len() != s.num_envs {
+            return Err(SimError::BatchSize {
+                got: actions.len(),
+                expected: s.num_envs,
+            });
+        }
+        self.send_step(g, actions)
+    }
+
+    fn finish_group_step(&mut self, g: usize) -> Result<&StepBatch> {
+        self.group_server(g)?;
+        self.take_step(g)?;
         Ok(&self.batch)
     }
 }

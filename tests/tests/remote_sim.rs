@@ -146,6 +146,64 @@ fn an_actor_pointed_at_a_server_of_another_task_exits_naming_both() {
     );
 }
 
+/// One actor on two servers (`env.servers_per_actor = 2`) overlaps their steps with
+/// inference (`actor.overlap_steps`, on by default), and the run trains to the end; a
+/// list that would give an actor one server twice is refused at start.
+#[test]
+fn an_actor_on_two_servers_overlaps_their_steps_and_trains() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = repo_root().join("configs/cartpole.toml");
+    let (p0, p1) = (free_port(), free_port());
+    let cartpole = ["--task", "cartpole", "--num-envs", "2"];
+    let _s0 = Killed(serve(p0, &cartpole));
+    let _s1 = Killed(serve(p1, &cartpole));
+    let remote = format!("env.remote=[\"127.0.0.1:{p0}\", \"127.0.0.1:{p1}\"]");
+    let sets = [
+        "--set",
+        "env.backend=\"remote\"",
+        "--set",
+        &remote,
+        "--set",
+        "env.servers_per_actor=2",
+        "--set",
+        "actor.num_envs=4",
+        "--set",
+        "learner.segments_per_update=1",
+        "--set",
+        "learner.checkpoint_every=0",
+    ];
+    let steps = 4 * 128 * 6;
+    let mut args = vec!["--total-env-steps".to_string(), steps.to_string()];
+    args.extend(sets.iter().map(|s| s.to_string()));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut learner = Learner::start(&config, dir.path(), &args, None);
+    let a0 = actor(learner.port, "grpc", 0, dir.path(), &[]);
+    let code = learner.service.wait_timeout(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{}", learner.service.log_text());
+    let s = summary(dir.path());
+    assert!(s["env_steps"].as_u64().unwrap() >= steps as u64, "{s}");
+    let log = a0.log_text();
+    assert!(
+        log.contains("overlapping the servers' steps with inference: on"),
+        "{log}"
+    );
+    assert!(log.contains("envs=4"), "{log}");
+    // Three servers for the actor out of a list of two: one twice, refused by name.
+    let dir2 = tempfile::tempdir().unwrap();
+    let mut args: Vec<&str> = sets.to_vec();
+    args.extend(["--set", "env.servers_per_actor=3"]);
+    let learner = Learner::start(&config, dir2.path(), &args, None);
+    let mut a = actor(learner.port, "grpc", 0, dir2.path(), &[]);
+    let code = a.wait_timeout(Duration::from_secs(120));
+    assert_eq!(code, Some(1), "{}", a.log_text());
+    assert!(
+        a.log_text()
+            .contains("would step the Simulator server 127.0.0.1:"),
+        "{}",
+        a.log_text()
+    );
+}
+
 /// The teacher serving the shipped ADGenerator on `port`, waited for.
 /// F-DescRL with `env.backend = "remote"`: the actor's future windows are the
 /// server's look-ahead (`Simulator.LookAhead`), the teacher labels them, the learner

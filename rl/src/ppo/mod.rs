@@ -277,9 +277,10 @@ impl Trainer {
     }
 
     /// `[T, B]` 1.0 where a navigation episode starts (`prev_action` is the
-    /// before-the-first-action value); None for tasks without STOP.
+    /// before-the-first-action value); None for tasks without STOP (CartPole, an
+    /// external simulator's).
     fn stop_watch(&self, batch: &Batch) -> Option<Tensor> {
-        if self.config.env.task == descrl_sim::task::TaskKind::CartPole {
+        if !self.config.env.task.is_navigation() {
             return None;
         }
         let prev = batch.obs.fields.get(names::PREV_ACTION)?;
