@@ -2,13 +2,14 @@
 # MiniWorld (the PyPI `miniworld`), served from Python over the Simulator service with
 # RGB-D observations (descrl.miniworld: 2 servers of 4 envs, one per actor), trained by
 # 2 descrl-actors and the PPO learner on configs/miniworld.toml (env.task =
-# "external"). Per seed: the run, its final return(20) and success(20), then the
-# uniform random policy's return on the same env, what a step costs over the service
+# "external"). Per seed: the run, its final return(20) and success(20), and its final
+# checkpoint played in numpy (descrl.policy) on EPISODES fresh episodes; then the
+# uniform random policy on the same episodes, what a step costs over the service
 # against in process (one go on this machine), and the learning curves as a PNG.
 # Usage: scripts/miniworld.sh [out dir (default runs/miniworld)] [seeds (default 1 2 3)]
 #   ENV=ID       the MiniWorld env (default MiniWorld-OneRoom-v0)
 #   STEPS=N      env steps per run (default: the config's, 300k)
-#   RANDOM_EPISODES=N  episodes of the random baseline (default 200)
+#   EPISODES=N   evaluation episodes, drawn from seed 777 (default 100)
 #   BIN_DIR=DIR  use the descrl-* binaries there (default: release build)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,7 +28,10 @@ venv="$(scripts/setup-python.sh --miniworld)"
 py="$venv/bin/python"
 mkdir -p "$out"
 results="$out/results.jsonl"
+evals="$out/eval.jsonl"
+episodes="${EPISODES:-100}"
 : > "$results"
+: > "$evals"
 servers=()
 stop_servers() { for p in "${servers[@]}"; do kill "$p" 2>/dev/null || true; wait "$p" 2>/dev/null || true; done; servers=(); }
 trap stop_servers EXIT
@@ -67,28 +71,32 @@ print(json.dumps({
 }))
 PY
   tail -1 "$results"
+  "$py" -m descrl.miniworld --env "$env_id" --eval "$dir" --episodes "$episodes" --seed 777 >> "$evals"
+  tail -1 "$evals"
   curves+=(--run "seed $seed=$dir")
 done
-"$py" -m descrl.miniworld --env "$env_id" --random "${RANDOM_EPISODES:-200}" --seed 12345 > "$out/random.jsonl"
+"$py" -m descrl.miniworld --env "$env_id" --random "$episodes" --seed 777 > "$out/random.jsonl"
 cat "$out/random.jsonl"
 "$py" -m descrl.miniworld --env "$env_id" --num-envs 4 --bench 300 --addr 127.0.0.1:50399 > "$out/bench.json"
 cat "$out/bench.json"
 learner="${BIN_DIR:-target/release}/descrl-learner"
 "$learner" plot "${curves[@]}" --baseline "Random=$out/random.jsonl" --split train --metrics return \
   --title "PPO on $env_id (RGB-D, served)" --out "$out/curve.png"
-"$py" - "$results" "$out/random.jsonl" "$out/bench.json" <<'PY'
+"$py" - "$results" "$evals" "$out/random.jsonl" "$out/bench.json" <<'PY'
 import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
-rnd = json.loads(open(sys.argv[2]).read())
-bench = json.loads(open(sys.argv[3]).read())
-print("| policy | seed | env steps | env steps/s | return(20) | success(20) | episode length |")
-print("|---|---|---|---|---|---|---|")
-for r in rows:
-    print(f"| PPO | {r['seed']} | {r['env_steps']} | {r['env_steps_per_s']} | {r['final_mean_return_20']:.3f} | {r['final_success_20']:.2f} | {r['final_episode_length']:.1f} |")
-print(f"| Random | - | - | - | {rnd['return']:.3f} | {rnd['success']:.2f} | {rnd['mean_length']:.1f} |")
-if len(rows) > 1:
-    rets = [r["final_mean_return_20"] for r in rows]
-    print(f"PPO return(20): mean {statistics.mean(rets):.3f}, sd {statistics.stdev(rets):.3f} over {len(rows)} seeds; Random {rnd['return']:.3f} over {rnd['episodes']} episodes")
+evals = [json.loads(l) for l in open(sys.argv[2])]
+rnd = json.loads(open(sys.argv[3]).read())
+bench = json.loads(open(sys.argv[4]).read())
+n = rnd["episodes"]
+print(f"| policy | seed | env steps | env steps/s | training return(20) | return, {n} episodes | success, {n} episodes | episode length |")
+print("|---|---|---|---|---|---|---|---|")
+for r, e in zip(rows, evals):
+    print(f"| PPO | {r['seed']} | {r['env_steps']} | {r['env_steps_per_s']} | {r['final_mean_return_20']:.3f} | {e['return']:.3f} | {e['success']:.2f} | {e['mean_length']:.1f} |")
+print(f"| Random | - | - | - | - | {rnd['return']:.3f} | {rnd['success']:.2f} | {rnd['mean_length']:.1f} |")
+if len(evals) > 1:
+    rets = [e["return"] for e in evals]
+    print(f"PPO return on the {n} episodes: mean {statistics.mean(rets):.3f}, sd {statistics.stdev(rets):.3f} over {len(evals)} seeds; Random {rnd['return']:.3f}")
 print(f"a step of {bench['num_envs']} envs: {bench['in_process_env_steps_per_s']} env steps/s in process, "
       f"{bench['served_env_steps_per_s']} over the service ({bench['served_over_in_process']:.2f}x)")
 PY

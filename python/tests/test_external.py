@@ -114,7 +114,10 @@ def start_learner(cfg, run_dir):
     )
     deadline = time.time() + 60
     while "serving gRPC on" not in (run_dir / "learner.log").read_text():
-        assert proc.poll() is None and time.time() < deadline, (run_dir / "learner.log").read_text()
+        if proc.poll() is not None or time.time() > deadline:
+            proc.kill()
+            proc.wait()
+            raise AssertionError("the learner did not start:\n" + (run_dir / "learner.log").read_text())
         time.sleep(0.1)
     return proc, port
 

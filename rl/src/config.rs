@@ -397,8 +397,11 @@ pub struct ActorSection {
     pub max_segments_per_version: u32,
     /// With remote envs on two or more `Simulator` servers (`env.servers_per_actor`),
     /// choose one server's next actions while the others step, instead of stepping
-    /// all and then thinking. Runs with descriptions step every env at once (the
-    /// labeler sees every env at the same step).
+    /// all and then thinking. It pays where the servers have cores of their own
+    /// (other hosts): each group's inference costs nearly what the whole batch's
+    /// does, so with the servers on the actor's own cores it can be slower (README).
+    /// Runs with descriptions step every env at once (the labeler sees every env at
+    /// the same step).
     pub overlap_steps: bool,
 }
 
@@ -648,7 +651,7 @@ impl Default for ActorSection {
             segment_steps: 128,
             torch_threads: 1,
             max_segments_per_version: 0,
-            overlap_steps: true,
+            overlap_steps: false,
         }
     }
 }

@@ -147,8 +147,8 @@ fn an_actor_pointed_at_a_server_of_another_task_exits_naming_both() {
 }
 
 /// One actor on two servers (`env.servers_per_actor = 2`) overlaps their steps with
-/// inference (`actor.overlap_steps`, on by default), and the run trains to the end; a
-/// list that would give an actor one server twice is refused at start.
+/// inference (`actor.overlap_steps`), and the run trains to the end; a list that would
+/// give an actor one server twice is refused at start.
 #[test]
 fn an_actor_on_two_servers_overlaps_their_steps_and_trains() {
     let dir = tempfile::tempdir().unwrap();
@@ -165,6 +165,8 @@ fn an_actor_on_two_servers_overlaps_their_steps_and_trains() {
         &remote,
         "--set",
         "env.servers_per_actor=2",
+        "--set",
+        "actor.overlap_steps=true",
         "--set",
         "actor.num_envs=4",
         "--set",

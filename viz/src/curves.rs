@@ -209,7 +209,8 @@ fn draw_panel(
         .build_cartesian_2d(0f64..x_max, 0f64..panel.y_max)
         .map_err(err)?;
     let (x_step, x_ticks, _) = x_axis(x_max);
-    let unit = panel.y_max <= 1.0;
+    // One decimal where whole numbers would repeat (a return of at most ~1, SR, SPL).
+    let unit = panel.y_max <= 10.0;
     chart
         .configure_mesh()
         .x_labels(x_ticks as usize + 1)
