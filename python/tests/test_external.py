@@ -82,7 +82,8 @@ enabled = false
 
 [ppo]
 ce_coef = 0.0
-lr = 2e-3
+lr = 1e-3
+entropy_coef = 0.03
 epochs = 4
 minibatches = 2
 
