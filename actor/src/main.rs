@@ -215,9 +215,7 @@ fn bench(cli: &Cli, segments: u32) -> anyhow::Result<()> {
     let agent = Agent::for_run(&config, tch::Device::Cpu)?;
     let env = envs(cli, &config, config.actor.num_envs)?;
     let groups = env.step_groups().len();
-    let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
-    let mut collector = Collector::from_boxed(env, config.actor.segment_steps, seed, &agent);
-    collector.set_overlap(config.actor.overlap_steps);
+    let mut collector = collector(cli, &config, env, &agent);
     collector.collect(&agent, 0, 0)?;
     let t = Instant::now();
     for _ in 0..segments {
@@ -239,6 +237,15 @@ fn bench(cli: &Cli, segments: u32) -> anyhow::Result<()> {
         })
     );
     Ok(())
+}
+
+/// The collector over this actor's envs: actions drawn from (run.seed, index), the
+/// servers' steps overlapped as `actor.overlap_steps` says.
+fn collector(cli: &Cli, config: &RunConfig, env: Box<dyn BatchEnv>, agent: &Agent) -> Collector {
+    let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
+    let mut c = Collector::from_boxed(env, config.actor.segment_steps, seed, agent);
+    c.set_overlap(config.actor.overlap_steps);
+    c
 }
 
 /// How a session is steered from outside.
@@ -290,9 +297,7 @@ impl Actor {
                 Some(l)
             }
         };
-        let seed = descrl_sim::rng::mix_seed(config.run.seed, 5000 + cli.index);
-        let mut collector = Collector::from_boxed(env, config.actor.segment_steps, seed, &agent);
-        collector.set_overlap(config.actor.overlap_steps);
+        let collector = collector(cli, &config, env, &agent);
         if collector.overlaps() {
             let why = if labeler.is_some() {
                 "off: descriptions need every env at the same step"

@@ -171,27 +171,22 @@ pub(crate) fn write(
                 .iter()
                 .find(|(m, _, _)| m == metric)
                 .expect("checked");
+            let top = runs
+                .iter()
+                .flat_map(|c| c.points[k].iter().map(|p| p[1]))
+                .chain(baselines.iter().map(|b| b.values[k]))
+                .fold(f64::MIN, f64::max);
             let y_max = if unit {
                 1.0
             } else if metric == "return" {
                 // Returns may be of any scale (CartPole 500, MiniWorld ≤ 1): fit them.
-                let top = runs
-                    .iter()
-                    .flat_map(|c| c.points[k].iter().map(|p| p[1]))
-                    .chain(baselines.iter().map(|b| b.values[k]))
-                    .fold(f64::MIN, f64::max);
                 if top > 0.0 {
                     top * 1.1
                 } else {
                     1.0
                 }
             } else {
-                let top = runs
-                    .iter()
-                    .flat_map(|c| c.points[k].iter().map(|p| p[1]))
-                    .chain(baselines.iter().map(|b| b.values[k]))
-                    .fold(1.0f64, f64::max);
-                (top * 1.1).ceil()
+                (top.max(1.0) * 1.1).ceil()
             };
             let what = if metric == "return" {
                 "training"

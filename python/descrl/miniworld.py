@@ -185,8 +185,7 @@ def main(argv=None):
         r, n, s = play(a.env, a.random, seed=a.seed or 0)
         print(json.dumps({
             "policy": "random", "split": "train", "env": a.env, "episodes": a.random,
-            "return": float(r.mean()),
-            "mean_return": float(r.mean()), "sd_return": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
+            "return": float(r.mean()), "sd_return": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
             "success": float(s.mean()), "mean_length": float(n.mean()),
         }), flush=True)
         return

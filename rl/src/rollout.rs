@@ -410,12 +410,7 @@ impl Collector {
                 &mut self.ep_len,
                 &mut traj.episodes,
             );
-            traj.rewards.extend_from_slice(&out.rewards);
-            traj.terminated.extend_from_slice(&out.terminated);
-            traj.truncated.extend_from_slice(&out.truncated);
-            traj.actions.extend_from_slice(&acted.actions);
-            traj.log_probs.extend_from_slice(&acted.log_probs);
-            traj.values.extend_from_slice(&acted.values);
+            traj.record(out, 0..out.rewards.len(), &acted);
             self.state = acted.hidden.map(|h| reset_done(&h, &done));
             if let Some(h) = hook.as_mut() {
                 h.after_step(&done);
@@ -462,14 +457,7 @@ impl Collector {
                     &mut self.ep_len,
                     &mut traj.episodes,
                 );
-                traj.rewards.extend_from_slice(&out.rewards[rows.clone()]);
-                traj.terminated
-                    .extend_from_slice(&out.terminated[rows.clone()]);
-                traj.truncated
-                    .extend_from_slice(&out.truncated[rows.clone()]);
-                traj.actions.extend_from_slice(&acted.actions);
-                traj.log_probs.extend_from_slice(&acted.log_probs);
-                traj.values.extend_from_slice(&acted.values);
+                traj.record(out, rows.clone(), &acted);
                 states[g] = acted.hidden.map(|h| reset_done(&h, &done));
                 // While this group's servers step, the loop goes on to the next group.
                 if step + 1 < t_len {
@@ -636,6 +624,17 @@ impl Trajectory {
             truncated: Vec::with_capacity(steps),
             episodes: Vec::new(),
         }
+    }
+
+    /// One step of envs `rows`: what the env returned for them and what they chose.
+    fn record(&mut self, out: &StepBatch, rows: std::ops::Range<usize>, acted: &Acted) {
+        self.rewards.extend_from_slice(&out.rewards[rows.clone()]);
+        self.terminated
+            .extend_from_slice(&out.terminated[rows.clone()]);
+        self.truncated.extend_from_slice(&out.truncated[rows]);
+        self.actions.extend_from_slice(&acted.actions);
+        self.log_probs.extend_from_slice(&acted.log_probs);
+        self.values.extend_from_slice(&acted.values);
     }
 
     /// The wire segment: observations shaped `[T, N, ...]` by `spec`, and V(s_T) per

@@ -83,10 +83,10 @@ struct Server {
     num_envs: usize,
 }
 
-/// N envs over the `Simulator` servers of `addrs`.
 /// A step call on its way: the server's answer, or why the call failed.
 type PendingStep = tokio::task::JoinHandle<std::result::Result<StepResponse, tonic::Status>>;
 
+/// N envs over the `Simulator` servers of `addrs`.
 pub struct RemoteEnv {
     /// One worker thread: a group's step call goes on while the actor runs inference.
     runtime: tokio::runtime::Runtime,
