@@ -88,9 +88,10 @@ if [[ -n "$bin_dir" ]]; then
 else
   flags=()
   [[ "$profile" == release ]] && flags=(--release)
-  cargo build "${flags[@]}" -q -p descrl-learner -p descrl-actor
-  # Its own build: built together, features would unify into a third set.
-  [[ -n "$teacher" ]] && cargo build "${flags[@]}" -q -p descrl-teacher
+  # The three services in one build, always, as every script builds them: built
+  # apart, the teacher's dependencies unify into another feature set (syn, tower,
+  # hyper-util, ...) and most of the tree is compiled a second time.
+  cargo build "${flags[@]}" -q -p descrl-learner -p descrl-actor -p descrl-teacher
   bin="${CARGO_TARGET_DIR:-target}/$profile"
 fi
 

@@ -18,7 +18,7 @@ while [[ $# -gt 0 ]]; do
   esac
 done
 source scripts/setup.sh
-if [[ "$profile" == release ]]; then cargo build --release -q -p descrl-learner -p descrl-actor; else cargo build -q -p descrl-learner -p descrl-actor; fi
+if [[ "$profile" == release ]]; then cargo build --release -q -p descrl-learner -p descrl-actor -p descrl-teacher; else cargo build -q -p descrl-learner -p descrl-actor -p descrl-teacher; fi
 out="$(mktemp -d)"
 "${CARGO_TARGET_DIR:-target}/$profile/descrl-learner" sync --config "$config" --run-dir "$out/sync" \
   --total-env-steps "$steps" --progress-every-s 1000 > /dev/null 2>&1

@@ -16,7 +16,7 @@ out="${1:-models/pdescrl-tiny-pt}"
 data="${DATA:-runs/pretrain-data}"
 config="${CONFIG:-configs/pdescrl-tiny.toml}"
 source scripts/setup.sh
-cargo build --release -q -p descrl-teacher -p descrl-learner
+cargo build --release -q -p descrl-learner -p descrl-actor -p descrl-teacher
 bin="${CARGO_TARGET_DIR:-target}/release"
 "$bin/descrl-teacher" build-dataset --config "$config" --out "$data/train" \
   --samples 20000 --shard-samples 2000

@@ -14,7 +14,7 @@ minutes="${2:-28}"
 episodes="${3:-500}"
 mkdir -p "$out"
 source scripts/setup.sh
-cargo build --release -q -p descrl-learner -p descrl-actor
+cargo build --release -q -p descrl-learner -p descrl-actor -p descrl-teacher
 bin="${CARGO_TARGET_DIR:-target}/release"
 
 # Samples VmRSS (KiB) of every process that talks to the learner on $1 into $2.

@@ -8,6 +8,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-models/adgen-tiny}"; shift || true
 source scripts/setup.sh
-cargo build --release -q -p descrl-teacher
+cargo build --release -q -p descrl-learner -p descrl-actor -p descrl-teacher
 "${CARGO_TARGET_DIR:-target}/release/descrl-teacher" train-generator --out "$out" --json "$@" > "$out.report.tmp"
 mv "$out.report.tmp" "$out/report.json"
