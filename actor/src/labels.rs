@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use descrl_proto::v1::{LabelRequest, LabelResponse, LabelSlots, Segment, WindowMode};
 use descrl_rl::config::{DescrlSection, Variant};
-use descrl_rl::rollout::StepHook;
+use descrl_rl::rollout::{labels_only_segment, KeptStep, StepHook};
 use descrl_sim::obs::{names, Buffer, ObsSpec};
 use descrl_sim::vec_env::BatchEnv;
 use descrl_transport::journal::Journal;
@@ -41,6 +41,12 @@ pub struct LabelStats {
     pub timed_out: u64,
     /// Answers for segments already shipped.
     pub late: u64,
+    /// Of those, shipped after all in labels-only segments (`descrl.late_labels`),
+    /// and how many such segments.
+    pub late_shipped: u64,
+    pub late_segments: u64,
+    /// Steps kept for a late answer that did not come within `descrl.late_label_ms`.
+    pub late_expired: u64,
     /// Sent, and still unanswered when the session with the learner ended (the
     /// requests are forgotten with it).
     pub reset: u64,
@@ -173,6 +179,31 @@ struct Fields {
     resolution: usize,
 }
 
+/// Writes `label` into `slots` at token position `at` (cut to `l` tokens; with `k`
+/// soft targets, the teacher's or else the hard target one-hot).
+fn write_label(slots: &mut Slots, at: usize, l: usize, k: usize, label: &Label) {
+    for (j, &t) in label.tokens.iter().take(l).enumerate() {
+        slots.ids[at + j] = t;
+        slots.mask[at + j] = 1;
+        if k > 0 {
+            let row = (at + j) * k;
+            match &label.soft {
+                Some(s) => {
+                    for c in 0..s.k {
+                        slots.soft_ids[row + c] = s.ids[j * s.k + c];
+                        slots.soft_probs[row + c] = s.probs[j * s.k + c];
+                    }
+                }
+                // No distribution from the teacher: the hard target, one-hot.
+                None => {
+                    slots.soft_ids[row] = t;
+                    slots.soft_probs[row] = 1.0;
+                }
+            }
+        }
+    }
+}
+
 /// Windows, requests and label slots of one actor.
 pub struct Labeler {
     variant: Variant,
@@ -188,6 +219,8 @@ pub struct Labeler {
     steps: usize,
     num_envs: usize,
     fields: Fields,
+    /// The observations (a labels-only segment carries them as any segment).
+    spec: ObsSpec,
     rings: Vec<Ring>,
     scratch: Frames,
     link: TeacherLink,
@@ -204,7 +237,41 @@ pub struct Labeler {
     last_step: Option<Instant>,
     /// Where every request and segment drop is booked (`--journal`).
     pub journal: Option<Journal>,
+    /// Late labels: the steps of requests in flight (their observation and state),
+    /// those whose segment shipped first (with when it did), and late answers with
+    /// their steps, waiting to ship as a labels-only segment.
+    late: Late,
 }
+
+/// The late-label path of a labeler (`descrl.late_labels`).
+struct Late {
+    on: bool,
+    keep: Duration,
+    /// The recurrent state's wire name (the network's state field), if it has one.
+    state_field: Option<String>,
+    kept: HashMap<u64, KeptStep>,
+    waiting: HashMap<u64, (KeptStep, Instant)>,
+    ready: Vec<(KeptStep, Label)>,
+    /// When the oldest of `ready` came.
+    since: Option<Instant>,
+    next_id: u64,
+    /// The policy version of the newest segment finished (labels-only segments go out
+    /// under it).
+    version: u64,
+    /// The teacher's answers per second as measured (None until a second of them),
+    /// and the current window's count and start.
+    rate: Option<f64>,
+    answers: u64,
+    window: Option<Instant>,
+}
+
+/// Segment ids of labels-only segments start here (an actor's own segments count
+/// up from 0), so both kinds are unique per actor.
+pub const LABELS_ONLY_IDS: u64 = 1 << 62;
+
+/// A labels-only segment goes out once it has a label for every env, or its oldest
+/// label has waited this long.
+const LATE_SHIP_AFTER: Duration = Duration::from_millis(500);
 
 /// Soft targets as (K', ids `[n·K']`, probabilities `[n·K']`).
 impl Labeler {
@@ -219,6 +286,7 @@ impl Labeler {
         max_len: usize,
         vocab: i64,
         link: TeacherLink,
+        state_field: Option<String>,
     ) -> anyhow::Result<Labeler> {
         let find = |name: &str| {
             spec.fields
@@ -246,6 +314,7 @@ impl Labeler {
             steps: steps as usize,
             num_envs,
             fields,
+            spec: spec.clone(),
             rings: (0..num_envs).map(|_| Ring::new(c.k + 1, px)).collect(),
             scratch: Frames::default(),
             link,
@@ -259,6 +328,20 @@ impl Labeler {
             step_s: 0.005,
             last_step: None,
             journal: None,
+            late: Late {
+                on: c.late_labels,
+                keep: Duration::from_millis(c.late_label_ms),
+                state_field,
+                kept: HashMap::new(),
+                waiting: HashMap::new(),
+                ready: Vec::new(),
+                since: None,
+                next_id: LABELS_ONLY_IDS,
+                version: 0,
+                rate: None,
+                answers: 0,
+                window: None,
+            },
         })
     }
 
@@ -297,6 +380,15 @@ impl Labeler {
                 "a new session: label requests in flight forgotten, segments waiting for labels dropped"
             );
         }
+        let late = (self.late.waiting.len() + self.late.ready.len()) as u64;
+        if late > 0 {
+            self.stats.reset += late;
+            metrics::counter!("descrl_actor_labels_total", "outcome" => "reset").increment(late);
+        }
+        self.late.kept.clear();
+        self.late.waiting.clear();
+        self.late.ready.clear();
+        self.late.since = None;
         self.in_flight.clear();
         self.slots.clear();
         self.finished.clear();
@@ -325,6 +417,7 @@ impl Labeler {
 
     /// A segment has its last step: it waits for its labels from now.
     pub fn finish(&mut self, segment: Segment) {
+        self.late.version = segment.policy_version;
         self.finished.push_back(Finished {
             segment,
             at: Instant::now(),
@@ -353,26 +446,135 @@ impl Labeler {
                 metrics::counter!("descrl_actor_labels_total", "outcome" => "timed_out")
                     .increment(outstanding as u64);
                 let journal = &self.journal;
+                let late = &mut self.late;
                 self.in_flight.retain(|&req, (s, _, _)| {
                     let keep = *s != id;
                     if !keep {
                         book(journal, "timed_out", Some(req));
+                        // Its answer may still come: the step waits for it.
+                        if let Some(k) = late.kept.remove(&req) {
+                            late.waiting.insert(req, (k, now));
+                        }
                     }
                     keep
                 });
             }
             if let Some(s) = self.slots.remove(&id) {
-                f.segment.labels = self.slots_to_wire(s);
+                f.segment.labels = self.slots_to_wire(s, self.steps, self.num_envs);
             }
             out.push(f.segment);
+        }
+        self.expire_late(now);
+        while let Some(seg) = self.late_segment(now) {
+            out.push(seg);
         }
         out
     }
 
-    fn slots_to_wire(&self, s: Slots) -> Option<LabelSlots> {
-        let shape = [self.steps, self.num_envs, self.max_len];
+    /// Requests the teacher may hold for this actor (in flight, and sent for steps
+    /// whose segment has shipped): `descrl.max_in_flight`, and with late labels no more
+    /// than the teacher answers in half of `late_label_ms` at its measured rate (at
+    /// least 4), so what is asked is answered before its step is forgotten.
+    fn in_flight_cap(&self) -> usize {
+        match self.late.rate {
+            Some(r) if self.late.on => {
+                let fits = (r * self.late.keep.as_secs_f64() / 2.0) as usize;
+                fits.clamp(4, self.max_in_flight.max(4))
+                    .min(self.max_in_flight)
+            }
+            _ => self.max_in_flight,
+        }
+    }
+
+    /// Counts one answer into the teacher's measured rate (answers per second, an EMA
+    /// over windows of a second or more).
+    fn note_answer(&mut self, now: Instant) {
+        let late = &mut self.late;
+        late.answers += 1;
+        let start = *late.window.get_or_insert(now);
+        let dt = now.duration_since(start).as_secs_f64();
+        if dt >= 1.0 {
+            let r = late.answers as f64 / dt;
+            late.rate = Some(late.rate.map_or(r, |old| 0.7 * old + 0.3 * r));
+            late.answers = 0;
+            late.window = Some(now);
+        }
+    }
+
+    /// Forgets kept steps whose answer has not come within `descrl.late_label_ms`.
+    fn expire_late(&mut self, now: Instant) {
+        let keep = self.late.keep;
+        let journal = &self.journal;
+        let mut expired = 0;
+        self.late.waiting.retain(|&req, (_, since)| {
+            let live = now.duration_since(*since) < keep;
+            if !live {
+                expired += 1;
+                book(journal, "expired", Some(req));
+            }
+            live
+        });
+        if expired > 0 {
+            self.stats.late_expired += expired;
+            metrics::counter!("descrl_actor_late_labels_total", "outcome" => "expired")
+                .increment(expired);
+        }
+    }
+
+    /// A labels-only segment of late answers (at most one per env slot of a segment),
+    /// once there is one for every env or the oldest has waited `LATE_SHIP_AFTER`.
+    fn late_segment(&mut self, now: Instant) -> Option<Segment> {
+        let since = self.late.since?;
+        let n = self.late.ready.len().min(self.num_envs);
+        if n == 0 || (n < self.num_envs && now.duration_since(since) < LATE_SHIP_AFTER) {
+            return None;
+        }
+        let batch: Vec<(KeptStep, Label)> = self.late.ready.drain(..n).collect();
+        self.late.since = (!self.late.ready.is_empty()).then_some(now);
+        let (l, k) = (self.max_len, self.soft_k);
+        let mut slots = Slots {
+            ids: vec![0; n * l],
+            mask: vec![0; n * l],
+            soft_ids: vec![0; n * l * k],
+            soft_probs: vec![0.0; n * l * k],
+            outstanding: 0,
+        };
+        for (i, (_, label)) in batch.iter().enumerate() {
+            write_label(&mut slots, i * l, l, k, label);
+        }
+        let kept: Vec<KeptStep> = batch.into_iter().map(|(s, _)| s).collect();
+        let id = self.late.next_id;
+        self.late.next_id += 1;
+        let built = labels_only_segment(
+            &self.spec,
+            &kept,
+            self.late.state_field.as_deref(),
+            self.actor_id,
+            id,
+            self.late.version,
+        );
+        let mut seg = match built {
+            Ok(seg) => seg,
+            Err(e) => {
+                self.fail(&format!("labels-only segment: {e}"), None);
+                return None;
+            }
+        };
+        seg.labels = self.slots_to_wire(slots, 1, n);
+        self.stats.late_shipped += n as u64;
+        self.stats.late_segments += 1;
+        metrics::counter!("descrl_actor_late_labels_total", "outcome" => "shipped")
+            .increment(n as u64);
+        if let Some(j) = &self.journal {
+            j.write(serde_json::json!({"ev": "made", "actor": self.actor_id, "seg": id, "labels_only": true}));
+        }
+        Some(seg)
+    }
+
+    fn slots_to_wire(&self, s: Slots, t: usize, n: usize) -> Option<LabelSlots> {
+        let shape = [t, n, self.max_len];
         let (soft_ids, soft_probs) = if self.soft_k > 0 {
-            let k = [self.steps, self.num_envs, self.max_len, self.soft_k];
+            let k = [t, n, self.max_len, self.soft_k];
             (
                 Some(from_i64(&k, &s.soft_ids).ok()?),
                 Some(from_f32(&k, &s.soft_probs).ok()?),
@@ -397,12 +599,23 @@ impl Labeler {
     }
 
     fn answer(&mut self, a: LabelResponse) {
+        self.note_answer(Instant::now());
         let req = Some(a.request_id);
         let Some((seg, step, env)) = self.in_flight.remove(&a.request_id) else {
             self.stats.late += 1;
             self.count("late", req);
+            if let Some((kept, _)) = self.late.waiting.remove(&a.request_id) {
+                match read_label(a, self.vocab, self.soft_k) {
+                    Ok(label) => {
+                        self.late.since.get_or_insert_with(Instant::now);
+                        self.late.ready.push((kept, label));
+                    }
+                    Err(why) => self.fail(&why, req),
+                }
+            }
             return;
         };
+        self.late.kept.remove(&a.request_id);
         let Some(slots) = self.slots.get_mut(&seg) else {
             // In flight, but its segment's slots are gone (they go together in
             // `ready` and `reset`, so this should not happen): booked as its end.
@@ -423,27 +636,8 @@ impl Labeler {
         let Some(slots) = self.slots.get_mut(&seg) else {
             return;
         };
-        let at = (step * self.num_envs + env) * l;
-        for (j, &t) in tokens.iter().take(l).enumerate() {
-            slots.ids[at + j] = t;
-            slots.mask[at + j] = 1;
-            if k > 0 {
-                let row = (at + j) * k;
-                match &soft {
-                    Some(s) => {
-                        for c in 0..s.k {
-                            slots.soft_ids[row + c] = s.ids[j * s.k + c];
-                            slots.soft_probs[row + c] = s.probs[j * s.k + c];
-                        }
-                    }
-                    // No distribution from the teacher: the hard target, one-hot.
-                    None => {
-                        slots.soft_ids[row] = t;
-                        slots.soft_probs[row] = 1.0;
-                    }
-                }
-            }
-        }
+        let label = Label { tokens, soft };
+        write_label(slots, (step * self.num_envs + env) * l, l, k, &label);
         self.stats.labelled += 1;
         self.count("ok", req);
     }
@@ -466,6 +660,7 @@ impl Labeler {
         step: usize,
         env: usize,
         vec: &dyn BatchEnv,
+        state: Option<&tch::Tensor>,
     ) -> Result<(), String> {
         self.stats.requested += 1;
         book(&self.journal, "requested", None);
@@ -474,7 +669,7 @@ impl Labeler {
             self.count("unavailable", None);
             return Ok(());
         }
-        if self.in_flight.len() >= self.max_in_flight {
+        if self.in_flight.len() + self.late.waiting.len() >= self.in_flight_cap() {
             self.stats.busy += 1;
             self.count("busy", None);
             return Ok(());
@@ -506,12 +701,24 @@ impl Labeler {
             env: env as u32,
             window: Some(window),
             soft_top_k: self.soft_k as u32,
-            // The segment ships after its remaining steps plus the deadline.
+            // The segment ships after its remaining steps plus the deadline; with late
+            // labels an answer is of use for `late_label_ms` after that.
             deadline_unix_ms: descrl_rl::rollout::unix_ms()
                 + self.deadline.as_millis() as u64
-                + ((self.steps - 1 - step) as f64 * self.step_s * 1e3) as u64,
+                + ((self.steps - 1 - step) as f64 * self.step_s * 1e3) as u64
+                + if self.late.on {
+                    self.late.keep.as_millis() as u64
+                } else {
+                    0
+                },
         };
-        self.send(req, seg, step, env);
+        if self.send(req, seg, step, env) && self.late.on {
+            let kept = KeptStep {
+                obs: vec.obs().rows(env..env + 1),
+                state: state.map(|s| s.narrow(1, env as i64, 1).copy()),
+            };
+            self.late.kept.insert(id, kept);
+        }
         Ok(())
     }
 
@@ -549,8 +756,9 @@ impl Labeler {
         }
     }
 
-    /// Hands the request to the teacher link; counted as in flight, or as not sent.
-    fn send(&mut self, req: LabelRequest, seg: u64, step: usize, env: usize) {
+    /// Hands the request to the teacher link; counted as in flight (true), or as not
+    /// sent.
+    fn send(&mut self, req: LabelRequest, seg: u64, step: usize, env: usize) -> bool {
         let id = req.request_id;
         match self.link.try_send(req) {
             Ok(()) => {
@@ -559,14 +767,17 @@ impl Labeler {
                     s.outstanding += 1;
                 }
                 book(&self.journal, "sent", Some(id));
+                true
             }
             Err(NotSent::Unavailable) => {
                 self.stats.unavailable += 1;
                 self.count("unavailable", None);
+                false
             }
             Err(NotSent::Busy) => {
                 self.stats.busy += 1;
                 self.count("busy", None);
+                false
             }
         }
     }
@@ -617,6 +828,7 @@ impl StepHook for Labeler {
         step: usize,
         env: &dyn BatchEnv,
         actions: &[i64],
+        state: Option<&tch::Tensor>,
     ) -> Result<(), String> {
         self.absorb();
         let now = Instant::now();
@@ -653,7 +865,7 @@ impl StepHook for Labeler {
         }
         if step.is_multiple_of(self.stride) {
             for i in 0..self.num_envs {
-                self.request(segment_id, step, i, env)?;
+                self.request(segment_id, step, i, env, state)?;
             }
         }
         Ok(())

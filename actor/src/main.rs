@@ -117,6 +117,8 @@ fn main() {
     }
 }
 
+/// The actor's life: metrics, then `--bench`, or register, build, and run sessions
+/// (reconnecting when the learner goes away) until a signal or the learner's end.
 fn run(cli: &Cli) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -124,14 +126,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         .thread_name("actor-io")
         .build()?;
     let _guard = runtime.enter();
-    if let Some(addr) = cli.metrics_addr {
-        metrics_exporter_prometheus::PrometheusBuilder::new()
-            .with_http_listener(addr)
-            .add_global_label("service", "actor")
-            .add_global_label("actor", cli.name.clone())
-            .install()
-            .with_context(|| format!("cannot serve metrics on {addr}"))?;
-    }
+    serve_metrics(cli)?;
     if let Some(segments) = cli.bench {
         return bench(cli, segments);
     }
@@ -142,21 +137,13 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     // The first Register gives the run config; envs and network are built once and
     // kept across reconnects.
     let ledger = Arc::new(std::sync::Mutex::new(ledger::Ledger::default()));
-    let journal = match &cli.journal {
-        Some(path) => {
-            let j =
-                Journal::open(path).with_context(|| format!("--journal: {}", path.display()))?;
-            j.write(
-                serde_json::json!({"ev": "start", "pid": std::process::id(), "name": cli.name}),
-            );
-            Some(j)
-        }
-        None => None,
+    let journal = open_journal(cli)?;
+    let reconnect = |num_envs: u32| {
+        with_backoff(cli, &stop, || {
+            connect(&runtime, cli, num_envs, &stop, &ledger, &journal)
+        })
     };
-    let Some(mut link) = with_backoff(cli, &stop, || {
-        connect(&runtime, cli, 0, &stop, &ledger, &journal)
-    })?
-    else {
+    let Some(mut link) = reconnect(0)? else {
         return Ok(());
     };
     let mut actor = Actor::build(cli, &runtime, &link, journal.clone())?;
@@ -166,27 +153,19 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         stop: &stop,
         probe: &probe,
     };
-    loop {
-        match actor.session(&mut link, &control) {
-            Ok(()) => break,
-            Err(e) => {
-                if stop.load(Ordering::Relaxed) {
-                    break;
-                }
-                tracing::warn!(error = %format!("{e:#}"), "lost the learner; reconnecting");
-                // The learner may have restarted from an older checkpoint: take its
-                // weights again rather than keep ours.
-                actor.version = None;
-                let num_envs = actor.collector.num_envs() as u32;
-                match with_backoff(cli, &stop, || {
-                    connect(&runtime, cli, num_envs, &stop, &ledger, &journal)
-                })? {
-                    Some(l) => link = l,
-                    None => break,
-                }
-                tracing::info!(actor_id = link.reg.actor_id, "re-registered");
-            }
+    while let Err(e) = actor.session(&mut link, &control) {
+        if stop.load(Ordering::Relaxed) {
+            break;
         }
+        tracing::warn!(error = %format!("{e:#}"), "lost the learner; reconnecting");
+        // The learner may have restarted from an older checkpoint: take its weights
+        // again rather than keep ours.
+        actor.version = None;
+        match reconnect(actor.collector.num_envs() as u32)? {
+            Some(l) => link = l,
+            None => break,
+        }
+        tracing::info!(actor_id = link.reg.actor_id, "re-registered");
     }
     // The last session's segments still in flight are booked as it closes.
     drop(link);
@@ -203,6 +182,29 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Prometheus metrics on `--metrics-addr`, labelled with this actor's name.
+fn serve_metrics(cli: &Cli) -> anyhow::Result<()> {
+    if let Some(addr) = cli.metrics_addr {
+        metrics_exporter_prometheus::PrometheusBuilder::new()
+            .with_http_listener(addr)
+            .add_global_label("service", "actor")
+            .add_global_label("actor", cli.name.clone())
+            .install()
+            .with_context(|| format!("cannot serve metrics on {addr}"))?;
+    }
+    Ok(())
+}
+
+/// The `--journal` file, opened for appending, with this start booked.
+fn open_journal(cli: &Cli) -> anyhow::Result<Option<Journal>> {
+    let Some(path) = &cli.journal else {
+        return Ok(None);
+    };
+    let j = Journal::open(path).with_context(|| format!("--journal: {}", path.display()))?;
+    j.write(serde_json::json!({"ev": "start", "pid": std::process::id(), "name": cli.name}));
+    Ok(Some(j))
 }
 
 /// `--bench`: the collection's env steps/s with this config's envs and network.
@@ -472,8 +474,8 @@ impl Actor {
             let s = &l.stats;
             let (p50, p99) = s.wait_percentiles_ms();
             eprintln!(
-                "descrl-actor {name}: labels requested {} labelled {} failed {} unavailable {} busy {} timed_out {} late {} reset {}; segments dropped unsent at a reconnect {}; segment wait for labels p50 {p50:.1} ms p99 {p99:.1} ms over {} segments",
-                s.requested, s.labelled, s.failed, s.unavailable, s.busy, s.timed_out, s.late, s.reset, s.segments_dropped, s.waits.len()
+                "descrl-actor {name}: labels requested {} labelled {} failed {} unavailable {} busy {} timed_out {} late {} (shipped late {} in {} labels-only segments, expired {}) reset {}; segments dropped unsent at a reconnect {}; segment wait for labels p50 {p50:.1} ms p99 {p99:.1} ms over {} segments",
+                s.requested, s.labelled, s.failed, s.unavailable, s.busy, s.timed_out, s.late, s.late_shipped, s.late_segments, s.late_expired, s.reset, s.segments_dropped, s.waits.len()
             );
         }
     }
@@ -501,67 +503,85 @@ fn envs(cli: &Cli, config: &RunConfig, num_envs: usize) -> anyhow::Result<Box<dy
                 config.env.cartpole,
             )?))
         }
-        EnvBackend::Remote => {
-            let addrs = if !cli.sim.is_empty() {
-                cli.sim.clone()
-            } else if config.env.remote.is_empty() {
-                return Err(fatal(
-                    "env.backend = \"remote\" needs servers: list them in env.remote or pass --sim host:port".into(),
-                ));
-            } else {
-                let (r, k) = (&config.env.remote, config.env.servers_per_actor);
-                (0..k)
-                    .map(|j| r[(cli.index as usize * k + j) % r.len()].clone())
-                    .collect()
-            };
-            if let Some(a) = addrs
-                .iter()
-                .enumerate()
-                .find_map(|(i, a)| addrs[..i].contains(a).then_some(a))
-            {
-                return Err(fatal(format!(
-                    "this actor would step the Simulator server {a} twice (servers {addrs:?}): list more servers in env.remote or lower env.servers_per_actor"
-                )));
-            }
-            let mut options = RemoteOptions::new(config.env.task);
-            if config.env.task == descrl_sim::task::TaskKind::External {
-                options.task_name = config.env.external.name.clone();
-            }
-            options.security = cli.creds.security.clone();
-            options.seed = Some(descrl_sim::rng::mix_seed(config.run.seed, 1000 + cli.index));
-            tracing::info!(servers = ?addrs, "connecting to the Simulator servers");
-            let env = RemoteEnv::connect(&addrs, options).map_err(|e| fatal(e.to_string()))?;
-            let expected = descrl_rl::obs_spec(config);
-            if !descrl_simserver::remote::same_layout(env.spec(), &expected) {
-                let names = |s: &descrl_sim::obs::ObsSpec| {
-                    s.fields
-                        .iter()
-                        .map(|f| format!("{} {:?} {:?}", f.name, f.dtype, f.shape))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                };
-                return Err(fatal(format!(
-                    "the Simulator servers observe [{}], the run's [env] table gives [{}]: serve the run's config (descrl-sim serve --config RUN.toml)",
-                    names(env.spec()),
-                    names(&expected)
-                )));
-            }
-            labels::check_look_ahead(
-                config.descrl.variant,
-                &env,
-                &format!("the Simulator servers {addrs:?}"),
-            )
-            .map_err(fatal)?;
-            if env.num_envs() > num_envs {
-                return Err(fatal(format!(
-                    "the Simulator servers {addrs:?} have {} envs, the learner takes at most {num_envs} per actor (actor.num_envs): raise it or serve fewer",
-                    env.num_envs()
-                )));
-            }
-            tracing::info!(envs = env.num_envs(), "stepping remote envs");
-            Ok(Box::new(env))
-        }
+        EnvBackend::Remote => remote_envs(cli, config, num_envs),
     }
+}
+
+/// The `Simulator` servers this actor steps: `--sim`, else its `env.servers_per_actor`
+/// of `env.remote` (actor i takes `remote[(i·k + j) % len]`), each at most once.
+fn server_addrs(cli: &Cli, config: &RunConfig) -> anyhow::Result<Vec<String>> {
+    let fatal = |m: String| anyhow::Error::new(Fatal(m));
+    let addrs: Vec<String> = if !cli.sim.is_empty() {
+        cli.sim.clone()
+    } else if config.env.remote.is_empty() {
+        return Err(fatal(
+            "env.backend = \"remote\" needs servers: list them in env.remote or pass --sim host:port".into(),
+        ));
+    } else {
+        let (r, k) = (&config.env.remote, config.env.servers_per_actor);
+        (0..k)
+            .map(|j| r[(cli.index as usize * k + j) % r.len()].clone())
+            .collect()
+    };
+    if let Some(a) = addrs
+        .iter()
+        .enumerate()
+        .find_map(|(i, a)| addrs[..i].contains(a).then_some(a))
+    {
+        return Err(fatal(format!(
+            "this actor would step the Simulator server {a} twice (servers {addrs:?}): list more servers in env.remote or lower env.servers_per_actor"
+        )));
+    }
+    Ok(addrs)
+}
+
+/// The envs of this actor's `Simulator` servers, checked against what the learner
+/// expects: the run's observation layout, the look-ahead a variant needs, and at most
+/// `num_envs` envs.
+fn remote_envs(
+    cli: &Cli,
+    config: &RunConfig,
+    num_envs: usize,
+) -> anyhow::Result<Box<dyn BatchEnv>> {
+    let fatal = |m: String| anyhow::Error::new(Fatal(m));
+    let addrs = server_addrs(cli, config)?;
+    let mut options = RemoteOptions::new(config.env.task);
+    if config.env.task == descrl_sim::task::TaskKind::External {
+        options.task_name = config.env.external.name.clone();
+    }
+    options.security = cli.creds.security.clone();
+    options.seed = Some(descrl_sim::rng::mix_seed(config.run.seed, 1000 + cli.index));
+    tracing::info!(servers = ?addrs, "connecting to the Simulator servers");
+    let env = RemoteEnv::connect(&addrs, options).map_err(|e| fatal(e.to_string()))?;
+    let expected = descrl_rl::obs_spec(config);
+    if !descrl_simserver::remote::same_layout(env.spec(), &expected) {
+        let names = |s: &descrl_sim::obs::ObsSpec| {
+            s.fields
+                .iter()
+                .map(|f| format!("{} {:?} {:?}", f.name, f.dtype, f.shape))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        return Err(fatal(format!(
+            "the Simulator servers observe [{}], the run's [env] table gives [{}]: serve the run's config (descrl-sim serve --config RUN.toml)",
+            names(env.spec()),
+            names(&expected)
+        )));
+    }
+    labels::check_look_ahead(
+        config.descrl.variant,
+        &env,
+        &format!("the Simulator servers {addrs:?}"),
+    )
+    .map_err(fatal)?;
+    if env.num_envs() > num_envs {
+        return Err(fatal(format!(
+            "the Simulator servers {addrs:?} have {} envs, the learner takes at most {num_envs} per actor (actor.num_envs): raise it or serve fewer",
+            env.num_envs()
+        )));
+    }
+    tracing::info!(envs = env.num_envs(), "stepping remote envs");
+    Ok(Box::new(env))
 }
 
 /// The labeler of a description variant, with its link to the teacher.
@@ -600,6 +620,7 @@ fn labeler(
         max_len as usize,
         vocab,
         link,
+        agent.state_spec().first().map(|f| f.name.clone()),
     )
 }
 
@@ -666,8 +687,10 @@ impl StepHook for Shipping<'_> {
         step: usize,
         env: &dyn BatchEnv,
         actions: &[i64],
+        state: Option<&tch::Tensor>,
     ) -> Result<(), String> {
-        self.labeler.before_step(segment_id, step, env, actions)?;
+        self.labeler
+            .before_step(segment_id, step, env, actions, state)?;
         if self.error.is_none() {
             self.error = ship_ready(self.labeler, self.sender).err();
         }

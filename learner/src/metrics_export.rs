@@ -100,6 +100,11 @@ fn describe() {
         Unit::Count,
         "steps trained on with a teacher label (L_CE)"
     );
+    describe_counter!(
+        "descrl_late_labels_total",
+        Unit::Count,
+        "late descriptions (labels-only segments), in labelled steps, by outcome: stored, trained, evicted"
+    );
     describe_gauge!(
         "descrl_label_coverage",
         "labelled steps / trained steps of the last update (runs with L_CE)"

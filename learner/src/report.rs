@@ -41,6 +41,8 @@ pub struct Progress {
     /// Labelled and trained steps over the run (label coverage, runs that train on
     /// descriptions).
     coverage: (u64, u64),
+    /// Late labels (labels-only segments) trained on, in labelled steps.
+    late_labelled: u64,
 }
 
 impl Progress {
@@ -74,6 +76,7 @@ impl Progress {
             update_lengths: (0, 0),
             collapse: crate::collapse::CollapseWatch::new(collapse.0, collapse.1),
             coverage: (0, 0),
+            late_labelled: 0,
         })
     }
 
@@ -149,6 +152,7 @@ impl Progress {
             self.coverage.0 += stats.labelled_steps;
             self.coverage.1 += stats.batch_steps;
         }
+        self.late_labelled += stats.late_labelled_steps;
         if stats.non_finite {
             metrics::counter!("descrl_updates_skipped_total", "reason" => "non_finite_gradient")
                 .increment(1);
@@ -246,6 +250,7 @@ impl Progress {
             "policy_lag_max": lags.last(),
             "label_coverage": (self.coverage.1 > 0)
                 .then(|| self.coverage.0 as f64 / self.coverage.1 as f64),
+            "late_labelled_steps": self.late_labelled,
             "reached_target": self.target,
             "reached_target_wall_s": self.reached.map(|r| r.0),
             "reached_target_env_steps": self.reached.map(|r| r.1),
@@ -378,6 +383,9 @@ fn terminal_line(
     }
     if let Some(c) = now.coverage {
         msg += &format!("  labelled {:.0}%", c * 100.0);
+        if stats.late_labelled_steps > 0 {
+            msg += &format!(" + {} late", stats.late_labelled_steps);
+        }
     }
     for (task, l) in &stats.aux_losses {
         msg += &format!("  {task} {l:.3}");

@@ -62,31 +62,9 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
         stop,
         deadline,
     } = run_dir::start(args, &config, "learner")?;
-    let journal = if listen.journal {
-        let path = run_dir.root.join("journal.jsonl");
-        let j = Journal::open(&path).with_context(|| format!("--journal: {}", path.display()))?;
-        j.write(json!({
-            "ev": "start",
-            "pid": std::process::id(),
-            "update": trainer.counters.updates,
-            "policy_version": trainer.counters.policy_version,
-        }));
-        Some(j)
-    } else {
-        None
-    };
-    let journal_end = journal.clone();
-    let mut server = Server::start(&runtime, &trainer, listen, journal)?;
-    eprintln!(
-        "descrl-learner: serving gRPC on {}{}; run directory {}",
-        server.bound,
-        server
-            .shm_prefix
-            .as_ref()
-            .map(|p| format!(", shared memory prefix `{p}`"))
-            .unwrap_or_default(),
-        run_dir.root.display()
-    );
+    let journal = open_journal(&run_dir.root, &trainer, listen.journal)?;
+    let mut server = Server::start(&runtime, &trainer, listen, journal.clone())?;
+    server.announce(&run_dir.root);
     let (mut schedule, mut progress) = schedule::reporting(args, &config, &run_dir, &trainer)?;
     let mut batch = Vec::with_capacity(config.learner.segments_per_update);
     let mut interrupted = false;
@@ -101,42 +79,13 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
         if batch.len() < config.learner.segments_per_update {
             continue;
         }
-        let t = Instant::now();
-        let stats = match trainer.update(&batch) {
-            Ok(stats) => stats,
-            Err(PpoError::Untrainable(why)) => {
-                report::refused_batch(&why, batch.len());
-                server.times.dropped_untrainable += batch.len() as u64;
-                server.book("dropped", json!({"why": "untrainable"}), &batch);
-                batch.clear();
-                continue;
-            }
-            Err(e) => return Err(e.into()),
+        let Some(stats) = server.update(&mut trainer, &mut batch)? else {
+            continue;
         };
-        server.times.trained += batch.len() as u64;
-        server.book(
-            "trained",
-            json!({"update": trainer.counters.updates}),
-            &batch,
-        );
-        batch.clear();
-        server.publish(&trainer)?;
-        let dt = t.elapsed().as_secs_f64();
-        server.times.learn_s += dt;
-        metrics::histogram!("descrl_update_seconds").record(dt);
         progress.update(&trainer, &stats, server.update_line())?;
         schedule.after_update(&trainer, &run_dir, &mut progress)?;
     }
-    // Closed before it is emptied: a transport could otherwise slip a segment in (and
-    // ack it) after the last look, and no one would train or count it.
-    batch.extend(server.receiver.close().into_iter().map(|r| r.segment));
-    let leftover = batch.len() as u64;
-    server.book("dropped", json!({"why": "shutdown"}), &batch);
-    server.times.dropped_shutdown = leftover;
-    if leftover > 0 {
-        metrics::counter!("descrl_segments_dropped_total", "reason" => "shutdown")
-            .increment(leftover);
-    }
+    server.drop_leftovers(&mut batch);
     schedule.at_end(&trainer, &run_dir, &mut progress)?;
     let summary = progress.summary(
         &trainer,
@@ -145,11 +94,32 @@ pub fn train(args: &RunArgs, listen: Listen) -> anyhow::Result<()> {
     )?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     server.shutdown(runtime);
-    if let Some(j) = &journal_end {
+    if let Some(j) = &journal {
         j.write(json!({"ev": "end", "update": trainer.counters.updates}));
     }
     eprintln!("descrl-learner: run directory {}", run_dir.root.display());
     Ok(())
+}
+
+/// `<run-dir>/journal.jsonl` (`--journal`), opened for appending, with this start
+/// booked.
+fn open_journal(
+    root: &std::path::Path,
+    trainer: &descrl_rl::Trainer,
+    enabled: bool,
+) -> anyhow::Result<Option<Journal>> {
+    if !enabled {
+        return Ok(None);
+    }
+    let path = root.join("journal.jsonl");
+    let j = Journal::open(&path).with_context(|| format!("--journal: {}", path.display()))?;
+    j.write(json!({
+        "ev": "start",
+        "pid": std::process::id(),
+        "update": trainer.counters.updates,
+        "policy_version": trainer.counters.policy_version,
+    }));
+    Ok(Some(j))
 }
 
 /// Seconds spent waiting for segments and updating, and segments dropped stale.
@@ -165,6 +135,11 @@ struct Times {
     /// Accepted segments no update took: the batch being filled and the queue at the
     /// end.
     dropped_shutdown: u64,
+    /// Labels-only segments (late descriptions): kept, trained on, dropped as the
+    /// store filled.
+    late_stored: u64,
+    late_trained: u64,
+    late_evicted: u64,
 }
 
 /// The learner's serving side: the registry of actors, the receiving end of the one
@@ -184,6 +159,9 @@ struct Server {
     last_dead_check: Instant,
     times: Times,
     journal: Option<Journal>,
+    /// Labels-only segments for the next update, and their steps.
+    late: Vec<Segment>,
+    late_steps: usize,
 }
 
 impl Server {
@@ -219,12 +197,7 @@ impl Server {
             },
             max_policy_lag: Some(config.learner.max_policy_lag),
         };
-        let limits = RegistryLimits {
-            max_actors: config.learner.max_actors,
-            expiry: std::time::Duration::from_secs_f64(config.learner.actor_expiry_s),
-            max_streams_per_actor: config.learner.max_streams_per_actor,
-        };
-        let registry = Arc::new(Registry::with_limits(info, limits));
+        let registry = Arc::new(Registry::with_limits(info, registry_limits(config)));
         registry.set_policy_version(trainer.counters.policy_version);
         let gate: Arc<dyn SegmentGate> = registry.clone();
         let (ingest, receiver) = Ingest::new(spec, Some(gate), config.learner.queue_capacity);
@@ -237,15 +210,7 @@ impl Server {
             registry.clone(),
             ingest.clone(),
             broadcast.clone(),
-            GrpcLimits {
-                max_concurrent_streams: config.learner.grpc_max_streams_per_connection,
-                keepalive: std::time::Duration::from_secs_f64(config.learner.grpc_keepalive_s),
-                small_request_bytes: config.learner.grpc_small_request_bytes,
-                unary_timeout: std::time::Duration::from_secs_f64(
-                    config.learner.grpc_unary_timeout_s,
-                ),
-                ..GrpcLimits::default()
-            },
+            grpc_limits(config),
         );
         let updates = service.updates();
         updates.store(trainer.counters.updates, Ordering::Relaxed);
@@ -270,7 +235,108 @@ impl Server {
             last_dead_check: Instant::now(),
             times: Times::default(),
             journal,
+            late: Vec::new(),
+            late_steps: 0,
         })
+    }
+
+    /// Where it listens, on stderr.
+    fn announce(&self, run_dir: &std::path::Path) {
+        eprintln!(
+            "descrl-learner: serving gRPC on {}{}; run directory {}",
+            self.bound,
+            self.shm_prefix
+                .as_ref()
+                .map(|p| format!(", shared memory prefix `{p}`"))
+                .unwrap_or_default(),
+            run_dir.display()
+        );
+    }
+
+    /// A labels-only segment (late descriptions) kept for the next update; past
+    /// `capacity` labelled steps the oldest are dropped (booked and counted).
+    fn keep_late(&mut self, segment: Segment, capacity: usize) {
+        metrics::counter!("descrl_late_labels_total", "outcome" => "stored")
+            .increment(u64::from(segment.num_envs));
+        self.times.late_stored += 1;
+        self.late_steps += segment.num_envs as usize;
+        self.late.push(segment);
+        while self.late_steps > capacity.max(1) && self.late.len() > 1 {
+            let old = self.late.remove(0);
+            self.late_steps -= old.num_envs as usize;
+            self.times.late_evicted += 1;
+            metrics::counter!("descrl_late_labels_total", "outcome" => "evicted")
+                .increment(u64::from(old.num_envs));
+            self.book(
+                "dropped",
+                json!({"why": "late_evicted"}),
+                std::slice::from_ref(&old),
+            );
+        }
+    }
+
+    /// One update on `batch` (emptied) and the late labels kept so far, then the new
+    /// weights published; None when the update refused the batch as untrainable
+    /// (dropped, booked and counted).
+    fn update(
+        &mut self,
+        trainer: &mut descrl_rl::Trainer,
+        batch: &mut Vec<Segment>,
+    ) -> anyhow::Result<Option<descrl_rl::ppo::UpdateStats>> {
+        let t = Instant::now();
+        let late = std::mem::take(&mut self.late);
+        self.late_steps = 0;
+        let stats = match trainer.update_with_late(batch, &late) {
+            Ok(stats) => stats,
+            Err(PpoError::Untrainable(why)) => {
+                report::refused_batch(&why, batch.len() + late.len());
+                self.times.dropped_untrainable += (batch.len() + late.len()) as u64;
+                self.book("dropped", json!({"why": "untrainable"}), batch);
+                self.book("dropped", json!({"why": "untrainable"}), &late);
+                batch.clear();
+                return Ok(None);
+            }
+            Err(e) => return Err(e.into()),
+        };
+        self.times.trained += batch.len() as u64;
+        self.times.late_trained += late.len() as u64;
+        if stats.late_labelled_steps > 0 {
+            metrics::counter!("descrl_late_labels_total", "outcome" => "trained")
+                .increment(stats.late_labelled_steps);
+        }
+        self.book(
+            "trained",
+            json!({"update": trainer.counters.updates}),
+            batch,
+        );
+        self.book(
+            "trained",
+            json!({"update": trainer.counters.updates, "labels_only": true}),
+            &late,
+        );
+        batch.clear();
+        self.publish(trainer)?;
+        let dt = t.elapsed().as_secs_f64();
+        self.times.learn_s += dt;
+        metrics::histogram!("descrl_update_seconds").record(dt);
+        Ok(Some(stats))
+    }
+
+    /// At the end: the batch being filled and whatever is still queued are dropped,
+    /// booked and counted. The queue is closed before it is emptied: a transport could
+    /// otherwise slip a segment in (and ack it) after the last look, and no one would
+    /// train or count it.
+    fn drop_leftovers(&mut self, batch: &mut Vec<Segment>) {
+        batch.extend(self.receiver.close().into_iter().map(|r| r.segment));
+        batch.append(&mut self.late);
+        let leftover = batch.len() as u64;
+        self.book("dropped", json!({"why": "shutdown"}), batch);
+        self.times.dropped_shutdown = leftover;
+        if leftover > 0 {
+            metrics::counter!("descrl_segments_dropped_total", "reason" => "shutdown")
+                .increment(leftover);
+        }
+        batch.clear();
     }
 
     /// Fills `batch` up to `learner.segments_per_update` segments from the queue (or
@@ -314,6 +380,10 @@ impl Server {
                     lag,
                     "segment went stale in the queue"
                 );
+                continue;
+            }
+            if rec.segment.labels_only {
+                self.keep_late(rec.segment, trainer.config.learner.late_label_capacity);
                 continue;
             }
             progress.lag(lag);
@@ -394,6 +464,9 @@ impl Server {
             "segments_trained": self.times.trained,
             "segments_dropped_untrainable": self.times.dropped_untrainable,
             "segments_dropped_at_shutdown": self.times.dropped_shutdown,
+            "labels_only_segments_stored": self.times.late_stored,
+            "labels_only_segments_trained": self.times.late_trained,
+            "labels_only_segments_evicted": self.times.late_evicted,
             "max_rss_bytes": max_rss_bytes(),
         })
     }
@@ -410,6 +483,26 @@ impl Server {
             }
         }
         runtime.shutdown_timeout(Duration::from_secs(2));
+    }
+}
+
+/// How many actors register at once, when an idle one is forgotten, streams per actor.
+fn registry_limits(config: &descrl_rl::RunConfig) -> RegistryLimits {
+    RegistryLimits {
+        max_actors: config.learner.max_actors,
+        expiry: Duration::from_secs_f64(config.learner.actor_expiry_s),
+        max_streams_per_actor: config.learner.max_streams_per_actor,
+    }
+}
+
+/// The gRPC service's limits from `[learner]`.
+fn grpc_limits(config: &descrl_rl::RunConfig) -> GrpcLimits {
+    GrpcLimits {
+        max_concurrent_streams: config.learner.grpc_max_streams_per_connection,
+        keepalive: Duration::from_secs_f64(config.learner.grpc_keepalive_s),
+        small_request_bytes: config.learner.grpc_small_request_bytes,
+        unary_timeout: Duration::from_secs_f64(config.learner.grpc_unary_timeout_s),
+        ..GrpcLimits::default()
     }
 }
 

@@ -447,6 +447,9 @@ pub struct LearnerSection {
     pub grpc_unary_timeout_s: f64,
     /// HTTP/2 keep-alive: ping interval and the wait for its answer, seconds.
     pub grpc_keepalive_s: f64,
+    /// Late labels (labels-only segments, `descrl.late_labels`) kept for the next
+    /// update, in labelled steps; past it the oldest are dropped (counted).
+    pub late_label_capacity: usize,
 }
 
 /// Periodic evaluation (navigation tasks).
@@ -556,6 +559,13 @@ pub struct DescrlSection {
     pub soft_top_k: u32,
     /// The teacher's gRPC address (an actor's `--teacher` overrides it).
     pub teacher: String,
+    /// Keep what a label needs (its step's observation and recurrent state) when its
+    /// segment ships before the answer, and ship the answer when it comes, as a
+    /// labels-only segment the learner trains L_CE on: no label the teacher gives is
+    /// lost to the deadline.
+    pub late_labels: bool,
+    /// How long such a step waits for its answer after its segment shipped (ms).
+    pub late_label_ms: u64,
 }
 
 impl Default for DescrlSection {
@@ -568,6 +578,8 @@ impl Default for DescrlSection {
             max_in_flight: 256,
             soft_top_k: 0,
             teacher: "http://127.0.0.1:50061".into(),
+            late_labels: true,
+            late_label_ms: 30_000,
         }
     }
 }
@@ -675,6 +687,7 @@ impl Default for LearnerSection {
             grpc_small_request_bytes: 64 << 10,
             grpc_unary_timeout_s: 10.0,
             grpc_keepalive_s: 20.0,
+            late_label_capacity: 4096,
         }
     }
 }
@@ -1258,6 +1271,13 @@ impl RunConfig {
         }
         if d.max_in_flight == 0 {
             return Err(bad("descrl.max_in_flight", 0, "must be >= 1"));
+        }
+        if d.late_label_ms > 600_000 {
+            return Err(bad(
+                "descrl.late_label_ms",
+                d.late_label_ms,
+                "must lie in 0..=600000 (10 minutes)",
+            ));
         }
         if !(d.teacher.starts_with("http://") || d.teacher.starts_with("https://")) {
             return Err(bad(

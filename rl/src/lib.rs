@@ -72,6 +72,9 @@ pub fn segment_spec(config: &RunConfig, agent: &Agent) -> SegmentSpec {
 pub(crate) mod test_configs {
     use crate::RunConfig;
 
+    /// A labels-only segment's id in tests (the actor's start at 2^62).
+    pub const LABELS_ONLY_ID: u64 = 1 << 62;
+
     /// SAVNav on 2 tiny scenes with depth and the spectrogram at 32 px and the
     /// privileged fields, the tiny navigation policy without RGB, no evaluation;
     /// `extra` adds the tables a test needs (none of those named here).

@@ -265,12 +265,14 @@ pub fn reset_done(state: &Tensor, done: &[bool]) -> Tensor {
 pub trait StepHook {
     /// Before the envs step: `env.obs()` is what the policy saw at step `step` of
     /// segment `segment_id`, `actions` what it chose.
+    /// `state`: the recurrent state the policy acted from (`[L, N, H]`), if it has one.
     fn before_step(
         &mut self,
         segment_id: u64,
         step: usize,
         env: &dyn BatchEnv,
         actions: &[i64],
+        state: Option<&Tensor>,
     ) -> std::result::Result<(), String>;
     /// After the envs stepped: `done[i]` when env i's episode ended on that action.
     fn after_step(&mut self, done: &[bool]);
@@ -398,6 +400,7 @@ impl Collector {
                     step,
                     self.env.as_ref(),
                     &acted.actions,
+                    self.state.as_ref(),
                 )
                 .map_err(RolloutError::Hook)?;
             }
@@ -677,8 +680,77 @@ impl Trajectory {
             labels: None,
             created_unix_ms: unix_ms(),
             episodes: self.episodes,
+            labels_only: false,
         })
     }
+}
+
+/// One step kept for a description that may come after its segment has shipped: the
+/// observation the policy saw there (one env's row) and the recurrent state before
+/// it (`[L, 1, H]`, None for a network without one).
+pub struct KeptStep {
+    pub obs: ObsBatch,
+    pub state: Option<Tensor>,
+}
+
+/// The labels-only segment (`Segment.labels_only`, T = 1) of `kept` (N = its length,
+/// in order): their observations and start states (the state's wire field is
+/// `state_field`), zeros for what a real step returns, and no labels yet (the caller
+/// fills them).
+pub fn labels_only_segment(
+    spec: &ObsSpec,
+    kept: &[KeptStep],
+    state_field: Option<&str>,
+    actor_id: u64,
+    segment_id: u64,
+    policy_version: u64,
+) -> Result<Segment> {
+    let n = kept.len();
+    let first = kept
+        .first()
+        .ok_or_else(|| RolloutError::Hook("a labels-only segment of no steps".into()))?;
+    let mut traj = Trajectory::new(&first.obs.buffers, 1, n);
+    for k in kept {
+        for (c, b) in traj.columns.iter_mut().zip(&k.obs.buffers) {
+            c.push(b);
+        }
+    }
+    traj.actions = vec![0; n];
+    traj.log_probs = vec![0.0; n];
+    traj.values = vec![0.0; n];
+    traj.rewards = vec![0.0; n];
+    traj.terminated = vec![false; n];
+    traj.truncated = vec![false; n];
+    let states: Vec<Tensor> = kept
+        .iter()
+        .filter_map(|k| k.state.as_ref().map(|t| t.shallow_clone()))
+        .collect();
+    let initial_state = match state_field {
+        Some(name) if states.len() == n => {
+            // [L, 1, H] each -> env-major [N, L, H], as `Collector::start_state`.
+            let s = Tensor::cat(&states, 1)
+                .permute([1, 0, 2])
+                .contiguous()
+                .to_device(Device::Cpu);
+            let shape: Vec<usize> = s.size().iter().map(|&d| d as usize).collect();
+            let data: Vec<f32> = Vec::try_from(s.view([-1]))?;
+            vec![NamedTensor {
+                name: name.to_string(),
+                tensor: Some(from_f32(&shape, &data)?),
+            }]
+        }
+        _ => Vec::new(),
+    };
+    let head = SegmentHeader {
+        actor_id,
+        segment_id,
+        policy_version,
+        steps: 1,
+        num_envs: n,
+    };
+    let mut seg = traj.into_segment(spec, head, initial_state, &vec![0.0; n])?;
+    seg.labels_only = true;
+    Ok(seg)
 }
 
 /// Milliseconds since the Unix epoch.

@@ -50,6 +50,7 @@ impl StepHook for Seen {
         _step: usize,
         env: &dyn BatchEnv,
         actions: &[i64],
+        _state: Option<&tch::Tensor>,
     ) -> Result<(), String> {
         let oracle = (0..env.num_envs())
             .map(|i| env.nav_env(i).expect("navigation env").oracle_action() as i64)

@@ -291,6 +291,10 @@ fn read_actor_life(life: &[Value], name: &str, ledger: &mut Ledger) -> ActorLife
                         }
                     }
                     ("late", Some(_)) => a.labels_late += 1,
+                    // A step kept for a late answer (descrl.late_labels) that never came.
+                    ("expired", Some(_)) => {
+                        ledger.label("kept for a late answer that did not come in time", 1)
+                    }
                     (out @ ("ok" | "failed" | "timed_out" | "reset" | "orphaned"), Some(id)) => {
                         match a.labels_sent.get_mut(&id) {
                             Some(end @ None) => *end = Some(out.to_string()),

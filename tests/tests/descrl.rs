@@ -26,43 +26,108 @@ fn updates(learner: &Learner) -> f64 {
 }
 
 /// A learner on the P-DescRL config, small and fast: 2 envs, segments of 16 steps,
-/// a label every 2nd step, top-5 soft targets (knowledge distillation).
+/// a label every 2nd step, top-5 soft targets (knowledge distillation); `extra`
+/// flags after these.
 fn pdescrl_learner(dir: &Path) -> Learner {
+    pdescrl_learner_with(dir, &[])
+}
+
+fn pdescrl_learner_with(dir: &Path, extra: &[&str]) -> Learner {
+    let base = [
+        "--no-shm",
+        "--total-env-steps",
+        "100000000",
+        "--set",
+        "actor.num_envs=2",
+        "--set",
+        "actor.segment_steps=16",
+        "--set",
+        "actor.max_segments_per_version=0",
+        "--set",
+        "learner.segments_per_update=1",
+        "--set",
+        "learner.checkpoint_every=0",
+        "--set",
+        "ppo.minibatches=1",
+        "--set",
+        "ppo.epochs=1",
+        "--set",
+        "eval.every=0",
+        "--set",
+        "env.num_scenes=4",
+        "--set",
+        "descrl.label_stride=2",
+        "--set",
+        "descrl.label_deadline_ms=3000",
+        // Knowledge distillation: L_CE against the ADGenerator's top-5.
+        "--set",
+        "descrl.soft_top_k=5",
+    ];
+    let args: Vec<&str> = base.iter().chain(extra).copied().collect();
     Learner::start(
         &repo_root().join("configs/pdescrl-tiny.toml"),
         dir,
-        &[
-            "--no-shm",
-            "--total-env-steps",
-            "100000000",
-            "--set",
-            "actor.num_envs=2",
-            "--set",
-            "actor.segment_steps=16",
-            "--set",
-            "actor.max_segments_per_version=0",
-            "--set",
-            "learner.segments_per_update=1",
-            "--set",
-            "learner.checkpoint_every=0",
-            "--set",
-            "ppo.minibatches=1",
-            "--set",
-            "ppo.epochs=1",
-            "--set",
-            "eval.every=0",
-            "--set",
-            "env.num_scenes=4",
-            "--set",
-            "descrl.label_stride=2",
-            "--set",
-            "descrl.label_deadline_ms=3000",
-            // Knowledge distillation: L_CE against the ADGenerator's top-5.
-            "--set",
-            "descrl.soft_top_k=5",
-        ],
+        &args,
         None,
     )
+}
+
+/// A segment that ships before its labels come (deadline 0: a segment never waits)
+/// loses none of them: the answers that come after it go out as labels-only
+/// segments, which the learner accepts and trains L_CE on.
+#[test]
+fn labels_that_come_after_their_segment_shipped_are_still_trained_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let tport = free_port();
+    let teacher_proc = teacher(tport, dir.path(), &[]);
+    let learner = pdescrl_learner_with(dir.path(), &["--set", "descrl.label_deadline_ms=0"]);
+    let ametrics = free_port();
+    let a = actor(
+        learner.port,
+        "grpc",
+        0,
+        dir.path(),
+        &[
+            "--teacher",
+            &format!("http://127.0.0.1:{tport}"),
+            "--metrics-addr",
+            &format!("127.0.0.1:{ametrics}"),
+        ],
+    );
+    let late = |outcome: &str| {
+        metric_value(
+            &learner.metrics(),
+            "descrl_late_labels_total",
+            &format!("outcome=\"{outcome}\""),
+        )
+        .unwrap_or(0.0)
+    };
+    assert!(
+        wait_until(Duration::from_secs(240), || late("trained") >= 20.0),
+        "no late labels trained on:\nlearner:\n{}\nactor:\n{}\nteacher:\n{}",
+        learner.service.log_text(),
+        a.log_text(),
+        teacher_proc.log_text()
+    );
+    let shipped = metric_value(
+        &scrape(ametrics),
+        "descrl_actor_late_labels_total",
+        "outcome=\"shipped\"",
+    )
+    .unwrap_or(0.0);
+    assert!(shipped >= 20.0, "{}", scrape(ametrics));
+    // Nothing the actor sent was refused as malformed, late labels included (stale
+    // ones may be: this actor has no credit limit).
+    let m = learner.metrics();
+    assert!(
+        !m.lines()
+            .any(|l| l.starts_with("descrl_segments_rejected_total")
+                && !l.contains("reason=\"stale\"")
+                && !l.ends_with(" 0")),
+        "{m}"
+    );
+    let ce = metric_value(&m, "descrl_loss_ce", "").expect("an L_CE gauge");
+    assert!(ce.is_finite() && ce > 0.0, "L_CE = {ce}");
 }
 
 #[test]

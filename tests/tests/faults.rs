@@ -40,6 +40,7 @@ fn segment(actor_id: u64, segment_id: u64) -> Segment {
         labels: None,
         created_unix_ms: 0,
         episodes: vec![],
+        labels_only: false,
     }
 }
 

@@ -123,5 +123,6 @@ pub fn segment_for(
         labels,
         created_unix_ms: 0,
         episodes: Vec::new(),
+        labels_only: false,
     })
 }

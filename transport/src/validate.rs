@@ -262,7 +262,9 @@ fn check_named(
 
 /// Checks a whole segment against the spec. Stops at the first problem.
 pub fn validate_segment(seg: &Segment, spec: &SegmentSpec) -> Result<(), ValidationError> {
-    if seg.steps != spec.steps {
+    if seg.labels_only {
+        check_labels_only(seg, spec)?;
+    } else if seg.steps != spec.steps {
         return Err(ValidationError::Value {
             field: "steps".into(),
             expected: spec.steps.to_string(),
@@ -344,6 +346,42 @@ pub fn validate_segment(seg: &Segment, spec: &SegmentSpec) -> Result<(), Validat
             }
         }
     }
+}
+
+/// What a labels-only segment must be beyond any segment's checks: one step, a run
+/// with a description loss, no episodes, and at least one labelled step.
+fn check_labels_only(seg: &Segment, spec: &SegmentSpec) -> Result<(), ValidationError> {
+    if seg.steps != 1 {
+        return Err(ValidationError::Value {
+            field: "steps".into(),
+            expected: "1 (a labels-only segment)".into(),
+            got: seg.steps.to_string(),
+        });
+    }
+    if spec.labels.is_none() {
+        return Err(ValidationError::Unexpected {
+            field: "labels_only".into(),
+            allowed: "false (this run has no description loss)".into(),
+        });
+    }
+    if !seg.episodes.is_empty() {
+        return Err(ValidationError::Unexpected {
+            field: "episodes".into(),
+            allowed: "none in a labels-only segment".into(),
+        });
+    }
+    let labelled = seg
+        .labels
+        .as_ref()
+        .and_then(|l| l.mask.as_ref())
+        .is_some_and(|m| m.bytes.iter().any(|&b| b != 0));
+    if !labelled {
+        return Err(ValidationError::Missing {
+            field: "labels".into(),
+            expected: "a labels-only segment labels at least one of its steps".into(),
+        });
+    }
+    Ok(())
 }
 
 /// Checks the episode summaries: env index and step inside the segment, finite numbers.

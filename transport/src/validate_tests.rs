@@ -46,6 +46,55 @@ fn wrong_steps_or_envs() {
 }
 
 #[test]
+fn labels_only_segments_are_one_labelled_step_of_a_run_with_descriptions() {
+    // One step of the fixture's spec: what an actor ships for late labels.
+    let one = SegmentSpec { steps: 1, ..spec() };
+    let mut s = segment_for(&one, 1, 7).expect("fixture builds");
+    s.labels_only = true;
+    validate_segment(&s, &spec()).expect("a labelled step is accepted");
+    // Not one step.
+    let mut long = good();
+    long.labels_only = true;
+    assert_eq!(
+        err(&long),
+        "steps: expected 1 (a labels-only segment), got 4"
+    );
+    // No label at all.
+    let mut bare = s.clone();
+    bare.labels = None;
+    assert_eq!(
+        err(&bare),
+        "labels: missing; expected a labels-only segment labels at least one of its steps"
+    );
+    let mut masked = s.clone();
+    if let Some(m) = masked.labels.as_mut().and_then(|l| l.mask.as_mut()) {
+        m.bytes = Bytes::from(vec![0u8; m.bytes.len()]);
+    }
+    assert!(
+        err(&masked).starts_with("labels: missing"),
+        "{}",
+        err(&masked)
+    );
+    // Episodes end in real steps only.
+    let mut ep = s.clone();
+    ep.episodes.push(Default::default());
+    assert_eq!(
+        err(&ep),
+        "episodes: not expected; allowed are none in a labels-only segment"
+    );
+    // A run without a description loss has no use for it.
+    let no_ce = SegmentSpec {
+        labels: None,
+        ..spec()
+    };
+    let e = validate_segment(&s, &no_ce).unwrap_err().to_string();
+    assert_eq!(
+        e,
+        "labels_only: not expected; allowed are false (this run has no description loss)"
+    );
+}
+
+#[test]
 fn missing_field() {
     let mut s = good();
     s.observations.retain(|nt| nt.name != "depth");

@@ -142,6 +142,13 @@ pub struct UpdateStats {
     pub entropy_coef: f64,
     pub batch_steps: u64,
     pub labelled_steps: u64,
+    /// Steps of labels-only segments whose late descriptions this update trained on.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub late_labelled_steps: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// Counters a checkpoint keeps.
@@ -296,9 +303,24 @@ impl Trainer {
     /// [`Trainer::extra_losses`], one clipped Adam step; the KL guard
     /// (`ppo.target_kl`) may end it early.
     pub fn update(&mut self, segments: &[Segment]) -> Result<UpdateStats> {
+        self.update_with_late(segments, &[])
+    }
+
+    /// [`Trainer::update`], with λ·L_CE also over `late`: labels-only segments (one
+    /// step each, `Segment.labels_only`) whose descriptions came after their step's
+    /// segment had shipped. They are split over the minibatches as the batch's own
+    /// units are, every epoch, and each minibatch's L_CE is the mean over its labelled
+    /// steps, on time and late together; they add nothing else (no PPO term, no env
+    /// steps). With `late` empty this is exactly [`Trainer::update`].
+    pub fn update_with_late(
+        &mut self,
+        segments: &[Segment],
+        late: &[Segment],
+    ) -> Result<UpdateStats> {
         let p = self.config.ppo.clone();
         let device = self.agent.device();
         let batch = self.trainable_batch(segments)?;
+        let late = self.late_batch(late)?;
         let il = self.config.il.clone();
         let oracle = self.imitation_labels(&batch)?;
         let rl_weight = il.rl_weight();
@@ -312,6 +334,7 @@ impl Trainer {
             entropy_coef: self.entropy_coef(),
             batch_steps: batch.len() as u64,
             labelled_steps: batch.labelled_steps(),
+            late_labelled_steps: late.as_ref().map_or(0, |l| l.batch.labelled_steps()),
             ..Default::default()
         };
         let aux = AuxTargets::from_batch(&batch, &self.agent, &self.config)?;
@@ -322,7 +345,8 @@ impl Trainer {
         'epochs: for epoch in 0..p.epochs {
             let mut order: Vec<i64> = (0..units).collect();
             order.shuffle(&mut rng);
-            for chunk in order.chunks(mb_size) {
+            let chunks = (units + mb_size as i64 - 1) / mb_size as i64;
+            for (c, chunk) in order.chunks(mb_size).enumerate() {
                 let idx = Tensor::from_slice(chunk).to_device(device);
                 let (fwd, pick) = self.forward_units(&batch, flat.as_ref(), idx)?;
                 let mb = Minibatch::pick(&batch, &start, &pick);
@@ -343,7 +367,13 @@ impl Trainer {
                     loss +=
                         il_loss(&logp_all, &pick(o), w.as_ref(), &mut sums) * f64::from(il.coef);
                 }
-                for (l, coef) in self.extra_losses(&fwd, &batch, aux.as_ref(), &pick, &mut sums)? {
+                let late_ce = match &late {
+                    Some(l) => l.ce(self, c as i64, chunks)?,
+                    None => None,
+                };
+                for (l, coef) in
+                    self.extra_losses(&fwd, &batch, aux.as_ref(), &pick, late_ce, &mut sums)?
+                {
                     loss += l * coef;
                 }
                 // A backstop (the batch was checked): a non-finite gradient takes no
@@ -504,27 +534,68 @@ impl Trainer {
         Some(grad_norm)
     }
 
+    /// L_CE over the labelled steps of `pick`'s part of `batch`, and how many there
+    /// are; None when none is labelled.
+    fn ce_on(&self, fwd: &Forward, batch: &Batch, pick: &Pick) -> Result<Option<(Tensor, f64)>> {
+        let Some((ids, have)) = &batch.labels else {
+            return Ok(None);
+        };
+        let (ids, have) = (pick(ids), pick(have));
+        let n = have.sum(Kind::Float).double_value(&[]);
+        if n == 0.0 {
+            return Ok(None);
+        }
+        let soft = batch.soft.as_ref().map(|(i, p)| (pick(i), pick(p)));
+        let soft = soft.as_ref().map(|(i, p)| (i, p));
+        Ok(self
+            .agent
+            .description_ce(fwd, &ids, &have, soft)?
+            .map(|ce| (ce, n)))
+    }
+
+    /// The late labels' batch (one step of every labels-only segment's envs), checked
+    /// as any batch; None when there are none or λ·CE does not train.
+    fn late_batch(&self, late: &[Segment]) -> Result<Option<LateBatch>> {
+        let trains_ce = self.config.ppo.ce_coef > 0.0 && self.agent.has_ad_predictor();
+        if late.is_empty() || !trains_ce {
+            return Ok(None);
+        }
+        let gae = GaeParams::from_config(&self.config.ppo);
+        let batch = Batch::from_segments(late, gae, self.agent.device(), true)?;
+        batch
+            .check_trainable(self.agent.num_actions, self.agent.ad_dims().map(|d| d.0))
+            .map_err(PpoError::Untrainable)?;
+        let flat = (!self.recurrent).then(|| batch.obs.flatten_leading(2));
+        Ok(Some(LateBatch { batch, flat }))
+    }
+
+    /// `late_ce`: L_CE over this minibatch's share of the late labels, with the number
+    /// of labelled steps it is the mean over.
     fn extra_losses(
         &self,
         fwd: &Forward,
         batch: &Batch,
         aux: Option<&AuxTargets>,
         pick: &Pick,
+        late_ce: Option<(Tensor, f64)>,
         sums: &mut Sums,
     ) -> Result<Vec<(Tensor, f64)>> {
         let p = &self.config.ppo;
         let mut out = Vec::new();
-        if let Some((ids, have)) = &batch.labels {
-            let (ids, have) = (pick(ids), pick(have));
-            if have.any().int64_value(&[]) != 0 {
-                let soft = batch.soft.as_ref().map(|(i, p)| (pick(i), pick(p)));
-                let soft = soft.as_ref().map(|(i, p)| (i, p));
-                if let Some(ce) = self.agent.description_ce(fwd, &ids, &have, soft)? {
-                    sums.ce += ce.double_value(&[]);
-                    sums.ce_n += 1.0;
-                    out.push((ce, f64::from(p.ce_coef)));
-                }
-            }
+        let on_time = match &batch.labels {
+            Some(_) => self.ce_on(fwd, batch, pick)?,
+            None => None,
+        };
+        // One mean over the labelled steps of both (each mean weighted by its count).
+        let ce = match (on_time, late_ce) {
+            (Some((a, na)), Some((b, nb))) => Some((a * na + b * nb) / (na + nb)),
+            (Some((a, _)), None) | (None, Some((a, _))) => Some(a),
+            (None, None) => None,
+        };
+        if let Some(ce) = ce {
+            sums.ce += ce.double_value(&[]);
+            sums.ce_n += 1.0;
+            out.push((ce, f64::from(p.ce_coef)));
         }
         let Some(aux) = aux else { return Ok(out) };
         let picked: HeadTargets = aux
@@ -554,6 +625,29 @@ struct StartPolicy {
     logp: Tensor,
     values: Tensor,
     is_weight: Option<Tensor>,
+}
+
+/// The late labels of an update: one step of N envs (T = 1), so a recurrent
+/// network's units (envs) and a flat one's (steps) are the same N.
+struct LateBatch {
+    batch: Batch,
+    flat: Option<ObsTensors>,
+}
+
+impl LateBatch {
+    /// L_CE over minibatch `c` of `chunks`'s share of the late steps (every
+    /// `chunks`-th, from `c`), and how many of them are labelled; None when it has none.
+    fn ce(&self, trainer: &Trainer, c: i64, chunks: i64) -> Result<Option<(Tensor, f64)>> {
+        let rows: Vec<i64> = (c..self.batch.envs)
+            .step_by(chunks.max(1) as usize)
+            .collect();
+        if rows.is_empty() {
+            return Ok(None);
+        }
+        let idx = Tensor::from_slice(&rows).to_device(trainer.agent.device());
+        let (fwd, pick) = trainer.forward_units(&self.batch, self.flat.as_ref(), idx)?;
+        trainer.ce_on(&fwd, &self.batch, &pick)
+    }
 }
 
 /// One minibatch's steps `[N]`: the actions, the log-probabilities and values the ratio
@@ -734,6 +828,10 @@ fn explained_variance(returns: &Tensor, values: &Tensor) -> f64 {
         f64::NAN
     }
 }
+
+#[cfg(test)]
+#[path = "late_tests.rs"]
+mod late_tests;
 
 #[cfg(test)]
 mod update_tests {
