@@ -54,6 +54,10 @@ pub struct LabelStats {
     /// (they carry the old registration's id), counted
     /// (`descrl_actor_segments_dropped_total{reason="reconnect"}`).
     pub segments_dropped: u64,
+    /// Labels read (on time or late) that were longer than the ADPredictor's `max_len`
+    /// and cut there (their EOS lost), and all labels read: the share cut.
+    pub cut: u64,
+    pub read: u64,
     /// Seconds each segment waited for its labels after its last step.
     pub waits: Vec<f64>,
 }
@@ -605,7 +609,7 @@ impl Labeler {
             self.stats.late += 1;
             self.count("late", req);
             if let Some((kept, _)) = self.late.waiting.remove(&a.request_id) {
-                match read_label(a, self.vocab, self.soft_k) {
+                match self.read(a) {
                     Ok(label) => {
                         self.late.since.get_or_insert_with(Instant::now);
                         self.late.ready.push((kept, label));
@@ -626,7 +630,7 @@ impl Labeler {
         };
         slots.outstanding -= 1;
         let (l, k) = (self.max_len, self.soft_k);
-        let Label { tokens, soft } = match read_label(a, self.vocab, k) {
+        let Label { tokens, soft } = match self.read(a) {
             Ok(label) => label,
             Err(why) => {
                 self.fail(&why, req);
@@ -640,6 +644,17 @@ impl Labeler {
         write_label(slots, (step * self.num_envs + env) * l, l, k, &label);
         self.stats.labelled += 1;
         self.count("ok", req);
+    }
+
+    /// Reads answer `a` ([`read_label`]), counting the labels that `max_len` cuts.
+    fn read(&mut self, a: LabelResponse) -> Result<Label, String> {
+        let label = read_label(a, self.vocab, self.soft_k)?;
+        self.stats.read += 1;
+        if label.tokens.len() > self.max_len {
+            self.stats.cut += 1;
+            metrics::counter!("descrl_actor_labels_cut_total").increment(1);
+        }
+        Ok(label)
     }
 
     /// A label that failed: the teacher's answer `req` could not be read, or (`None`)

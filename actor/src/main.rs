@@ -474,8 +474,8 @@ impl Actor {
             let s = &l.stats;
             let (p50, p99) = s.wait_percentiles_ms();
             eprintln!(
-                "descrl-actor {name}: labels requested {} labelled {} failed {} unavailable {} busy {} timed_out {} late {} (shipped late {} in {} labels-only segments, expired {}) reset {}; segments dropped unsent at a reconnect {}; segment wait for labels p50 {p50:.1} ms p99 {p99:.1} ms over {} segments",
-                s.requested, s.labelled, s.failed, s.unavailable, s.busy, s.timed_out, s.late, s.late_shipped, s.late_segments, s.late_expired, s.reset, s.segments_dropped, s.waits.len()
+                "descrl-actor {name}: labels requested {} labelled {} failed {} unavailable {} busy {} timed_out {} late {} (shipped late {} in {} labels-only segments, expired {}) reset {}; {} of {} labels read longer than max_len and cut; segments dropped unsent at a reconnect {}; segment wait for labels p50 {p50:.1} ms p99 {p99:.1} ms over {} segments",
+                s.requested, s.labelled, s.failed, s.unavailable, s.busy, s.timed_out, s.late, s.late_shipped, s.late_segments, s.late_expired, s.reset, s.cut, s.read, s.segments_dropped, s.waits.len()
             );
         }
     }

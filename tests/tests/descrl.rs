@@ -116,6 +116,10 @@ fn labels_that_come_after_their_segment_shipped_are_still_trained_on() {
     )
     .unwrap_or(0.0);
     assert!(shipped >= 20.0, "{}", scrape(ametrics));
+    // The ADGenerator's descriptions run past this config's max_len of 24 words more
+    // often than not (issue 15: 75 %); the actor counts the labels it cut.
+    let cut = metric_value(&scrape(ametrics), "descrl_actor_labels_cut_total", "");
+    assert!(cut.is_some_and(|c| c >= 1.0), "{}", scrape(ametrics));
     // Nothing the actor sent was refused as malformed, late labels included (stale
     // ones may be: this actor has no credit limit).
     let m = learner.metrics();
