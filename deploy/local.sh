@@ -19,6 +19,8 @@
 #                      models/adgen-tiny); vlm an OpenAI-compatible endpoint
 #                      (--vlm-url URL --vlm-model NAME [--vlm-api-key-env VAR]
 #                      [--vlm-input scene-text|images])
+#   --teacher-arg ARG  one more argument for `descrl-teacher serve` (repeat it: e.g.
+#                      --teacher-arg --vlm-concurrency --teacher-arg 1 for a slow VLM)
 #   --teacher-port P   the teacher's gRPC port (default: learner port + 10); its
 #                      metrics are on metrics port + 90
 #   --teacher-transport grpc|shm  how the actors reach the teacher (default grpc;
@@ -34,6 +36,7 @@ cd "$(dirname "$0")/.."
 
 secure="" config="" actors=2 grpc_actors=0 run_dir="" port=50051 mport=9100 resume="" profile=release bin_dir=""
 teacher="" ttransport=grpc tport="" tckpt="models/adgen-tiny" vlm_url="" vlm_model="" vlm_key_env="" vlm_input="scene-text"
+teacher_extra=()
 extra=()
 while [[ $# -gt 0 ]]; do
   case "$1" in
@@ -49,6 +52,7 @@ while [[ $# -gt 0 ]]; do
     --bin-dir) bin_dir="$2"; shift 2 ;;
     --teacher) teacher="$2"; shift 2 ;;
     --teacher-port) tport="$2"; shift 2 ;;
+    --teacher-arg) teacher_extra+=("$2"); shift 2 ;;
     --teacher-transport) ttransport="$2"; shift 2 ;;
     --teacher-checkpoint) tckpt="$2"; shift 2 ;;
     --vlm-url) vlm_url="$2"; shift 2 ;;
@@ -56,7 +60,7 @@ while [[ $# -gt 0 ]]; do
     --vlm-api-key-env) vlm_key_env="$2"; shift 2 ;;
     --vlm-input) vlm_input="$2"; shift 2 ;;
     --) shift; extra=("$@"); break ;;
-    -h|--help) sed -n '2,32p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,33p' "$0"; exit 0 ;;
     *) echo "deploy/local.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -141,6 +145,7 @@ if [[ -n "$teacher" ]]; then
   fi
   tshm="descrl-teacher/$$"
   [[ "$ttransport" == shm ]] && targs+=(--shm-prefix "$tshm")
+  targs+=("${teacher_extra[@]}")
   "$bin/descrl-teacher" "${targs[@]}" > "$run_dir/teacher.log" 2>&1 &
   teacher_pid=$!
   wait_listening "$tport" "$teacher_pid" teacher "$run_dir/teacher.log"

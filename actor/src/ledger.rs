@@ -46,6 +46,11 @@ impl Counted {
         }
     }
 
+    /// Segments sent and not yet acknowledged.
+    pub fn in_flight(&self) -> u64 {
+        self.in_flight
+    }
+
     fn note(&self, ev: &str, actor: u64, seg: u64, ok: Option<bool>) {
         if let Some(j) = &self.journal {
             j.write(serde_json::json!({"ev": ev, "actor": actor, "seg": seg, "ok": ok}));

@@ -23,7 +23,8 @@ pub struct Link {
     pub learner_started: u64,
     /// When this session registered: a learner up for less time is a new one.
     pub registered: Instant,
-    pub sender: Box<dyn SegmentSender>,
+    /// The transport's sender, counted in the actor's ledger.
+    pub sender: crate::ledger::Counted,
     pub weights: Box<dyn WeightSubscriber>,
 }
 
@@ -121,11 +122,7 @@ pub fn connect(
         reg,
         learner_started,
         registered: Instant::now(),
-        sender: Box::new(crate::ledger::Counted::new(
-            sender,
-            ledger.clone(),
-            journal.clone(),
-        )),
+        sender: crate::ledger::Counted::new(sender, ledger.clone(), journal.clone()),
         weights,
     })
 }

@@ -268,6 +268,8 @@ struct Actor {
     /// The learner's run config (the imitation schedule's β is read from it).
     config: RunConfig,
     journal: Option<Journal>,
+    /// Segments shipped on a late version's extra credit ([`Credit::help_if_late`]).
+    late_credits: u64,
 }
 
 impl Actor {
@@ -321,6 +323,7 @@ impl Actor {
             version: None,
             config,
             journal,
+            late_credits: 0,
         })
     }
 
@@ -349,14 +352,19 @@ impl Actor {
             };
             self.poll_weights(link, Some(&mut credit), timeout)?;
             if let Some(l) = self.labeler.as_mut() {
-                ship_ready(l, link.sender.as_mut()).map_err(map_closed)?;
+                ship_ready(l, &mut link.sender).map_err(map_closed)?;
             }
             if !credit.can_send() {
                 watch.check(link, control.probe)?;
-                if !credit.help_if_late(Instant::now()) {
+                // A late version earns an extra segment only when the learner has
+                // taken in everything this actor sent: while one waits at its door
+                // (its queue is full), it is busy, not short of segments.
+                self.handle_acks(link)?;
+                if link.sender.in_flight() > 0 || !credit.help_if_late(Instant::now()) {
                     continue;
                 }
                 metrics::counter!("descrl_actor_late_version_credits_total").increment(1);
+                self.late_credits += 1;
             }
             watch.waiting_since = None;
             self.collect_and_ship(link)?;
@@ -409,7 +417,7 @@ impl Actor {
             Some(l) => {
                 let mut hook = Shipping {
                     labeler: l,
-                    sender: link.sender.as_mut(),
+                    sender: &mut link.sender,
                     error: None,
                 };
                 let segment =
@@ -435,7 +443,7 @@ impl Actor {
             None => link.sender.send(segment).map_err(map_closed)?,
             Some(l) => {
                 l.finish(segment);
-                ship_ready(l, link.sender.as_mut()).map_err(map_closed)?;
+                ship_ready(l, &mut link.sender).map_err(map_closed)?;
             }
         }
         Ok(())
@@ -462,13 +470,14 @@ impl Actor {
     /// The closing lines on stderr: env steps, refusals, and the labeler's counts.
     fn report(&self, name: &str, started: Instant, l: ledger::Ledger) {
         eprintln!(
-            "descrl-actor {name}: stopped after {} env steps in {:.1} s; segments sent {} = accepted {} + refused {} + unacknowledged {} (in flight when a connection or the run ended)",
+            "descrl-actor {name}: stopped after {} env steps in {:.1} s; segments sent {} = accepted {} + refused {} + unacknowledged {} (in flight when a connection or the run ended); {} of them on a late version's extra credit",
             self.collector.env_steps,
             started.elapsed().as_secs_f64(),
             l.sent,
             l.accepted,
             l.refused,
-            l.unacked
+            l.unacked,
+            self.late_credits
         );
         if let Some(l) = &self.labeler {
             let s = &l.stats;

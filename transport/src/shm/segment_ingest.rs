@@ -11,7 +11,7 @@
 //! copied out into a reused buffer ([`ReceiveBuffers`]) and its sample returned at
 //! once.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -22,6 +22,7 @@ use descrl_proto::v1::{Ack, AckCode, Segment};
 use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
@@ -157,34 +158,81 @@ fn run_ingest(
     let buffers = ReceiveBuffers::default();
     while !stop.load(Ordering::Acquire) {
         wait_events(&listener, Duration::from_millis(50), "wait for segments")?;
-        while let Some(sample) = subscriber
-            .receive()
-            .map_err(|e| shm_err("receive segment", e))?
-        {
-            let actor = *sample.user_header();
-            let bytes = match holds.try_hold(&sample) {
-                Some(held) => Bytes::from_owner(HeldSample {
-                    sample: Some(sample),
-                    held,
-                }),
-                // This actor's samples held in place are used up: one copy out, and
-                // the sample goes back to the actor's pool at once.
-                None => {
-                    let copy = buffers.copy_out(sample.payload());
-                    drop(sample);
-                    copy
-                }
-            };
-            let ack = ingest_sample(actor, bytes, ingest, stop);
-            if ack.code() == AckCode::Unavailable {
-                return Ok(());
+        loop {
+            let drained = drain(&subscriber, &mut holds, &buffers)?;
+            if drained.is_empty() {
+                break;
             }
-            if let Err(e) = send_ack(&node, cfg, &mut acks, actor, &ack) {
-                tracing::warn!(actor, error = %e, "could not ack a shared-memory segment");
+            for (actor, bytes) in fair_order(drained) {
+                let ack = ingest_sample(actor, bytes, ingest, stop);
+                if ack.code() == AckCode::Unavailable {
+                    return Ok(());
+                }
+                if let Err(e) = send_ack(&node, cfg, &mut acks, actor, &ack) {
+                    tracing::warn!(actor, error = %e, "could not ack a shared-memory segment");
+                }
             }
         }
     }
     Ok(())
+}
+
+/// Every sample waiting now, with its actor: held in place while the actor's window
+/// allows, else copied out (the sample goes back to the actor's pool at once).
+///
+/// The ingest takes a round's samples all at once because iceoryx2's `receive` looks
+/// at its publishers in a fixed order and returns the first one's sample: taken one at
+/// a time while the learner's queue makes each offer wait, an actor that always has
+/// a sample ready kept the others' at the door until they were stale.
+fn drain(
+    subscriber: &Subscriber<Learner, [u8], u64>,
+    holds: &mut Holds,
+    buffers: &ReceiveBuffers,
+) -> Result<Vec<(u64, Bytes)>, TransportError> {
+    let mut drained = Vec::new();
+    while let Some(sample) = subscriber
+        .receive()
+        .map_err(|e| shm_err("receive segment", e))?
+    {
+        let actor = *sample.user_header();
+        let bytes = match holds.try_hold(&sample) {
+            Some(held) => Bytes::from_owner(HeldSample {
+                sample: Some(sample),
+                held,
+            }),
+            None => {
+                let copy = buffers.copy_out(sample.payload());
+                drop(sample);
+                copy
+            }
+        };
+        drained.push((actor, bytes));
+    }
+    Ok(drained)
+}
+
+/// `items` (each with its actor) in turns: every actor's first, then every actor's
+/// second, and so on, actors in the order they first appear and each actor's own in
+/// its order.
+fn fair_order<T>(items: Vec<(u64, T)>) -> Vec<(u64, T)> {
+    let mut queues: Vec<(u64, VecDeque<T>)> = Vec::new();
+    for (actor, item) in items {
+        match queues.iter_mut().find(|(a, _)| *a == actor) {
+            Some((_, q)) => q.push_back(item),
+            None => queues.push((actor, VecDeque::from([item]))),
+        }
+    }
+    let mut out = Vec::new();
+    while !queues.is_empty() {
+        queues.retain_mut(|(actor, q)| match q.pop_front() {
+            Some(item) => {
+                out.push((*actor, item));
+                true
+            }
+            None => false,
+        });
+    }
+    out
 }
 
 /// One shared-memory sample: `actor` from its user header, `bytes` its payload. Decodes
@@ -393,6 +441,16 @@ impl ReceiveBuffers {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fair_order_takes_the_actors_in_turns_and_keeps_each_ones_order() {
+        let items = vec![(7, 'a'), (7, 'b'), (7, 'c'), (3, 'x'), (9, 'p'), (3, 'y')];
+        assert_eq!(
+            fair_order(items),
+            vec![(7, 'a'), (3, 'x'), (9, 'p'), (7, 'b'), (3, 'y'), (7, 'c')]
+        );
+        assert!(fair_order(Vec::<(u64, u8)>::new()).is_empty());
+    }
 
     /// Held samples are counted per publisher up to the limit; the count drops only
     /// once the last `Bytes` of a held segment is gone.
