@@ -395,13 +395,20 @@ impl SegmentGate for Registry {
                 ),
             ));
         };
-        if seg.num_envs != actor.num_envs {
+        // A labels-only segment carries the late labels that came in together: one
+        // step of up to all the actor's envs.
+        let fits = match seg.labels_only {
+            true => seg.num_envs <= actor.num_envs,
+            false => seg.num_envs == actor.num_envs,
+        };
+        if !fits {
+            let expected = match seg.labels_only {
+                true => format!("at most {} (as registered, labels only)", actor.num_envs),
+                false => format!("{} (as registered)", actor.num_envs),
+            };
             return Err(Rejection::invalid(
                 "num_envs",
-                format!(
-                    "{ctx}: num_envs: expected {} (as registered), got {}",
-                    actor.num_envs, seg.num_envs
-                ),
+                format!("{ctx}: num_envs: expected {expected}, got {}", seg.num_envs),
             ));
         }
         let current = self.policy_version();
@@ -569,6 +576,12 @@ mod tests {
         assert!(r.check(&seg).is_ok());
         seg.num_envs = 3;
         assert!(r.check(&seg).unwrap_err().reason.contains("num_envs"));
+        // Late labels travel in labels-only segments of up to the registered envs.
+        seg.labels_only = true;
+        let e = r.check(&seg).unwrap_err();
+        assert!(e.reason.contains("at most 2"), "{}", e.reason);
+        seg.num_envs = 1;
+        assert!(r.check(&seg).is_ok());
         seg.actor_id = 99;
         assert!(r.check(&seg).unwrap_err().reason.contains("not registered"));
     }
