@@ -397,14 +397,16 @@ impl SegmentGate for Registry {
         };
         // A labels-only segment carries the late labels that came in together: one
         // step of up to all the actor's envs.
-        let fits = match seg.labels_only {
-            true => seg.num_envs <= actor.num_envs,
-            false => seg.num_envs == actor.num_envs,
+        let fits = if seg.labels_only {
+            seg.num_envs <= actor.num_envs
+        } else {
+            seg.num_envs == actor.num_envs
         };
         if !fits {
-            let expected = match seg.labels_only {
-                true => format!("at most {} (as registered, labels only)", actor.num_envs),
-                false => format!("{} (as registered)", actor.num_envs),
+            let expected = if seg.labels_only {
+                format!("at most {} (as registered, labels only)", actor.num_envs)
+            } else {
+                format!("{} (as registered)", actor.num_envs)
             };
             return Err(Rejection::invalid(
                 "num_envs",
