@@ -6,7 +6,9 @@
 use std::path::Path;
 use std::time::Duration;
 
-use descrl_e2e::{actor, free_port, metric_value, repo_root, scrape, teacher, wait_until, Learner};
+use descrl_e2e::{
+    actor, free_port, metric_value, repo_root, scrape, teacher, wait_until, Learner, Service,
+};
 
 fn labels(actor_metrics: u16, outcome: &str) -> f64 {
     metric_value(
@@ -28,6 +30,19 @@ fn updates(learner: &Learner) -> f64 {
 /// A learner on the P-DescRL config, small and fast: 2 envs, segments of 16 steps,
 /// a label every 2nd step, top-5 soft targets (knowledge distillation); `extra`
 /// flags after these.
+/// A gRPC actor of `learner` that asks `teacher` (a URL) for its labels, with its
+/// metrics on `metrics_port`.
+fn labelling_actor(learner: &Learner, dir: &Path, teacher: &str, metrics_port: u16) -> Service {
+    let metrics = format!("127.0.0.1:{metrics_port}");
+    actor(
+        learner.port,
+        "grpc",
+        0,
+        dir,
+        &["--teacher", teacher, "--metrics-addr", &metrics],
+    )
+}
+
 fn pdescrl_learner(dir: &Path) -> Learner {
     pdescrl_learner_with(dir, &[])
 }
@@ -82,17 +97,11 @@ fn labels_that_come_after_their_segment_shipped_are_still_trained_on() {
     let teacher_proc = teacher(tport, dir.path(), &[]);
     let learner = pdescrl_learner_with(dir.path(), &["--set", "descrl.label_deadline_ms=0"]);
     let ametrics = free_port();
-    let a = actor(
-        learner.port,
-        "grpc",
-        0,
+    let a = labelling_actor(
+        &learner,
         dir.path(),
-        &[
-            "--teacher",
-            &format!("http://127.0.0.1:{tport}"),
-            "--metrics-addr",
-            &format!("127.0.0.1:{ametrics}"),
-        ],
+        &format!("http://127.0.0.1:{tport}"),
+        ametrics,
     );
     let late = |outcome: &str| {
         metric_value(
@@ -142,18 +151,7 @@ fn labels_train_the_ad_predictor_and_a_killed_teacher_only_masks_them() {
     let learner = pdescrl_learner(dir.path());
     let ametrics = free_port();
     let teacher_url = format!("http://127.0.0.1:{tport}");
-    let a = actor(
-        learner.port,
-        "grpc",
-        0,
-        dir.path(),
-        &[
-            "--teacher",
-            &teacher_url,
-            "--metrics-addr",
-            &format!("127.0.0.1:{ametrics}"),
-        ],
-    );
+    let a = labelling_actor(&learner, dir.path(), &teacher_url, ametrics);
     // Labels come back and the learner trains on them.
     assert!(
         wait_until(Duration::from_secs(240), || labelled_steps(&learner)
@@ -212,18 +210,7 @@ fn labels_over_shared_memory_reach_the_learner() {
     let teacher_proc = teacher(tport, dir.path(), &["--shm-prefix", &prefix]);
     let learner = pdescrl_learner(dir.path());
     let ametrics = free_port();
-    let a = actor(
-        learner.port,
-        "grpc",
-        0,
-        dir.path(),
-        &[
-            "--teacher",
-            &format!("shm://{prefix}"),
-            "--metrics-addr",
-            &format!("127.0.0.1:{ametrics}"),
-        ],
-    );
+    let a = labelling_actor(&learner, dir.path(), &format!("shm://{prefix}"), ametrics);
     assert!(
         wait_until(Duration::from_secs(240), || labelled_steps(&learner)
             >= 40.0),
