@@ -13,9 +13,14 @@
 //! baseline = "SAVi"             # the row the others are compared with
 //!
 //! [eval]                        # the same episodes for every row and seed
+//! name = "Unheard"              # the table's title for it (optional)
 //! split = "val"
 //! episodes = 500
 //! seed = 1
+//!
+//! [[extra_eval]]                # the same final checkpoints scored again
+//! name = "Heard"
+//! set = ['eval.sounds="heard"']
 //!
 //! [[row]]
 //! name = "Random"
@@ -30,10 +35,11 @@
 //! ```
 //!
 //! Each run lives in `OUT/<row>/s<seed>/` (a run directory plus `harness.json`, what
-//! made it, and `final/eval.jsonl`, its score). Finished runs are never run again
-//! nor touched; an interrupted one resumes from its newest checkpoint; a run whose
-//! learner failed stays failed (reported, never averaged in) until `--retry-failed`
-//! moves it aside.
+//! made it, and `final/eval.jsonl`, its score; each `[[extra_eval]]` scores into
+//! `final-<name>/`). Finished runs are never run again nor touched (an evaluation
+//! added to the file later only adds its directory); an interrupted one resumes from
+//! its newest checkpoint; a run whose learner failed stays failed (reported, never
+//! averaged in) until `--retry-failed` moves it aside.
 
 mod report;
 mod run;
@@ -103,6 +109,10 @@ pub struct Experiment {
     pub baseline: Option<String>,
     #[serde(default)]
     pub eval: EvalSpec,
+    /// More evaluations of the same final checkpoints (heard sounds, the test split),
+    /// each with a name; the report has a table for each.
+    #[serde(default, rename = "extra_eval")]
+    pub extra_evals: Vec<EvalSpec>,
     #[serde(rename = "row")]
     pub rows: Vec<Row>,
 }
@@ -111,7 +121,13 @@ pub struct Experiment {
 #[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvalSpec {
-    /// val or test.
+    /// What the report calls it ("Unheard", "Test"); required for an extra
+    /// evaluation, whose directory it names. Not part of a run's spec: renaming the
+    /// table's evaluation does not make its runs another experiment's.
+    #[serde(skip_serializing)]
+    pub name: String,
+    /// val or test (an extra evaluation may also score train: the training scenes,
+    /// VLN's val seen).
     pub split: String,
     pub episodes: usize,
     /// The episode set's seed (`run.seed` of the evaluation).
@@ -123,6 +139,7 @@ pub struct EvalSpec {
 impl Default for EvalSpec {
     fn default() -> Self {
         EvalSpec {
+            name: String::new(),
             split: "val".into(),
             episodes: 500,
             seed: 1,
@@ -193,6 +210,30 @@ impl Experiment {
         if self.eval.episodes == 0 {
             bail!("eval.episodes must be >= 1");
         }
+        let mut eval_slugs = vec![slug(&self.eval.name)];
+        for ev in &self.extra_evals {
+            let s = slug(&ev.name);
+            if s.is_empty() {
+                bail!("[[extra_eval]] needs a name with a letter or digit (it names its directory, final-<name>)");
+            }
+            if eval_slugs.contains(&s) {
+                bail!(
+                    "[[extra_eval]] {:?}: another evaluation has the same name (or directory final-{s})",
+                    ev.name
+                );
+            }
+            eval_slugs.push(s);
+            if !matches!(ev.split.as_str(), "train" | "val" | "test") {
+                bail!(
+                    "[[extra_eval]] {:?}: split = {:?}: allowed: train, val, test",
+                    ev.name,
+                    ev.split
+                );
+            }
+            if ev.episodes == 0 {
+                bail!("[[extra_eval]] {:?}: episodes must be >= 1", ev.name);
+            }
+        }
         let mut slugs = Vec::new();
         for row in &self.rows {
             let slug = slug(&row.name);
@@ -234,6 +275,11 @@ impl Experiment {
         Ok(())
     }
 
+    /// Every evaluation: the table's (`[eval]`) first, then the extra ones.
+    pub fn evals(&self) -> impl Iterator<Item = &EvalSpec> {
+        std::iter::once(&self.eval).chain(&self.extra_evals)
+    }
+
     /// Every run, row by row, seed by seed.
     pub fn jobs(&self, out: &Path) -> Vec<Job> {
         let mut jobs = Vec::new();
@@ -271,6 +317,26 @@ impl Row {
     pub fn needs_teacher(&self) -> anyhow::Result<bool> {
         let c = self.run_config()?;
         Ok(!self.random && c.descrl.variant != Variant::None && c.ppo.ce_coef > 0.0)
+    }
+}
+
+impl EvalSpec {
+    /// The title of its table in the report.
+    pub fn title(&self) -> String {
+        if self.name.is_empty() {
+            format!("{} split", self.split)
+        } else {
+            self.name.clone()
+        }
+    }
+}
+
+/// Where evaluation `i` of `Experiment::evals` writes a run's score: `final` for the
+/// table's, `final-<name>` for an extra one.
+pub fn eval_dir(exp: &Experiment, i: usize) -> String {
+    match i {
+        0 => "final".to_string(),
+        i => format!("final-{}", slug(&exp.extra_evals[i - 1].name)),
     }
 }
 
@@ -344,6 +410,9 @@ mod tests {
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n[[row]]\nname = \"a\"\nconfig = \"{cfg}\"\n"), "same name"),
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nset = [\"ppo.nope=1\"]\n"), "row \"A\""),
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[eval]\nsplit = \"train\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "allowed: val, test"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[extra_eval]]\nsplit = \"test\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "needs a name"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[eval]\nname = \"Heard\"\n[[extra_eval]]\nname = \"heard\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "same name"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[extra_eval]]\nname = \"X\"\nsplit = \"dev\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "allowed: train, val, test"),
             ("name = \"t\"\nseeds = [1]\nsteps = 10\n".to_string(), "row"),
         ];
         for (body, want) in cases {
@@ -351,6 +420,34 @@ mod tests {
             let err = format!("{:#}", Experiment::load(&path).unwrap_err());
             assert!(err.contains(want), "{want:?} not in {err:?}");
         }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn the_shipped_experiment_files_load() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let dir = std::env::temp_dir().join(format!("descrl-exp-shipped-{}", std::process::id()));
+        // Their configs are named from the repository root.
+        let load = |path: &Path| {
+            let text = std::fs::read_to_string(path).unwrap().replace(
+                "config = \"configs/",
+                &format!("config = \"{}/configs/", root.display()),
+            );
+            Experiment::load(&write_experiment(&dir, &text))
+                .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()))
+        };
+        let mut seen = 0;
+        for entry in std::fs::read_dir(root.join("experiments")).unwrap() {
+            assert!(!load(&entry.unwrap().path())
+                .jobs(Path::new("out"))
+                .is_empty());
+            seen += 1;
+        }
+        assert!(seen >= 4, "{seen} experiment files");
+        let table3 = load(&root.join("experiments/table3-savnav-tiny.toml"));
+        let titles: Vec<String> = table3.evals().map(EvalSpec::title).collect();
+        assert_eq!(titles, ["Unheard", "Heard"]);
+        assert_eq!(eval_dir(&table3, 1), "final-heard");
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -9,7 +9,7 @@ use anyhow::Context;
 
 use super::run::{score, state, State};
 use super::stats::{bootstrap_diff, bootstrap_mean, Interval};
-use super::{Experiment, Target};
+use super::{EvalSpec, Experiment, Target};
 use crate::plot;
 use descrl_viz::curves::{Baseline, Run};
 
@@ -75,8 +75,16 @@ impl RowResult {
     }
 }
 
-/// Reads every run's state and score.
-pub fn collect(exp: &Experiment, out: &Path) -> anyhow::Result<Vec<RowResult>> {
+/// Every evaluation's rows (`Experiment::evals`' order): each run's state and score.
+pub fn collect(exp: &Experiment, out: &Path) -> anyhow::Result<Vec<Vec<RowResult>>> {
+    (0..=exp.extra_evals.len())
+        .map(|i| collect_eval(exp, out, i))
+        .collect()
+}
+
+/// Every run's state and its score by evaluation `i`: a finished run not yet scored
+/// by an extra evaluation counts as planned, not finished, in that one's table.
+fn collect_eval(exp: &Experiment, out: &Path, i: usize) -> anyhow::Result<Vec<RowResult>> {
     let mut rows: Vec<RowResult> = exp
         .rows
         .iter()
@@ -94,7 +102,12 @@ pub fn collect(exp: &Experiment, out: &Path) -> anyhow::Result<Vec<RowResult>> {
         row.planned += 1;
         match state(exp, &job)? {
             State::Finished => {
-                let line = score(&job.dir, &exp.eval.split).context("a finished run's score")?;
+                let Some(line) = score(exp, &job.dir, i) else {
+                    if i == 0 {
+                        anyhow::bail!("{}: a finished run without its score", job.dir.display());
+                    }
+                    continue;
+                };
                 let values = metrics
                     .iter()
                     .map(|(k, _, _)| line[*k].as_f64().unwrap_or(f64::NAN))
@@ -149,13 +162,47 @@ fn difference(row: &RowResult, base: &RowResult, m: usize) -> Option<(Interval, 
     ))
 }
 
-/// The Markdown of the report.
-pub fn markdown(exp: &Experiment, rows: &[RowResult], per_seed: bool) -> String {
-    let ev = &exp.eval;
+/// The Markdown of the report: a table per evaluation (the table's, then the extra
+/// ones), with its difference table and, on request, its per-seed values; then the
+/// failed runs.
+pub fn markdown(exp: &Experiment, evals: &[Vec<RowResult>], per_seed: bool) -> String {
+    let mut md = format!("## {}\n\n", exp.name);
+    for (i, (ev, rows)) in exp.evals().zip(evals).enumerate() {
+        if !exp.extra_evals.is_empty() {
+            let gap = if i == 0 { "" } else { "\n" };
+            let _ = write!(md, "{gap}### {}\n\n", ev.title());
+        }
+        md.push_str(&eval_markdown(exp, ev, rows, per_seed));
+    }
+    let failed: Vec<String> = evals[0]
+        .iter()
+        .flat_map(|r| {
+            r.failed
+                .iter()
+                .map(move |(s, why)| format!("- {}{}: {why}", r.name, seed_name(*s)))
+        })
+        .collect();
+    if !failed.is_empty() {
+        let _ = write!(
+            md,
+            "\nFailed runs (not averaged in):\n\n{}\n",
+            failed.join("\n")
+        );
+    }
+    md
+}
+
+/// One evaluation's tables.
+fn eval_markdown(exp: &Experiment, ev: &EvalSpec, rows: &[RowResult], per_seed: bool) -> String {
+    let sets = if ev.set.is_empty() {
+        String::new()
+    } else {
+        format!(" with `{}`", ev.set.join("`, `"))
+    };
     let mut md = format!(
-        "## {}\n\n{} split, {} episodes (episode set of seed {}), the same for every run. \
+        "{} split, {} episodes (episode set of seed {}){sets}, the same for every run. \
          Each cell: mean over seeds [95 % bootstrap interval].\n\n",
-        exp.name, ev.split, ev.episodes, ev.seed
+        ev.split, ev.episodes, ev.seed
     );
     let metrics = metrics_of(exp);
     let heads: Vec<&str> = metrics.iter().map(|m| m.1).collect();
@@ -212,21 +259,6 @@ pub fn markdown(exp: &Experiment, rows: &[RowResult], per_seed: bool) -> String 
     }
     if per_seed {
         md.push_str(&per_seed_table(rows));
-    }
-    let failed: Vec<String> = rows
-        .iter()
-        .flat_map(|r| {
-            r.failed
-                .iter()
-                .map(move |(s, why)| format!("- {}{}: {why}", r.name, seed_name(*s)))
-        })
-        .collect();
-    if !failed.is_empty() {
-        let _ = write!(
-            md,
-            "\nFailed runs (not averaged in):\n\n{}\n",
-            failed.join("\n")
-        );
     }
     md
 }
@@ -306,8 +338,8 @@ fn curves(exp: &Experiment, rows: &[RowResult], path: &Path) -> anyhow::Result<b
 
 pub fn command(args: &ReportArgs) -> anyhow::Result<()> {
     let (exp, out) = args.target.load()?;
-    let rows = collect(&exp, &out)?;
-    let md = markdown(&exp, &rows, args.per_seed);
+    let evals = collect(&exp, &out)?;
+    let md = markdown(&exp, &evals, args.per_seed);
     print!("{md}");
     std::fs::create_dir_all(&out)?;
     let md_path = args
@@ -319,7 +351,7 @@ pub fn command(args: &ReportArgs) -> anyhow::Result<()> {
         .curves
         .clone()
         .unwrap_or_else(|| out.join("curves.png"));
-    if curves(&exp, &rows, &png)? {
+    if curves(&exp, &evals[0], &png)? {
         eprintln!(
             "experiment: wrote {} and {}",
             md_path.display(),

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use serde_json::{json, Value};
 
-use super::{Experiment, Job, Target};
+use super::{eval_dir, EvalSpec, Experiment, Job, Target};
 
 /// `descrl-learner experiment run`.
 #[derive(clap::Args)]
@@ -90,12 +90,38 @@ fn write_record(dir: &Path, record: &Value) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The final evaluation's line for `split`, once the run is scored.
-pub fn score(dir: &Path, split: &str) -> Option<Value> {
-    let text = std::fs::read_to_string(dir.join("final/eval.jsonl")).ok()?;
+/// Evaluation `i`'s line (of `Experiment::evals`), once the run is scored by it.
+pub fn score(exp: &Experiment, dir: &Path, i: usize) -> Option<Value> {
+    let split = &exp.evals().nth(i)?.split;
+    let text = std::fs::read_to_string(dir.join(eval_dir(exp, i)).join("eval.jsonl")).ok()?;
     text.lines()
         .filter_map(|l| serde_json::from_str::<Value>(l).ok())
         .find(|v| v["split"].as_str() == Some(split))
+}
+
+/// The extra evaluations (indices of `Experiment::evals`) a run has yet to be scored
+/// by. An extra evaluation's directory keeps its spec (`spec.json`): one made by a
+/// changed evaluation of the same name is refused, and nothing is touched.
+pub fn missing_evals(exp: &Experiment, job: &Job) -> anyhow::Result<Vec<usize>> {
+    let mut missing = Vec::new();
+    for (i, ev) in exp.evals().enumerate().skip(1) {
+        let dir = job.dir.join(eval_dir(exp, i));
+        if let Some(there) = read_json(&dir.join("spec.json"))? {
+            let here = serde_json::to_value(ev)?;
+            if there != here {
+                bail!(
+                    "{} was scored by a different evaluation {:?}:\n  there: {there}\n  here:  \
+                     {here}\nnothing was touched; rename the changed [[extra_eval]]",
+                    dir.display(),
+                    ev.name
+                );
+            }
+        }
+        if score(exp, &job.dir, i).is_none() {
+            missing.push(i);
+        }
+    }
+    Ok(missing)
 }
 
 /// Whether the learner reached the budget and was not stopped early.
@@ -131,7 +157,7 @@ pub fn state(exp: &Experiment, job: &Job) -> anyhow::Result<State> {
         let reason = record["reason"].as_str().unwrap_or("unknown");
         return Ok(State::Failed(reason.to_string()));
     }
-    if score(&job.dir, &exp.eval.split).is_some() && record["status"] == "finished" {
+    if score(exp, &job.dir, 0).is_some() && record["status"] == "finished" {
         return Ok(State::Finished);
     }
     if job.seed.is_none() {
@@ -222,12 +248,20 @@ fn train(ctx: &Ctx, job: &Job, slot: u16, resume: bool) -> anyhow::Result<ExitSt
     wait_child(cmd, &ctx.stop)
 }
 
-/// Scores the final checkpoint (or the Random policy) into `final/eval.jsonl`.
-fn evaluate(ctx: &Ctx, job: &Job) -> anyhow::Result<ExitStatus> {
+/// Scores the final checkpoint (or the Random policy) by evaluation `i` into
+/// `<eval_dir>/eval.jsonl` (an extra evaluation's spec beside it first).
+fn evaluate(ctx: &Ctx, job: &Job, i: usize) -> anyhow::Result<ExitStatus> {
     let row = &ctx.exp.rows[job.row];
-    let ev = &ctx.exp.eval;
-    let out = job.dir.join("final");
+    let ev: &EvalSpec = ctx
+        .exp
+        .evals()
+        .nth(i)
+        .expect("an evaluation of the experiment");
+    let out = job.dir.join(eval_dir(ctx.exp, i));
     std::fs::create_dir_all(&out)?;
+    if i > 0 {
+        std::fs::write(out.join("spec.json"), serde_json::to_vec_pretty(ev)?)?;
+    }
     let mut cmd = Command::new(ctx.bin_dir.join("descrl-learner"));
     cmd.arg("eval");
     if row.random {
@@ -266,9 +300,46 @@ fn exit(status: ExitStatus) -> String {
     }
 }
 
+/// Scores a run by the extra evaluations it lacks. A failed one is an error of this
+/// command, not of the run: the run stays finished, and the next `run` tries again.
+fn extra_evals(ctx: &Ctx, job: &Job, missing: &[usize]) -> anyhow::Result<bool> {
+    for &i in missing {
+        let status = evaluate(ctx, job, i)?;
+        if ctx.stop.load(Ordering::Relaxed) {
+            return Ok(false);
+        }
+        if !status.success() || score(ctx.exp, &job.dir, i).is_none() {
+            bail!(
+                "the evaluation {:?} ended with {}; see {} (the next run tries it again)",
+                ctx.exp.extra_evals[i - 1].title(),
+                exit(status),
+                job.dir.join("harness.log").display()
+            );
+        }
+    }
+    Ok(true)
+}
+
 /// Trains (or resumes) and scores one run in the `state` the plan found, keeping its
-/// `harness.json` current.
-fn execute(ctx: &Ctx, job: &Job, state: &State, slot: u16) -> anyhow::Result<Outcome> {
+/// `harness.json` current; then the extra evaluations it lacks (all that a finished
+/// run needs).
+fn execute(
+    ctx: &Ctx,
+    job: &Job,
+    state: &State,
+    missing: &[usize],
+    slot: u16,
+) -> anyhow::Result<Outcome> {
+    let t0 = Instant::now();
+    if *state == State::Finished {
+        if !extra_evals(ctx, job, missing)? {
+            return Ok(Outcome::Interrupted);
+        }
+        return Ok(Outcome::Finished {
+            train_s: 0.0,
+            eval_s: t0.elapsed().as_secs_f64(),
+        });
+    }
     std::fs::create_dir_all(&job.dir)?;
     let mut record = json!({"spec": spec(ctx.exp, job), "status": "running"});
     write_record(&job.dir, &record)?;
@@ -278,7 +349,6 @@ fn execute(ctx: &Ctx, job: &Job, state: &State, slot: u16) -> anyhow::Result<Out
         write_record(&job.dir, record)?;
         Ok(Outcome::Failed(reason))
     };
-    let t0 = Instant::now();
     if job.seed.is_some() && matches!(state, State::New | State::Interrupted) {
         let status = train(ctx, job, slot, *state == State::Interrupted)?;
         if ctx.stop.load(Ordering::Relaxed) || status.code() == Some(130) {
@@ -297,11 +367,11 @@ fn execute(ctx: &Ctx, job: &Job, state: &State, slot: u16) -> anyhow::Result<Out
         }
     }
     let train_s = t0.elapsed().as_secs_f64();
-    let status = evaluate(ctx, job)?;
+    let status = evaluate(ctx, job, 0)?;
     if ctx.stop.load(Ordering::Relaxed) {
         return Ok(Outcome::Interrupted);
     }
-    if !status.success() || score(&job.dir, &ctx.exp.eval.split).is_none() {
+    if !status.success() || score(ctx.exp, &job.dir, 0).is_none() {
         let see = job.dir.join("harness.log");
         let why = format!(
             "the evaluation ended with {}; see {}",
@@ -310,13 +380,25 @@ fn execute(ctx: &Ctx, job: &Job, state: &State, slot: u16) -> anyhow::Result<Out
         );
         return fail(&mut record, why);
     }
-    let eval_s = t0.elapsed().as_secs_f64() - train_s;
     record["status"] = json!("finished");
     record["train_s"] = json!(train_s);
-    record["eval_s"] = json!(eval_s);
+    record["eval_s"] = json!(t0.elapsed().as_secs_f64() - train_s);
     write_record(&job.dir, &record)?;
+    if !extra_evals(ctx, job, &all_extra(ctx.exp))? {
+        return Ok(Outcome::Interrupted);
+    }
+    let eval_s = t0.elapsed().as_secs_f64() - train_s;
     Ok(Outcome::Finished { train_s, eval_s })
 }
+
+/// Every extra evaluation's index (what a run that was not finished needs: its
+/// earlier scores, if any, were of a checkpoint that has since trained on).
+fn all_extra(exp: &Experiment) -> Vec<usize> {
+    (1..=exp.extra_evals.len()).collect()
+}
+
+/// One run of the plan: its state and the extra evaluations it lacks.
+type Planned = (Job, State, Vec<usize>);
 
 /// Counts and rates for the progress lines and the estimate of the time left.
 struct Progress {
@@ -377,7 +459,7 @@ fn job_name(exp: &Experiment, job: &Job) -> String {
 }
 
 /// What is to be done, run by run, with each run's state.
-fn plan(exp: &Experiment, out: &Path, retry: bool) -> anyhow::Result<Vec<(Job, State)>> {
+fn plan(exp: &Experiment, out: &Path, retry: bool) -> anyhow::Result<Vec<Planned>> {
     let mut plan = Vec::new();
     for job in exp.jobs(out) {
         let mut state = state(exp, &job)?;
@@ -394,23 +476,45 @@ fn plan(exp: &Experiment, out: &Path, retry: bool) -> anyhow::Result<Vec<(Job, S
             );
             state = State::New;
         }
-        plan.push((job, state));
+        let missing = match state {
+            State::Finished => missing_evals(exp, &job)?,
+            State::Failed(_) => Vec::new(),
+            _ => {
+                missing_evals(exp, &job)?;
+                all_extra(exp)
+            }
+        };
+        plan.push((job, state, missing));
     }
     Ok(plan)
 }
 
-fn dry_run(exp: &Experiment, plan: &[(Job, State)], progress: &Progress) {
+fn dry_run(exp: &Experiment, plan: &[Planned], progress: &Progress) {
     println!("| run | directory | env steps | state | to do |");
     println!("|---|---|---|---|---|");
-    for (job, state) in plan {
-        let todo = match state {
+    for (job, state, missing) in plan {
+        let mut todo = match state {
             State::New if job.seed.is_none() => "score",
             State::New => "train, score",
             State::Interrupted => "resume, score",
             State::Trained => "score",
+            State::Finished if !missing.is_empty() => "score",
             State::Finished => "nothing",
             State::Failed(_) => "nothing (failed; --retry-failed runs it again)",
-        };
+        }
+        .to_string();
+        if !missing.is_empty() {
+            let names: Vec<String> = missing
+                .iter()
+                .map(|&i| exp.extra_evals[i - 1].title())
+                .collect();
+            let what = if *state == State::Finished {
+                " by"
+            } else {
+                ", then by"
+            };
+            todo.push_str(&format!("{what} {}", names.join(", ")));
+        }
         let st = match state {
             State::Failed(r) => format!("failed: {r}"),
             s => format!("{s:?}").to_lowercase(),
@@ -435,27 +539,31 @@ fn dry_run(exp: &Experiment, plan: &[(Job, State)], progress: &Progress) {
 pub fn command(args: &RunArgs) -> anyhow::Result<()> {
     let (exp, out) = args.target.load()?;
     let plan = plan(&exp, &out, args.retry_failed && !args.dry_run)?;
-    let todo: Vec<&(Job, State)> = plan
+    let todo: Vec<&Planned> = plan
         .iter()
-        .filter(|(_, s)| !matches!(s, State::Finished | State::Failed(_)))
+        .filter(|(_, s, missing)| match s {
+            State::Finished => !missing.is_empty(),
+            State::Failed(_) => false,
+            _ => true,
+        })
         .collect();
     let progress = Progress {
         total: plan.len(),
         done: plan
             .iter()
-            .filter(|(_, s)| matches!(s, State::Finished))
+            .filter(|(_, s, missing)| *s == State::Finished && missing.is_empty())
             .count(),
         failed: plan
             .iter()
-            .filter(|(_, s)| matches!(s, State::Failed(_)))
+            .filter(|(_, s, _)| matches!(s, State::Failed(_)))
             .count(),
-        steps_left: todo.iter().map(|(j, s)| to_train(j, s)).sum(),
+        steps_left: todo.iter().map(|(j, s, _)| to_train(j, s)).sum(),
         evals_left: todo.len(),
         trained: (0, 0.0),
         evals: (0, 0.0),
         parallel: f64::from(args.parallel),
         default_rate: args.steps_per_s,
-        eval_guess_s: exp.eval.episodes as f64 * EVAL_S_PER_EPISODE,
+        eval_guess_s: exp.evals().map(|e| e.episodes as f64).sum::<f64>() * EVAL_S_PER_EPISODE,
     };
     if args.dry_run {
         dry_run(&exp, &plan, &progress);
@@ -508,12 +616,12 @@ fn to_train(job: &Job, state: &State) -> u64 {
 fn worker(
     ctx: &Ctx,
     slot: u16,
-    queue: &Mutex<VecDeque<(Job, State)>>,
+    queue: &Mutex<VecDeque<Planned>>,
     progress: &Mutex<Progress>,
     errors: &Mutex<Vec<String>>,
 ) {
     while !ctx.stop.load(Ordering::Relaxed) {
-        let Some((job, state)) = queue.lock().expect("queue").pop_front() else {
+        let Some((job, state, missing)) = queue.lock().expect("queue").pop_front() else {
             return;
         };
         let planned = to_train(&job, &state);
@@ -525,7 +633,7 @@ fn worker(
                 .expect("progress")
                 .line(&format!("{name}: started"))
         );
-        let outcome = execute(ctx, &job, &state, slot);
+        let outcome = execute(ctx, &job, &state, &missing, slot);
         let mut p = progress.lock().expect("progress");
         match outcome {
             Ok(Outcome::Finished { train_s, eval_s }) => {
@@ -620,13 +728,20 @@ echo "{\"env_steps\": $steps, \"extra\": {\"interrupted\": false}}" > "$dir/summ
 echo "0.$seed$off" > "$dir/fake_sr"
 "#;
 
-    /// Stands in for `descrl-learner eval`: the run's value, or Random's 0.3.
+    /// Stands in for `descrl-learner eval`: the run's value, or Random's 0.3; with heard
+    /// sounds, 0.9 for every run.
     const FAKE_EVAL: &str = r#"#!/usr/bin/env bash
-ck="" random=0
+ck="" random=0 heard=0
 while [[ $# -gt 0 ]]; do
-  case "$1" in --checkpoint) ck="$2"; shift 2 ;; --random) random=1; shift ;; *) shift ;; esac
+  case "$1" in
+    --checkpoint) ck="$2"; shift 2 ;;
+    --random) random=1; shift ;;
+    --set) [[ "$2" == 'eval.sounds="heard"' ]] && heard=1; shift 2 ;;
+    *) shift ;;
+  esac
 done
 sr=0.3; [[ $random == 0 ]] && sr=$(cat "$ck/fake_sr")
+[[ $heard == 1 ]] && sr=0.9
 echo "{\"split\":\"val\",\"sr\":$sr,\"spl\":$sr,\"sna\":$sr,\"dtg\":1.0,\"sws\":0.1}"
 "#;
 
@@ -787,6 +902,83 @@ echo "{\"split\":\"val\",\"sr\":$sr,\"spl\":$sr,\"sna\":$sr,\"dtg\":1.0,\"sws\":
             "{err}"
         );
         assert!(before == snapshot(&f.root.join("out")));
+        std::fs::remove_dir_all(&f.root).ok();
+    }
+
+    #[test]
+    fn an_evaluation_added_later_scores_the_finished_runs_and_touches_nothing() {
+        let f = fixture("extra");
+        command(&f.args).unwrap();
+        let out = f.root.join("out");
+        let before = snapshot(&out);
+        let unheard = report(&f);
+        let file = &f.args.target.file;
+        let text = std::fs::read_to_string(file).unwrap();
+        let heard =
+            "[[extra_eval]]\nname = \"Heard\"\nepisodes = 10\nset = ['eval.sounds=\"heard\"']\n";
+        std::fs::write(
+            file,
+            text.replacen("[[row]]", &format!("{heard}[[row]]"), 1),
+        )
+        .unwrap();
+        command(&f.args).unwrap();
+        // Nothing trained again and no file of the finished runs changed: only the new
+        // evaluation's directories were added.
+        let after = snapshot(&out);
+        for (path, bytes, modified) in &before {
+            let now = after
+                .iter()
+                .find(|(p, _, _)| p == path)
+                .expect("a file kept");
+            assert!(
+                &now.1 == bytes && &now.2 == modified,
+                "{} touched",
+                path.display()
+            );
+        }
+        let added: Vec<String> = after
+            .iter()
+            .filter(|(p, _, _)| !before.iter().any(|(b, _, _)| b == p))
+            .map(|(p, _, _)| p.strip_prefix(&out).unwrap().display().to_string())
+            .collect();
+        assert!(
+            added.iter().all(|p| p.contains("/final-heard/")),
+            "{added:?}"
+        );
+        for want in [
+            "a/s1/final-heard/eval.jsonl",
+            "random/random/final-heard/spec.json",
+        ] {
+            assert!(added.contains(&want.to_string()), "{want} not in {added:?}");
+        }
+        let md = report(&f);
+        let (table, heard_table) = md.split_once("### Heard").expect("a Heard table");
+        assert!(table.contains("### val split"), "{md}");
+        assert!(heard_table.contains("with `eval.sounds=\"heard\"`"), "{md}");
+        assert!(
+            heard_table.contains("| A | 2 of 2 | 0.900 [0.900, 0.900] |"),
+            "{md}"
+        );
+        assert!(heard_table.contains("| Random | 1 of 1 | 0.900 |"), "{md}");
+        // The table's own evaluation reads as before.
+        let row_a = |m: &str| {
+            m.lines()
+                .find(|l| l.starts_with("| A | 2 of 2"))
+                .map(String::from)
+        };
+        assert_eq!(row_a(table), row_a(&unheard));
+        // A changed evaluation under the same name is refused; nothing is touched.
+        let text = std::fs::read_to_string(file).unwrap();
+        let changed = text.replace("episodes = 10\nset", "episodes = 20\nset");
+        assert_ne!(changed, text);
+        std::fs::write(file, changed).unwrap();
+        let kept = snapshot(&out);
+        let err = format!("{:#}", command(&f.args).unwrap_err());
+        assert!(
+            err.contains("scored by a different evaluation \"Heard\""),
+            "{err}"
+        );
+        assert!(kept == snapshot(&out));
         std::fs::remove_dir_all(&f.root).ok();
     }
 
