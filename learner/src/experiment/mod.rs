@@ -32,6 +32,15 @@
 //! config = "configs/savnav-tiny.toml"
 //! set = ['model.preset_overrides.memory.kind="smt"']
 //! steps = 400000                # this row's own budget
+//!
+//! [[row]]
+//! name = "P-DescRL, N_SD 1"
+//! config = "configs/pdescrl-tiny.toml"
+//! set = ["model.preset_overrides.decoder.shared_layers=1"]
+//! pt = true                     # step 1 (PT) for this row's own network first
+//!
+//! [pretrain]                    # how: one dataset for every PT row, then per row
+//! steps = 3000
 //! ```
 //!
 //! Each run lives in `OUT/<row>/s<seed>/` (a run directory plus `harness.json`, what
@@ -39,7 +48,9 @@
 //! `final-<name>/`). Finished runs are never run again nor touched (an evaluation
 //! added to the file later only adds its directory); an interrupted one resumes from
 //! its newest checkpoint; a run whose learner failed stays failed (reported, never
-//! averaged in) until `--retry-failed` moves it aside.
+//! averaged in) until `--retry-failed` moves it aside. A row with `pt = true` has its
+//! step-1 weights made once, in `OUT/<row>/pt/`, from one dataset of the experiment
+//! (`OUT/pt-data/`), and every seed of it starts from them.
 
 mod report;
 mod run;
@@ -115,6 +126,46 @@ pub struct Experiment {
     pub extra_evals: Vec<EvalSpec>,
     #[serde(rename = "row")]
     pub rows: Vec<Row>,
+    /// Step 1 (PT) of the rows with `pt = true`.
+    #[serde(default)]
+    pub pretrain: PretrainSpec,
+}
+
+/// How the rows with `pt = true` get their step-1 (PT) weights: one dataset for all
+/// of them (`descrl-teacher build-dataset` with the shipped ADGenerator: oracle
+/// episodes of the train scenes, and a held-out set of the val scenes), then
+/// `descrl-learner pretrain` for each row's own network.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainSpec {
+    /// The config whose task, sensors and windows the dataset is for (default: the
+    /// first PT row's config).
+    pub config: Option<PathBuf>,
+    /// Its overrides (default: none; not the row's).
+    pub set: Vec<String>,
+    /// Training samples of the dataset.
+    pub samples: usize,
+    /// Held-out samples.
+    pub val_samples: usize,
+    /// Optimiser steps of each row's pretraining.
+    pub steps: u64,
+    /// Seed of the episodes and of each row's PT weights (one PT per row, shared by
+    /// its seeds, as the shipped weights are by every seed of the main job).
+    pub seed: u64,
+}
+
+impl Default for PretrainSpec {
+    fn default() -> Self {
+        // scripts/pretrain-tiny.sh's values (the shipped models/pdescrl-tiny-pt).
+        PretrainSpec {
+            config: None,
+            set: Vec::new(),
+            samples: 20_000,
+            val_samples: 2_000,
+            steps: 3_000,
+            seed: 1,
+        }
+    }
 }
 
 /// How every final checkpoint is scored: the same episodes for all.
@@ -164,6 +215,9 @@ pub struct Row {
     /// The Random baseline: scored once on the episodes, never trained.
     #[serde(default)]
     pub random: bool,
+    /// Step 1 (PT) for this row's network before its seeds train (`[pretrain]`).
+    #[serde(default)]
+    pub pt: bool,
 }
 
 /// One run: a row's seed (or the Random row's single evaluation).
@@ -263,12 +317,63 @@ impl Experiment {
             row.run_config()
                 .with_context(|| format!("row {:?}", row.name))?;
         }
+        self.validate_pretrain()?;
         if let Some(b) = &self.baseline {
             if !self.rows.iter().any(|r| &r.name == b) {
                 let names: Vec<&str> = self.rows.iter().map(|r| r.name.as_str()).collect();
                 bail!(
                     "baseline = {b:?}: no row of that name; rows: {}",
                     names.join(", ")
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// The dataset config of step 1 and its overrides, when a row has `pt = true`.
+    pub fn pretrain_config(&self) -> Option<(PathBuf, Vec<String>)> {
+        let first = self.rows.iter().find(|r| r.pt)?;
+        let config = self.pretrain.config.clone().unwrap_or(first.config.clone());
+        Some((config, self.pretrain.set.clone()))
+    }
+
+    /// A PT row trains on descriptions, takes no other start weights, and describes
+    /// the windows the dataset holds.
+    fn validate_pretrain(&self) -> anyhow::Result<()> {
+        let Some((config, set)) = self.pretrain_config() else {
+            return Ok(());
+        };
+        let p = &self.pretrain;
+        if p.samples == 0 || p.val_samples == 0 || p.steps == 0 {
+            bail!("[pretrain]: samples, val_samples and steps must be >= 1");
+        }
+        let data = RunConfig::load(&config, &set)
+            .with_context(|| format!("[pretrain] config {}", config.display()))?;
+        for row in self.rows.iter().filter(|r| r.pt) {
+            let name = &row.name;
+            if row.random {
+                bail!("row {name:?}: a Random row has no weights to pretrain (drop pt)");
+            }
+            if row
+                .set
+                .iter()
+                .any(|s| s.trim_start().starts_with("run.init_from"))
+            {
+                bail!("row {name:?}: pt = true makes its start weights; drop its run.init_from");
+            }
+            let c = row.run_config()?;
+            if c.descrl.variant == Variant::None {
+                bail!("row {name:?}: pt = true needs an ADPredictor to pretrain (descrl.variant is none)");
+            }
+            let (want, got) = (
+                (data.env.task, data.descrl.variant, data.descrl.k),
+                (c.env.task, c.descrl.variant, c.descrl.k),
+            );
+            if want != got {
+                bail!(
+                    "row {name:?}: its (task, descrl.variant, descrl.k) {got:?} is not the PT \
+                     dataset's {want:?} ([pretrain] config {}): one dataset serves every PT row",
+                    config.display()
                 );
             }
         }
@@ -413,6 +518,9 @@ mod tests {
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[extra_eval]]\nsplit = \"test\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "needs a name"),
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[eval]\nname = \"Heard\"\n[[extra_eval]]\nname = \"heard\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "same name"),
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[extra_eval]]\nname = \"X\"\nsplit = \"dev\"\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\n"), "allowed: train, val, test"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\npt = true\n"), "needs an ADPredictor"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nrandom = true\npt = true\n"), "no weights to pretrain"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nset = ['run.init_from=\"x\"']\npt = true\n"), "drop its run.init_from"),
             ("name = \"t\"\nseeds = [1]\nsteps = 10\n".to_string(), "row"),
         ];
         for (body, want) in cases {

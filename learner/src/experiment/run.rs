@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use serde_json::{json, Value};
 
-use super::{eval_dir, EvalSpec, Experiment, Job, Target};
+use super::{eval_dir, slug, EvalSpec, Experiment, Job, Target};
 
 /// `descrl-learner experiment run`.
 #[derive(clap::Args)]
@@ -48,6 +48,27 @@ pub struct RunArgs {
 
 /// Seconds per evaluation episode assumed until an evaluation has finished here.
 const EVAL_S_PER_EPISODE: f64 = 0.3;
+/// Seconds per dataset sample and per pretraining step of step 1 (PT), for the
+/// estimate (scripts/pretrain-tiny.sh on the 2-core VM: 20k samples in ~430 s, 3,000
+/// steps in ~255 s).
+const PT_S_PER_SAMPLE: f64 = 0.022;
+const PT_S_PER_STEP: f64 = 0.085;
+
+/// Step 1's time for `rows` rows: the dataset (unless it is built) and each row's
+/// pretraining.
+fn pt_guess_s(exp: &Experiment, out: &Path, rows: usize) -> f64 {
+    if rows == 0 {
+        return 0.0;
+    }
+    let p = &exp.pretrain;
+    let built = out.join("pt-data/spec.json").exists();
+    let data = if built {
+        0.0
+    } else {
+        (p.samples + p.val_samples) as f64 * PT_S_PER_SAMPLE
+    };
+    data + rows as f64 * p.steps as f64 * PT_S_PER_STEP
+}
 
 /// Where a run stands.
 #[derive(Debug, Clone, PartialEq)]
@@ -65,10 +86,53 @@ pub enum State {
 /// this experiment's to touch.
 pub fn spec(exp: &Experiment, job: &Job) -> Value {
     let row = &exp.rows[job.row];
-    json!({
+    let mut spec = json!({
         "row": row.name, "config": row.config, "set": row.set, "random": row.random,
         "seed": job.seed, "steps": job.steps, "eval": exp.eval,
-    })
+    });
+    if row.pt {
+        spec["pt"] = pt_spec(exp, job.row);
+    }
+    spec
+}
+
+/// What makes a row's step-1 weights: the dataset's spec and the row's network.
+fn pt_spec(exp: &Experiment, row: usize) -> Value {
+    let r = &exp.rows[row];
+    json!({"data": data_spec(exp), "config": r.config, "set": r.set,
+           "steps": exp.pretrain.steps, "seed": exp.pretrain.seed})
+}
+
+/// What makes the experiment's PT dataset.
+fn data_spec(exp: &Experiment) -> Value {
+    let (config, set) = exp.pretrain_config().unwrap_or_default();
+    let p = &exp.pretrain;
+    json!({"config": config, "set": set, "samples": p.samples,
+           "val_samples": p.val_samples, "seed": p.seed})
+}
+
+/// Where a row's step-1 weights live: `OUT/<row>/pt`.
+fn pt_dir(out: &Path, exp: &Experiment, row: usize) -> PathBuf {
+    out.join(slug(&exp.rows[row].name)).join("pt")
+}
+
+/// Whether a row's step-1 weights are made (by this spec; another spec's are an
+/// error, and nothing is touched).
+fn pt_done(exp: &Experiment, out: &Path, row: usize) -> anyhow::Result<bool> {
+    let dir = pt_dir(out, exp, row);
+    let Some(record) = read_json(&dir.join("harness.json"))? else {
+        return Ok(false);
+    };
+    let want = pt_spec(exp, row);
+    if record["spec"] != want {
+        bail!(
+            "{} holds step-1 weights of a different spec:\n  there: {}\n  here:  {want}\n\
+             nothing was touched; use another --out for the changed experiment",
+            dir.display(),
+            record["spec"]
+        );
+    }
+    Ok(dir.join("model.safetensors").is_file())
 }
 
 fn read_json(path: &Path) -> anyhow::Result<Option<Value>> {
@@ -183,8 +247,12 @@ enum Outcome {
 struct Ctx<'a> {
     exp: &'a Experiment,
     args: &'a RunArgs,
+    out: PathBuf,
     bin_dir: PathBuf,
     stop: Arc<AtomicBool>,
+    /// One step-1 job at a time: parallel runs of a PT row wait for its weights, and
+    /// the dataset is built once.
+    pt_lock: Mutex<()>,
 }
 
 /// Waits for the child, sending it SIGTERM once a stop is asked for (it then writes
@@ -215,7 +283,105 @@ fn log_file(dir: &Path) -> anyhow::Result<std::fs::File> {
         .open(dir.join("harness.log"))?)
 }
 
-fn train(ctx: &Ctx, job: &Job, slot: u16, resume: bool) -> anyhow::Result<ExitStatus> {
+/// Runs one step of PT, its output in the log `log`; a failure names the step.
+fn pt_step(ctx: &Ctx, mut cmd: Command, what: &str, log: &Path) -> anyhow::Result<()> {
+    let file = OpenOptions::new().create(true).append(true).open(log)?;
+    cmd.stdout(file.try_clone()?)
+        .stderr(file)
+        .stdin(Stdio::null());
+    let status = wait_child(cmd, &ctx.stop)?;
+    if ctx.stop.load(Ordering::Relaxed) {
+        bail!("interrupted during {what}");
+    }
+    if !status.success() {
+        bail!(
+            "step 1 (PT): {what} ended with {}; see {}",
+            exit(status),
+            log.display()
+        );
+    }
+    Ok(())
+}
+
+/// Makes a PT row's step-1 weights unless they are made: the experiment's dataset
+/// (built once; an interrupted build resumes), then `descrl-learner pretrain` for
+/// the row's network into a temporary directory renamed when done. Returns the
+/// weights' directory, absolute (the launcher changes directory).
+fn ensure_pt(ctx: &Ctx, row: usize) -> anyhow::Result<PathBuf> {
+    let _one = ctx.pt_lock.lock().expect("pt lock");
+    let dir = pt_dir(&ctx.out, ctx.exp, row);
+    if !pt_done(ctx.exp, &ctx.out, row)? {
+        let (config, set) = ctx.exp.pretrain_config().expect("a PT row");
+        let p = &ctx.exp.pretrain;
+        let data = ctx.out.join("pt-data");
+        std::fs::create_dir_all(&data)?;
+        let spec_path = data.join("spec.json");
+        match read_json(&spec_path)? {
+            Some(there) if there != data_spec(ctx.exp) => bail!(
+                "{} holds a PT dataset of a different spec:\n  there: {there}\n  here:  {}\n\
+                 nothing was touched; use another --out for the changed experiment",
+                data.display(),
+                data_spec(ctx.exp)
+            ),
+            Some(_) => {}
+            None => std::fs::write(&spec_path, serde_json::to_vec_pretty(&data_spec(ctx.exp))?)?,
+        }
+        let log = data.join("build.log");
+        for (split, samples) in [("train", p.samples), ("val", p.val_samples)] {
+            let mut cmd = Command::new(ctx.bin_dir.join("descrl-teacher"));
+            cmd.arg("build-dataset").arg("--config").arg(&config);
+            for s in &set {
+                cmd.args(["--set", s]);
+            }
+            cmd.arg("--out")
+                .arg(data.join(split))
+                .args(["--split", split]);
+            cmd.args(["--samples", &samples.to_string(), "--shard-samples", "2000"]);
+            cmd.args(["--seed", &p.seed.to_string()]);
+            pt_step(ctx, cmd, &format!("the {split} dataset"), &log)?;
+        }
+        let r = &ctx.exp.rows[row];
+        let tmp = dir.with_extension("tmp");
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp)?;
+        }
+        std::fs::create_dir_all(&tmp)?;
+        let mut cmd = Command::new(ctx.bin_dir.join("descrl-learner"));
+        cmd.arg("pretrain").arg("--config").arg(&r.config);
+        for s in &r.set {
+            cmd.args(["--set", s]);
+        }
+        cmd.arg("--train").arg(data.join("train"));
+        cmd.arg("--val").arg(data.join("val"));
+        cmd.arg("--out").arg(&tmp);
+        cmd.args([
+            "--steps",
+            &p.steps.to_string(),
+            "--seed",
+            &p.seed.to_string(),
+        ]);
+        cmd.args(["--eval-every", "500"]);
+        let log = dir.with_extension("log");
+        pt_step(ctx, cmd, &format!("pretraining row {:?}", r.name), &log)?;
+        write_record(
+            &tmp,
+            &json!({"spec": pt_spec(ctx.exp, row), "status": "finished"}),
+        )?;
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir)?;
+        }
+        std::fs::rename(&tmp, &dir)?;
+    }
+    Ok(std::fs::canonicalize(&dir)?)
+}
+
+fn train(
+    ctx: &Ctx,
+    job: &Job,
+    slot: u16,
+    resume: bool,
+    pt: Option<&Path>,
+) -> anyhow::Result<ExitStatus> {
     let row = &ctx.exp.rows[job.row];
     let (port, mport) = (ctx.args.port + 20 * slot, ctx.args.metrics_port + 20 * slot);
     let mut cmd = Command::new(&ctx.args.launcher);
@@ -240,6 +406,12 @@ fn train(ctx: &Ctx, job: &Job, slot: u16, resume: bool) -> anyhow::Result<ExitSt
     cmd.args(["--seed", &job.seed.expect("a trained row").to_string()]);
     for s in &row.set {
         cmd.args(["--set", s]);
+    }
+    if let Some(pt) = pt {
+        cmd.args([
+            "--set",
+            &format!("run.init_from={:?}", pt.display().to_string()),
+        ]);
     }
     let log = log_file(&job.dir)?;
     cmd.stdout(log.try_clone()?)
@@ -350,7 +522,16 @@ fn execute(
         Ok(Outcome::Failed(reason))
     };
     if job.seed.is_some() && matches!(state, State::New | State::Interrupted) {
-        let status = train(ctx, job, slot, *state == State::Interrupted)?;
+        let pt = if ctx.exp.rows[job.row].pt {
+            match ensure_pt(ctx, job.row) {
+                Ok(dir) => Some(dir),
+                Err(_) if ctx.stop.load(Ordering::Relaxed) => return Ok(Outcome::Interrupted),
+                Err(e) => return fail(&mut record, format!("{e:#}")),
+            }
+        } else {
+            None
+        };
+        let status = train(ctx, job, slot, *state == State::Interrupted, pt.as_deref())?;
         if ctx.stop.load(Ordering::Relaxed) || status.code() == Some(130) {
             return Ok(Outcome::Interrupted);
         }
@@ -402,6 +583,9 @@ type Planned = (Job, State, Vec<usize>);
 
 /// Counts and rates for the progress lines and the estimate of the time left.
 struct Progress {
+    /// Seconds of step 1 (PT) still to do (a guess; counted down as the rows' PT is
+    /// done only when the whole run finishes).
+    pt_s: f64,
     total: usize,
     done: usize,
     failed: usize,
@@ -426,7 +610,8 @@ impl Progress {
         } else {
             self.eval_guess_s
         };
-        (self.steps_left as f64 / rate + self.evals_left as f64 * per_eval) / self.parallel
+        self.pt_s
+            + (self.steps_left as f64 / rate + self.evals_left as f64 * per_eval) / self.parallel
     }
 
     fn line(&self, what: &str) -> String {
@@ -489,7 +674,27 @@ fn plan(exp: &Experiment, out: &Path, retry: bool) -> anyhow::Result<Vec<Planned
     Ok(plan)
 }
 
-fn dry_run(exp: &Experiment, plan: &[Planned], progress: &Progress) {
+/// The PT rows whose step-1 weights are not made yet and that have a run to train.
+fn pt_todo(exp: &Experiment, out: &Path, plan: &[Planned]) -> anyhow::Result<Vec<usize>> {
+    let mut rows = Vec::new();
+    for (i, row) in exp.rows.iter().enumerate() {
+        let trains = plan
+            .iter()
+            .any(|(j, s, _)| j.row == i && matches!(s, State::New | State::Interrupted));
+        if row.pt && trains && !pt_done(exp, out, i)? {
+            rows.push(i);
+        }
+    }
+    Ok(rows)
+}
+
+fn dry_run(exp: &Experiment, plan: &[Planned], pt: &[usize], progress: &Progress) {
+    for &row in pt {
+        println!(
+            "step 1 (PT) first for {:?}: {} optimiser steps",
+            exp.rows[row].name, exp.pretrain.steps
+        );
+    }
     println!("| run | directory | env steps | state | to do |");
     println!("|---|---|---|---|---|");
     for (job, state, missing) in plan {
@@ -547,7 +752,9 @@ pub fn command(args: &RunArgs) -> anyhow::Result<()> {
             _ => true,
         })
         .collect();
+    let pt = pt_todo(&exp, &out, &plan)?;
     let progress = Progress {
+        pt_s: pt_guess_s(&exp, &out, pt.len()),
         total: plan.len(),
         done: plan
             .iter()
@@ -566,7 +773,7 @@ pub fn command(args: &RunArgs) -> anyhow::Result<()> {
         eval_guess_s: exp.evals().map(|e| e.episodes as f64).sum::<f64>() * EVAL_S_PER_EPISODE,
     };
     if args.dry_run {
-        dry_run(&exp, &plan, &progress);
+        dry_run(&exp, &plan, &pt, &progress);
         return Ok(());
     }
     let bin_dir = match &args.bin_dir {
@@ -583,8 +790,10 @@ pub fn command(args: &RunArgs) -> anyhow::Result<()> {
     let ctx = Ctx {
         exp: &exp,
         args,
+        out: out.clone(),
         bin_dir,
         stop,
+        pt_lock: Mutex::new(()),
     };
     let queue = Mutex::new(todo.into_iter().cloned().collect::<VecDeque<_>>());
     let progress = Mutex::new(progress);
@@ -714,6 +923,7 @@ while [[ $# -gt 0 ]]; do
     --resume) resume=1; shift ;;
     --total-env-steps) steps="$2"; shift 2 ;;
     --seed) seed="$2"; shift 2 ;;
+    --set) [[ "$2" == run.init_from=* ]] && echo "$2" >> "$dir/init_from"; shift 2 ;;
     *) shift ;;
   esac
 done
@@ -731,6 +941,14 @@ echo "0.$seed$off" > "$dir/fake_sr"
     /// Stands in for `descrl-learner eval`: the run's value, or Random's 0.3; with heard
     /// sounds, 0.9 for every run.
     const FAKE_EVAL: &str = r#"#!/usr/bin/env bash
+if [[ "$1" == pretrain ]]; then
+  while [[ $# -gt 0 ]]; do case "$1" in --out) out="$2"; shift 2 ;; *) shift ;; esac; done
+  row="$(dirname "$out")"
+  echo pretrain >> "$row/pretrains"
+  [[ -e "$row/fail-pt" ]] && { echo "pretrain: boom" >&2; exit 4; }
+  echo weights > "$out/model.safetensors"
+  exit 0
+fi
 ck="" random=0 heard=0
 while [[ $# -gt 0 ]]; do
   case "$1" in
@@ -743,6 +961,13 @@ done
 sr=0.3; [[ $random == 0 ]] && sr=$(cat "$ck/fake_sr")
 [[ $heard == 1 ]] && sr=0.9
 echo "{\"split\":\"val\",\"sr\":$sr,\"spl\":$sr,\"sna\":$sr,\"dtg\":1.0,\"sws\":0.1}"
+"#;
+
+    /// Stands in for `descrl-teacher build-dataset`.
+    const FAKE_TEACHER: &str = r#"#!/usr/bin/env bash
+while [[ $# -gt 0 ]]; do case "$1" in --out) out="$2"; shift 2 ;; *) shift ;; esac; done
+mkdir -p "$out"
+echo "$(basename "$out")" >> "$(dirname "$out")/builds"
 "#;
 
     fn script(path: &Path, body: &str) {
@@ -762,6 +987,7 @@ echo "{\"split\":\"val\",\"sr\":$sr,\"spl\":$sr,\"sna\":$sr,\"dtg\":1.0,\"sws\":
         std::fs::create_dir_all(root.join("bin")).unwrap();
         script(&root.join("launch.sh"), FAKE_LAUNCHER);
         script(&root.join("bin/descrl-learner"), FAKE_EVAL);
+        script(&root.join("bin/descrl-teacher"), FAKE_TEACHER);
         let cfg = format!("{}/../configs/cartpole.toml", env!("CARGO_MANIFEST_DIR"));
         let file = crate::experiment::tests::write_experiment(
             &root,
@@ -978,6 +1204,77 @@ echo "{\"split\":\"val\",\"sr\":$sr,\"spl\":$sr,\"sna\":$sr,\"dtg\":1.0,\"sws\":
             err.contains("scored by a different evaluation \"Heard\""),
             "{err}"
         );
+        assert!(kept == snapshot(&out));
+        std::fs::remove_dir_all(&f.root).ok();
+    }
+
+    #[test]
+    fn a_pt_row_pretrains_once_and_every_seed_starts_from_its_weights() {
+        let f = fixture("pt");
+        let pd = format!(
+            "{}/../configs/pdescrl-tiny.toml",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let file = &f.args.target.file.clone();
+        let text = std::fs::read_to_string(file).unwrap();
+        let pt_row = format!(
+            "[[row]]\nname = \"C\"\nconfig = \"{pd}\"\npt = true\n\
+             [pretrain]\nsteps = 7\nsamples = 10\nval_samples = 5\n"
+        );
+        std::fs::write(file, format!("{text}{pt_row}")).unwrap();
+        let out = f.root.join("out");
+        let read = |p: &str| std::fs::read_to_string(out.join(p)).unwrap_or_default();
+        // A broken step 1 fails the row's runs, named, and nothing else.
+        std::fs::create_dir_all(out.join("c")).unwrap();
+        std::fs::write(out.join("c/fail-pt"), "").unwrap();
+        let err = format!("{:#}", command(&f.args).unwrap_err());
+        assert!(err.contains("2 run(s) failed"), "{err}");
+        let md = report(&f);
+        assert!(
+            md.contains("- C seed 1: step 1 (PT): pretraining row \"C\" ended with status 4"),
+            "{md}"
+        );
+        assert!(md.contains("| A | 2 of 2 |"), "{md}");
+        assert!(!out.join("c/pt").exists() && !out.join("c/s1/launches").exists());
+        // Once it works: the dataset built once (train and val), the row pretrained
+        // once, and both seeds start from its weights.
+        std::fs::remove_file(out.join("c/fail-pt")).unwrap();
+        std::fs::remove_file(out.join("c/pretrains")).unwrap();
+        let retry = RunArgs {
+            retry_failed: true,
+            ..f.args
+        };
+        command(&retry).unwrap();
+        assert_eq!(
+            read("pt-data/builds"),
+            "train\nval\ntrain\nval\ntrain\nval\n"
+        );
+        assert_eq!(read("c/pretrains"), "pretrain\n");
+        let pt = std::fs::canonicalize(out.join("c/pt")).unwrap();
+        for seed in ["s1", "s2"] {
+            assert_eq!(
+                read(&format!("c/{seed}/init_from")),
+                format!("run.init_from={:?}\n", pt.display().to_string())
+            );
+        }
+        assert!(read("a/s1/init_from").is_empty(), "only the PT row");
+        // A third seed later: the same weights, nothing pretrained or built again.
+        let text = std::fs::read_to_string(file).unwrap();
+        std::fs::write(
+            file,
+            text.replace("pt = true\n", "pt = true\nseeds = [1, 2, 3]\n"),
+        )
+        .unwrap();
+        command(&retry).unwrap();
+        assert_eq!(read("c/pretrains"), "pretrain\n");
+        assert_eq!(read("pt-data/builds").lines().count(), 6);
+        assert!(read("c/s3/init_from").contains(&pt.display().to_string()));
+        // Step 1 of another spec (more steps) is refused before anything runs.
+        let text = std::fs::read_to_string(file).unwrap();
+        std::fs::write(file, text.replace("steps = 7", "steps = 8")).unwrap();
+        let kept = snapshot(&out);
+        let err = format!("{:#}", command(&retry).unwrap_err());
+        assert!(err.contains("different spec"), "{err}");
         assert!(kept == snapshot(&out));
         std::fs::remove_dir_all(&f.root).ok();
     }
