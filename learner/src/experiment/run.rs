@@ -3,6 +3,7 @@
 
 use std::collections::VecDeque;
 use std::fs::OpenOptions;
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -371,6 +372,13 @@ fn ensure_pt(ctx: &Ctx, row: usize) -> anyhow::Result<PathBuf> {
             std::fs::remove_dir_all(&dir)?;
         }
         std::fs::rename(&tmp, &dir)?;
+        let mut file = OpenOptions::new().append(true).open(&log)?;
+        writeln!(
+            file,
+            "\nexperiment: the weights are in {} (renamed from {} when done)",
+            dir.display(),
+            tmp.display()
+        )?;
     }
     Ok(std::fs::canonicalize(&dir)?)
 }
@@ -713,12 +721,11 @@ fn dry_run(exp: &Experiment, plan: &[Planned], pt: &[usize], progress: &Progress
                 .iter()
                 .map(|&i| exp.extra_evals[i - 1].title())
                 .collect();
-            let what = if *state == State::Finished {
-                " by"
+            if *state == State::Finished {
+                todo.push_str(&format!(" by {}", names.join(", ")));
             } else {
-                ", then by"
-            };
-            todo.push_str(&format!("{what} {}", names.join(", ")));
+                todo.push_str(&format!(" (and by {})", names.join(", ")));
+            }
         }
         let st = match state {
             State::Failed(r) => format!("failed: {r}"),
