@@ -65,6 +65,7 @@ fn fresh_critic_starts_near_zero_for_every_shipped_tiny_config() {
             config("savnav-tiny.toml", &smt1),
         ),
         ("pdescrl-tiny.toml", config("pdescrl-tiny.toml", &[])),
+        ("objnav-tiny.toml (GRU)", config("objnav-tiny.toml", &[])),
     ];
     for (name, config) in &cases {
         for seed in 1..=4 {

@@ -241,12 +241,12 @@ impl Experiment {
         Ok(exp)
     }
 
-    /// Whether the table is of VLN (its first row's task): R2R's metrics then.
-    pub fn is_vln(&self) -> bool {
+    /// The table's task (its first row's): it picks the metrics of the report.
+    pub fn task(&self) -> Option<descrl_sim::task::TaskKind> {
         self.rows
             .first()
             .and_then(|r| r.run_config().ok())
-            .is_some_and(|c| c.env.task == descrl_sim::task::TaskKind::Vln)
+            .map(|c| c.env.task)
     }
 
     /// Names, seeds, budgets, the split and every row's config (loaded with its
@@ -551,11 +551,17 @@ mod tests {
                 .is_empty());
             seen += 1;
         }
-        assert!(seen >= 4, "{seen} experiment files");
+        assert!(seen >= 6, "{seen} experiment files");
         let table3 = load(&root.join("experiments/table3-savnav-tiny.toml"));
         let titles: Vec<String> = table3.evals().map(EvalSpec::title).collect();
         assert_eq!(titles, ["Unheard", "Heard"]);
         assert_eq!(eval_dir(&table3, 1), "final-heard");
+        let table1 = load(&root.join("experiments/table1-objnav-tiny.toml"));
+        assert_eq!(table1.task(), Some(descrl_sim::task::TaskKind::ObjNav));
+        assert_eq!(table1.rows.iter().filter(|r| r.pt).count(), 2);
+        let vln = load(&root.join("experiments/vln-tiny.toml"));
+        let splits: Vec<&str> = vln.evals().map(|e| e.split.as_str()).collect();
+        assert_eq!(splits, ["val", "train", "test"]);
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -11,6 +11,7 @@ use super::run::{score, state, State};
 use super::stats::{bootstrap_diff, bootstrap_mean, Interval};
 use super::{EvalSpec, Experiment, Target};
 use crate::plot;
+use descrl_sim::task::TaskKind;
 use descrl_viz::curves::{Baseline, Run};
 
 /// `descrl-learner experiment report`.
@@ -41,6 +42,14 @@ const NAV_METRICS: [Metric; 5] = [
     ("sws", "SWS", 3),
 ];
 
+/// ObjNav's (the paper's Table 1; SWS, success while silent, is SAVNav's alone).
+const OBJNAV_METRICS: [Metric; 4] = [
+    ("sr", "SR", 3),
+    ("spl", "SPL", 3),
+    ("sna", "SNA", 3),
+    ("dtg", "DTG (m)", 2),
+];
+
 /// VLN's, as R2R reports them (SR and SPL first: the per-seed table and the curves
 /// read those two).
 const VLN_METRICS: [Metric; 4] = [
@@ -52,10 +61,10 @@ const VLN_METRICS: [Metric; 4] = [
 
 /// The metrics of `exp`'s task.
 fn metrics_of(exp: &Experiment) -> &'static [Metric] {
-    if exp.is_vln() {
-        &VLN_METRICS
-    } else {
-        &NAV_METRICS
+    match exp.task() {
+        Some(TaskKind::Vln) => &VLN_METRICS,
+        Some(TaskKind::ObjNav) => &OBJNAV_METRICS,
+        _ => &NAV_METRICS,
     }
 }
 
