@@ -13,6 +13,7 @@ mod experiment;
 mod metrics_export;
 mod plot;
 mod pretrain;
+mod pretrain_goal;
 mod probe;
 mod report;
 mod run_dir;
@@ -135,6 +136,14 @@ enum Command {
         #[command(flatten)]
         args: pretrain::PretrainArgs,
     },
+    /// SAVi's pre-training of the goal descriptor's category classifier: its audio CNN
+    /// and category head learn the goal's category from audible spectrograms (train
+    /// scenes, scored on val scenes), nothing else moves; step 2 starts from the output
+    /// with `--set run.init_from=DIR` and `goal_descriptor.freeze_category` keeps it.
+    PretrainGoal {
+        #[command(flatten)]
+        args: pretrain_goal::PretrainGoalArgs,
+    },
     /// Run a checkpoint's network (or a pretrain output's) on two segments of its
     /// embedded env and write the second one's observations, start state, logits,
     /// values and action probabilities (OUT/probe.safetensors) and what network it is
@@ -242,6 +251,7 @@ fn main() {
         Command::Plot { args } => plot::command(&args),
         Command::Bench { args } => bench::command(&args),
         Command::Pretrain { args } => pretrain::command(&args),
+        Command::PretrainGoal { args } => pretrain_goal::command(&args),
         Command::Probe { args } => probe::command(&args),
         Command::CheckConfig { config, overrides } => RunConfig::load(&config, &overrides)
             .map(|c| print!("{}", c.to_toml()))

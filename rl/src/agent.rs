@@ -468,6 +468,14 @@ impl Agent {
         }
     }
 
+    /// Every variable, frozen ones included, sorted by name.
+    pub fn all_variables(&self) -> Vec<(String, Tensor)> {
+        self.vars
+            .iter()
+            .map(|(n, t)| (n.clone(), t.shallow_clone()))
+            .collect()
+    }
+
     /// Variables that the optimiser updates (frozen ones excluded), sorted by name.
     pub fn trainable(&self) -> Vec<(String, Tensor)> {
         self.vars

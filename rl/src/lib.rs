@@ -14,6 +14,7 @@ pub mod adam;
 pub mod agent;
 pub mod checkpoint;
 pub mod config;
+pub mod goal_pretrain;
 pub mod ppo;
 pub mod pretrain;
 pub mod pretrain_set;
