@@ -381,6 +381,22 @@ impl Policy {
         Ok((Tensor::cat(&parts, 1), audio))
     }
 
+    /// The goal descriptor's per-step predictions on observations `[N, ...]` alone:
+    /// its own audio CNN on the spectrograms (with `share_audio`, the policy's audio
+    /// encoder first), no memory, no decoder; None without a goal descriptor.
+    pub fn goal_prediction(&self, obs: &ObsTensors) -> Result<Option<GoalPrediction>> {
+        let Some(gd) = &self.goal else {
+            return Ok(None);
+        };
+        let spec = obs.get(names::SPECTROGRAM)?.to_kind(Kind::Float);
+        let audio = if self.config.goal_descriptor.share_audio {
+            self.step_parts(obs)?.1
+        } else {
+            None
+        };
+        Ok(Some(gd.forward(&spec, audio.as_ref())?))
+    }
+
     /// Width of one memory entry (see [`Policy::memory_entries`]).
     pub fn entry_dim(&self) -> i64 {
         let goal = if self.goal.is_some() {

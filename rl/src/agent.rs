@@ -444,6 +444,18 @@ impl Agent {
         ))
     }
 
+    /// The goal descriptor's predictions on observations `[n, ...]` alone (no memory,
+    /// no decoder); None without one.
+    pub fn goal_prediction(
+        &self,
+        obs: &ObsTensors,
+    ) -> Result<Option<descrl_model::goal_descriptor::GoalPrediction>> {
+        match &self.net {
+            Net::Nav(p) => Ok(p.goal_prediction(obs)?),
+            Net::Mlp { .. } => Ok(None),
+        }
+    }
+
     /// The visual encoder's embedding `[n, V]` of observations `[n, ...]`; None
     /// without one.
     pub fn visual_embedding(&self, obs: &ObsTensors) -> Result<Option<Tensor>> {

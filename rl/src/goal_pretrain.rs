@@ -14,6 +14,7 @@
 use std::time::Instant;
 
 use anyhow::Context;
+use descrl_model::goal_descriptor::goal_losses;
 use descrl_sim::obs::names;
 use descrl_sim::split::Split;
 use serde::{Deserialize, Serialize};
@@ -135,22 +136,18 @@ fn targets(batch: &Batch) -> anyhow::Result<(Tensor, Tensor)> {
 }
 
 /// The category CE over a batch's audible steps (and the count of right argmaxes and
-/// of audible steps).
-fn category_ce(agent: &Agent, batch: &Batch, train: bool) -> anyhow::Result<(Tensor, f64, f64)> {
-    let fwd = agent.forward(&batch.obs, batch.h0.as_ref(), Some(&batch.not_done), train)?;
+/// of audible steps), from the goal descriptor alone.
+fn category_ce(agent: &Agent, batch: &Batch) -> anyhow::Result<(Tensor, f64, f64)> {
+    // The batch is `[T, B, ...]`; the goal descriptor takes steps `[T·B, ...]`.
+    let pred = agent
+        .goal_prediction(&batch.obs.flatten_leading(2))?
+        .context("the network has no goal descriptor")?;
     let (category, audible) = targets(batch)?;
     let point_goal = Tensor::zeros([category.size()[0], 2], (Kind::Float, agent.device()));
-    let (_, ce) = agent
-        .goal_losses(&fwd, &point_goal, &category, &audible)
-        .context("the network has no goal descriptor")?;
-    let logits = &fwd
-        .policy
-        .as_ref()
-        .and_then(|p| p.goal.as_ref())
-        .context("the network has no goal descriptor")?
-        .category_logits;
+    let (_, ce) = goal_losses(&pred, &point_goal, &category, &audible);
     let w = audible.logical_and(&category.ge(0)).to_kind(Kind::Float);
-    let right = (logits
+    let right = (pred
+        .category_logits
         .argmax(-1, false)
         .eq_tensor(&category)
         .to_kind(Kind::Float)
@@ -230,7 +227,7 @@ fn train(
     let mut point = |step: usize, train_ce: f64| -> anyhow::Result<()> {
         let (mut nll, mut right, mut n) = (0.0, 0.0, 0.0);
         for b in &val {
-            let (ce, r, k) = tch::no_grad(|| category_ce(agent, b, false))?;
+            let (ce, r, k) = tch::no_grad(|| category_ce(agent, b))?;
             nll += ce.double_value(&[]) * k;
             right += r;
             n += k;
@@ -251,7 +248,7 @@ fn train(
     let (mut sum, mut count) = (0.0, 0.0);
     for step in 1..=options.steps {
         let batch = train_set.next(agent)?;
-        let (ce, _, n) = category_ce(agent, &batch, true)?;
+        let (ce, _, n) = category_ce(agent, &batch)?;
         if n > 0.0 {
             zero_grad(vars);
             ce.backward();
