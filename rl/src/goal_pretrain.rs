@@ -273,16 +273,5 @@ pub fn save(
     agent: &Agent,
     mut report: GoalPretrainReport,
 ) -> anyhow::Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let model = agent.weights_bytes()?;
-    report.model_crc32 = crc32fast::hash(&model);
-    crate::pretrain::write_synced(&out.join(crate::pretrain::MODEL), &model)?;
-    crate::pretrain::write_synced(
-        &out.join(crate::agent::MODEL_JSON),
-        &crate::agent::model_json(config, agent)?,
-    )?;
-    crate::pretrain::write_synced(
-        &out.join(crate::pretrain::REPORT),
-        serde_json::to_string_pretty(&report)?.as_bytes(),
-    )
+    crate::pretrain::write_output(out, config, agent, &mut report, |r| &mut r.model_crc32)
 }

@@ -318,9 +318,22 @@ pub fn save(
     agent: &Agent,
     mut report: PretrainReport,
 ) -> anyhow::Result<()> {
+    write_output(out, config, agent, &mut report, |r| &mut r.model_crc32)
+}
+
+/// What [`save`] writes, for any report that records the weights' CRC-32 (`crc` is
+/// where): the weights, the network's `model.json`, then the report as
+/// `pretrain.json`, which `run.init_from` checks the weights against.
+pub(crate) fn write_output<R: Serialize>(
+    out: &Path,
+    config: &RunConfig,
+    agent: &Agent,
+    report: &mut R,
+    crc: impl FnOnce(&mut R) -> &mut u32,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let model = agent.weights_bytes()?;
-    report.model_crc32 = crc32fast::hash(&model);
+    *crc(report) = crc32fast::hash(&model);
     write_synced(&out.join(MODEL), &model)?;
     write_synced(
         &out.join(crate::agent::MODEL_JSON),
@@ -333,7 +346,7 @@ pub fn save(
 }
 
 /// Writes `bytes` to `path` through a temporary file, fsynced and renamed.
-pub(crate) fn write_synced(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+fn write_synced(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     use std::io::Write;
     let tmp = path.with_extension("tmp");
     let mut f =

@@ -9,7 +9,7 @@ use anyhow::Context;
 
 use super::run::{score, state, State};
 use super::stats::{bootstrap_diff, bootstrap_mean, Interval};
-use super::{EvalSpec, Experiment, Target};
+use super::{EvalSpec, Experiment, Job, Target};
 use crate::plot;
 use descrl_sim::task::TaskKind;
 use descrl_viz::curves::{Baseline, Run};
@@ -86,14 +86,26 @@ impl RowResult {
 
 /// Every evaluation's rows (`Experiment::evals`' order): each run's state and score.
 pub fn collect(exp: &Experiment, out: &Path) -> anyhow::Result<Vec<Vec<RowResult>>> {
+    let runs: Vec<(Job, State)> = exp
+        .jobs(out)
+        .into_iter()
+        .map(|job| {
+            let s = state(exp, &job)?;
+            Ok((job, s))
+        })
+        .collect::<anyhow::Result<_>>()?;
     (0..=exp.extra_evals.len())
-        .map(|i| collect_eval(exp, out, i))
+        .map(|i| collect_eval(exp, &runs, i))
         .collect()
 }
 
-/// Every run's state and its score by evaluation `i`: a finished run not yet scored
-/// by an extra evaluation counts as planned, not finished, in that one's table.
-fn collect_eval(exp: &Experiment, out: &Path, i: usize) -> anyhow::Result<Vec<RowResult>> {
+/// The rows of evaluation `i` from every run and its state: a finished run not yet
+/// scored by an extra evaluation counts as planned, not finished, in that one's table.
+fn collect_eval(
+    exp: &Experiment,
+    runs: &[(Job, State)],
+    i: usize,
+) -> anyhow::Result<Vec<RowResult>> {
     let mut rows: Vec<RowResult> = exp
         .rows
         .iter()
@@ -106,10 +118,10 @@ fn collect_eval(exp: &Experiment, out: &Path, i: usize) -> anyhow::Result<Vec<Ro
         })
         .collect();
     let metrics = metrics_of(exp);
-    for job in exp.jobs(out) {
+    for (job, state) in runs {
         let row = &mut rows[job.row];
         row.planned += 1;
-        match state(exp, &job)? {
+        match state {
             State::Finished => {
                 let Some(line) = score(exp, &job.dir, i) else {
                     if i == 0 {
@@ -124,7 +136,7 @@ fn collect_eval(exp: &Experiment, out: &Path, i: usize) -> anyhow::Result<Vec<Ro
                 row.seeds.push((job.seed, values));
                 row.dirs.push(job.dir.clone());
             }
-            State::Failed(reason) => row.failed.push((job.seed, reason)),
+            State::Failed(reason) => row.failed.push((job.seed, reason.clone())),
             _ => {}
         }
     }
