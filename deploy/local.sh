@@ -176,7 +176,27 @@ for ((i = 0; i < actors; i++)); do
 done
 echo "deploy/local.sh: learner metrics at http://127.0.0.1:$mport/metrics" >&2
 
+# An actor that fails (a port taken, a bad flag, a crash) ends the run: the learner
+# would otherwise wait for its segments forever.
 status=0
+while kill -0 "$learner" 2>/dev/null; do
+  for i in "${!pids[@]}"; do
+    kill -0 "${pids[$i]}" 2>/dev/null && continue
+    rc=0
+    wait "${pids[$i]}" || rc=$?
+    unset 'pids[i]'
+    (( rc == 0 )) && continue
+    echo "deploy/local.sh: actor$i exited with status $rc while the learner ran: $(tail -n 1 "$run_dir/actor$i.log")" >&2
+    echo "deploy/local.sh: stopping the run (the learner writes a final checkpoint); see $run_dir/actor$i.log" >&2
+    kill -TERM "$learner" 2>/dev/null || true
+    wait "$learner" 2>/dev/null || true
+    for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
+    for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
+    [[ -n "${teacher_pid:-}" ]] && { kill -TERM "$teacher_pid" 2>/dev/null || true; wait "$teacher_pid" 2>/dev/null || true; }
+    exit 1
+  done
+  sleep 1
+done
 wait "$learner" || status=$?
 for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
 for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
