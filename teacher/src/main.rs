@@ -109,6 +109,10 @@ struct ServeArgs {
     /// HTTP/2 streams one connection may open at once.
     #[arg(long, default_value_t = 64)]
     max_streams_per_connection: u32,
+    /// On SIGTERM or Ctrl-C, how long open streams and the batch with the backend may
+    /// take to finish (a VLM's requests can take minutes); then it exits without them.
+    #[arg(long, default_value_t = 5.0)]
+    shutdown_grace_s: f64,
     /// Also serve label requests over iceoryx2 under this prefix, for actors on this
     /// host (`--teacher shm://PREFIX`).
     #[arg(long)]
@@ -219,8 +223,16 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
         a.max_streams_per_host >= 1 && a.max_streams_per_connection >= 1,
         "--max-streams-per-host and --max-streams-per-connection must be >= 1"
     );
+    anyhow::ensure!(
+        a.shutdown_grace_s >= 0.0 && a.shutdown_grace_s.is_finite(),
+        "--shutdown-grace-s must be >= 0, got {}",
+        a.shutdown_grace_s
+    );
+    let grace = std::time::Duration::from_secs_f64(a.shutdown_grace_s);
     let builder = security.server_builder()?;
     let auth = security.server_auth("teacher");
+    let stopped = std::sync::Arc::new(tokio::sync::Notify::new());
+    let stopped_signal = stopped.clone();
     let served = runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(a.addr)
             .await
@@ -241,6 +253,7 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
                 _ = term.recv() => {}
             }
             eprintln!("descrl-teacher: stopping");
+            stopped_signal.notify_one();
         };
         let svc = descrl_proto::v1::teacher_server::TeacherServer::new(
             TeacherService::new(batcher).with_max_streams_per_host(a.max_streams_per_host),
@@ -254,20 +267,39 @@ fn serve(a: &ServeArgs) -> anyhow::Result<()> {
             .http2_keepalive_interval(Some(std::time::Duration::from_secs(20)))
             .http2_keepalive_timeout(Some(std::time::Duration::from_secs(20)))
             .tcp_keepalive(Some(std::time::Duration::from_secs(60)));
-        builder
+        let serving = builder
             .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))
             .serve_with_incoming_shutdown(
                 tokio_stream::wrappers::TcpListenerStream::new(listener),
                 stop,
-            )
-            .await?;
+            );
+        // A stream whose requests wait on a slow backend would hold the graceful
+        // shutdown open until they are answered: after the grace, stop without them.
+        tokio::select! {
+            r = serving => r?,
+            _ = async {
+                stopped.notified().await;
+                tokio::time::sleep(grace).await;
+            } => eprintln!(
+                "descrl-teacher: streams still open {:.1} s after the stop; closing them unanswered",
+                grace.as_secs_f64()
+            ),
+        }
         anyhow::Ok(())
     });
     shm_stop.store(true, std::sync::atomic::Ordering::Relaxed);
     if let Some(t) = shm {
         let _ = t.join();
     }
-    worker.shutdown();
+    if !worker.shutdown_within(grace) {
+        eprintln!(
+            "descrl-teacher: a batch is still with the backend {:.1} s after the stop; exiting without its answers",
+            grace.as_secs_f64()
+        );
+        runtime.shutdown_background();
+        served?;
+        std::process::exit(0);
+    }
     served
 }
 

@@ -126,6 +126,24 @@ impl Batcher {
         }
     }
 
+    /// [`Batcher::shutdown`], waiting at most `grace` for the batch the backend holds:
+    /// false (and the worker left running, detached) when it is not done by then.
+    pub fn shutdown_within(&self, grace: std::time::Duration) -> bool {
+        self.worker.stop.store(true, Ordering::Relaxed);
+        let mut slot = self.worker.handle.lock().expect("worker lock");
+        let deadline = std::time::Instant::now() + grace;
+        while slot.as_ref().is_some_and(|h| !h.is_finished()) {
+            if std::time::Instant::now() >= deadline {
+                return false;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        if let Some(h) = slot.take() {
+            let _ = h.join();
+        }
+        true
+    }
+
     pub fn spec(&self) -> WindowSpec {
         self.spec
     }
