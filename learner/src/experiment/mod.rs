@@ -41,6 +41,17 @@
 //!
 //! [pretrain]                    # how: one dataset for every PT row, then per row
 //! steps = 3000
+//!
+//! [[row]]
+//! name = "SAVi + goal pre-training"
+//! config = "configs/pdescrl-tiny.toml"
+//! set = ['descrl.variant="none"', "model.preset_overrides.goal_descriptor.enabled=true"]
+//! goal_pt = true                # SAVi's category pre-training first (`[goal_pretrain]`)
+//!
+//! [[row]]
+//! name = "P-DescRL, VLM"
+//! config = "configs/pdescrl-tiny.toml"
+//! teacher = { backend = "vlm", url = "http://127.0.0.1:8080/v1", model = "gemma-3-270m" }
 //! ```
 //!
 //! Each run lives in `OUT/<row>/s<seed>/` (a run directory plus `harness.json`, what
@@ -50,7 +61,11 @@
 //! its newest checkpoint; a run whose learner failed stays failed (reported, never
 //! averaged in) until `--retry-failed` moves it aside. A row with `pt = true` has its
 //! step-1 weights made once, in `OUT/<row>/pt/`, from one dataset of the experiment
-//! (`OUT/pt-data/`), and every seed of it starts from them.
+//! (`OUT/pt-data/`), and every seed of it starts from them. A row with `goal_pt =
+//! true` has its goal descriptor's category classifier pre-trained once, in
+//! `OUT/<row>/goal-pt/` (`descrl-learner pretrain-goal`, from the row's PT weights
+//! when it has them), and its seeds start from that. A row's `teacher` says who
+//! labels its windows (default: the shipped ADGenerator).
 
 mod report;
 mod run;
@@ -59,7 +74,7 @@ mod stats;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use descrl_rl::config::{RunConfig, Variant};
+use descrl_rl::config::{ModelKind, RunConfig, Variant};
 use serde::Deserialize;
 
 /// `descrl-learner experiment`.
@@ -129,6 +144,105 @@ pub struct Experiment {
     /// Step 1 (PT) of the rows with `pt = true`.
     #[serde(default)]
     pub pretrain: PretrainSpec,
+    /// SAVi's goal pre-training of the rows with `goal_pt = true`.
+    #[serde(default)]
+    pub goal_pretrain: GoalPretrainSpec,
+}
+
+/// How the rows with `goal_pt = true` get their goal descriptor's category
+/// classifier: `descrl-learner pretrain-goal` on the row's own network (SAVi trains
+/// it first and freezes it in step 2).
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GoalPretrainSpec {
+    /// Optimiser steps, one fresh segment of train-scene steps each.
+    pub steps: u64,
+    /// Seed of the episodes and of the classifier's weights.
+    pub seed: u64,
+}
+
+impl Default for GoalPretrainSpec {
+    fn default() -> Self {
+        // `descrl-learner pretrain-goal`'s defaults.
+        GoalPretrainSpec {
+            steps: 300,
+            seed: 1,
+        }
+    }
+}
+
+/// Who labels a row's windows when it trains on descriptions (`deploy/local.sh
+/// --teacher`): the ADGenerator (default) or a VLM behind an OpenAI-compatible
+/// endpoint, which the user serves (e.g. llama-server).
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TeacherSpec {
+    /// adgen or vlm.
+    pub backend: String,
+    /// adgen: the ADGenerator checkpoint (default: the shipped models/adgen-tiny).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<PathBuf>,
+    /// vlm: the endpoint's base URL (`.../v1`). Not part of a run's spec: where the
+    /// server listens does not change what it answers.
+    #[serde(default, skip_serializing)]
+    pub url: Option<String>,
+    /// vlm: the model name the endpoint serves.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+    /// vlm: scene-text (default) or images.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input: Option<String>,
+    /// More `descrl-teacher serve` arguments (e.g. ["--vlm-concurrency", "2"]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub args: Vec<String>,
+}
+
+impl TeacherSpec {
+    /// `deploy/local.sh` flags that start this teacher.
+    pub fn launcher_args(&self) -> Vec<String> {
+        let mut a = vec!["--teacher".to_string(), self.backend.clone()];
+        let mut flag = |name: &str, v: &Option<String>| {
+            if let Some(v) = v {
+                a.extend([name.to_string(), v.clone()]);
+            }
+        };
+        flag(
+            "--teacher-checkpoint",
+            &self.checkpoint.as_ref().map(|p| p.display().to_string()),
+        );
+        flag("--vlm-url", &self.url);
+        flag("--vlm-model", &self.model);
+        flag("--vlm-input", &self.input);
+        for arg in &self.args {
+            a.extend(["--teacher-arg".to_string(), arg.clone()]);
+        }
+        a
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        match self.backend.as_str() {
+            "adgen" => {
+                if self.url.is_some() || self.model.is_some() || self.input.is_some() {
+                    bail!("teacher.backend = \"adgen\" takes no url, model or input (those are the VLM's)");
+                }
+            }
+            "vlm" => {
+                if self.url.is_none() || self.model.is_none() {
+                    bail!("teacher.backend = \"vlm\" needs url (the endpoint, e.g. \"http://127.0.0.1:8080/v1\") and model");
+                }
+                if self.checkpoint.is_some() {
+                    bail!("teacher.checkpoint is the ADGenerator's; a VLM teacher takes none");
+                }
+                if let Some(i) = &self.input {
+                    if !matches!(i.as_str(), "scene-text" | "images") {
+                        bail!("teacher.input = {i:?}: allowed: scene-text, images");
+                    }
+                }
+            }
+            b => bail!("teacher.backend = {b:?}: allowed: adgen, vlm"),
+        }
+        Ok(())
+    }
 }
 
 /// How the rows with `pt = true` get their step-1 (PT) weights: one dataset for all
@@ -218,6 +332,13 @@ pub struct Row {
     /// Step 1 (PT) for this row's network before its seeds train (`[pretrain]`).
     #[serde(default)]
     pub pt: bool,
+    /// SAVi's pre-training of the goal descriptor's category classifier before its
+    /// seeds train (`[goal_pretrain]`; after PT when the row has both).
+    #[serde(default)]
+    pub goal_pt: bool,
+    /// Who labels its windows (default: the shipped ADGenerator).
+    #[serde(default)]
+    pub teacher: Option<TeacherSpec>,
 }
 
 /// One run: a row's seed (or the Random row's single evaluation).
@@ -316,6 +437,20 @@ impl Experiment {
             }
             row.run_config()
                 .with_context(|| format!("row {:?}", row.name))?;
+            if let Some(t) = &row.teacher {
+                t.validate()
+                    .with_context(|| format!("row {:?}", row.name))?;
+                if !row.needs_teacher()? {
+                    bail!(
+                        "row {:?}: it has a teacher but trains on no descriptions \
+                         (descrl.variant is none or ppo.ce_coef is 0): drop teacher",
+                        row.name
+                    );
+                }
+            }
+            if row.goal_pt {
+                self.validate_goal_pt(row)?;
+            }
         }
         self.validate_pretrain()?;
         if let Some(b) = &self.baseline {
@@ -376,6 +511,40 @@ impl Experiment {
                     config.display()
                 );
             }
+        }
+        Ok(())
+    }
+
+    /// A goal-pretraining row has a goal descriptor with its own audio CNN to train,
+    /// and no other start weights.
+    fn validate_goal_pt(&self, row: &Row) -> anyhow::Result<()> {
+        let name = &row.name;
+        if row.random {
+            bail!("row {name:?}: a Random row has no goal descriptor to pretrain (drop goal_pt)");
+        }
+        if row
+            .set
+            .iter()
+            .any(|s| s.trim_start().starts_with("run.init_from"))
+        {
+            bail!("row {name:?}: goal_pt = true makes its start weights; drop its run.init_from");
+        }
+        let c = row.run_config()?;
+        let gd = c.policy_config()?.goal_descriptor;
+        if c.model.kind != ModelKind::Policy || !gd.enabled {
+            bail!(
+                "row {name:?}: goal_pt = true needs the goal descriptor \
+                 (model.preset_overrides.goal_descriptor.enabled=true)"
+            );
+        }
+        if gd.share_audio {
+            bail!(
+                "row {name:?}: goal_pt = true needs the goal descriptor's own audio CNN \
+                 (goal_descriptor.share_audio = false)"
+            );
+        }
+        if self.goal_pretrain.steps == 0 {
+            bail!("[goal_pretrain]: steps must be >= 1");
         }
         Ok(())
     }
@@ -521,6 +690,10 @@ mod tests {
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\npt = true\n"), "needs an ADPredictor"),
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nrandom = true\npt = true\n"), "no weights to pretrain"),
             (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nset = ['run.init_from=\"x\"']\npt = true\n"), "drop its run.init_from"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\ngoal_pt = true\n"), "needs the goal descriptor"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nteacher = {{ backend = \"x\" }}\n"), "allowed: adgen, vlm"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nteacher = {{ backend = \"vlm\", model = \"m\" }}\n"), "needs url"),
+            (format!("name = \"t\"\nseeds = [1]\nsteps = 10\n[[row]]\nname = \"A\"\nconfig = \"{cfg}\"\nteacher = {{ backend = \"adgen\" }}\n"), "trains on no descriptions"),
             ("name = \"t\"\nseeds = [1]\nsteps = 10\n".to_string(), "row"),
         ];
         for (body, want) in cases {
@@ -551,7 +724,18 @@ mod tests {
                 .is_empty());
             seen += 1;
         }
-        assert!(seen >= 6, "{seen} experiment files");
+        assert!(seen >= 8, "{seen} experiment files");
+        let table4 = load(&root.join("experiments/table4-savnav-tiny.toml"));
+        assert_eq!(
+            table4.rows.len(),
+            11,
+            "Random, SAVi, 6 auxiliary tasks, 3 DescRL"
+        );
+        let table5 = load(&root.join("experiments/table5-savnav-tiny.toml"));
+        let vlm = table5.rows.last().unwrap();
+        let args = vlm.teacher.as_ref().expect("a VLM row").launcher_args();
+        assert_eq!(args[..2], ["--teacher", "vlm"]);
+        assert!(args.contains(&"--vlm-url".to_string()), "{args:?}");
         let table3 = load(&root.join("experiments/table3-savnav-tiny.toml"));
         let titles: Vec<String> = table3.evals().map(EvalSpec::title).collect();
         assert_eq!(titles, ["Unheard", "Heard"]);

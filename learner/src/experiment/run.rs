@@ -54,6 +54,11 @@ const EVAL_S_PER_EPISODE: f64 = 0.3;
 /// steps in ~255 s).
 const PT_S_PER_SAMPLE: f64 = 0.022;
 const PT_S_PER_STEP: f64 = 0.085;
+/// Seconds per step of the goal pre-training (one segment of the config's envs played
+/// and trained on, and its share of the held-out evaluations), for the estimate: a
+/// smoke run on the 2-core VM, 4 envs, beside a training, took ~12 s a step with its
+/// evaluations; alone and with 8 envs it should be a few seconds.
+const GOAL_PT_S_PER_STEP: f64 = 5.0;
 
 /// Step 1's time for `rows` rows: the dataset (unless it is built) and each row's
 /// pretraining.
@@ -94,7 +99,22 @@ pub fn spec(exp: &Experiment, job: &Job) -> Value {
     if row.pt {
         spec["pt"] = pt_spec(exp, job.row);
     }
+    if row.goal_pt {
+        spec["goal_pt"] = goal_pt_spec(exp, job.row);
+    }
+    if let Some(t) = &row.teacher {
+        spec["teacher"] = json!(t);
+    }
     spec
+}
+
+/// What makes a row's goal pre-training: the row's network, the steps and seed, and
+/// the PT weights it starts from.
+fn goal_pt_spec(exp: &Experiment, row: usize) -> Value {
+    let r = &exp.rows[row];
+    let from_pt = if r.pt { pt_spec(exp, row) } else { Value::Null };
+    json!({"config": r.config, "set": r.set, "steps": exp.goal_pretrain.steps,
+           "seed": exp.goal_pretrain.seed, "pt": from_pt})
 }
 
 /// What makes a row's step-1 weights: the dataset's spec and the row's network.
@@ -117,17 +137,34 @@ fn pt_dir(out: &Path, exp: &Experiment, row: usize) -> PathBuf {
     out.join(slug(&exp.rows[row].name)).join("pt")
 }
 
+/// Where a row's goal-pretrained weights live: `OUT/<row>/goal-pt`.
+fn goal_pt_dir(out: &Path, exp: &Experiment, row: usize) -> PathBuf {
+    out.join(slug(&exp.rows[row].name)).join("goal-pt")
+}
+
 /// Whether a row's step-1 weights are made (by this spec; another spec's are an
 /// error, and nothing is touched).
 fn pt_done(exp: &Experiment, out: &Path, row: usize) -> anyhow::Result<bool> {
-    let dir = pt_dir(out, exp, row);
+    weights_done(&pt_dir(out, exp, row), &pt_spec(exp, row), "step-1 weights")
+}
+
+/// Whether a row's goal pre-training is done (by this spec, as [`pt_done`]).
+fn goal_pt_done(exp: &Experiment, out: &Path, row: usize) -> anyhow::Result<bool> {
+    weights_done(
+        &goal_pt_dir(out, exp, row),
+        &goal_pt_spec(exp, row),
+        "goal-pretrained weights",
+    )
+}
+
+/// Whether `dir` holds finished weights of spec `want`; another spec's are an error.
+fn weights_done(dir: &Path, want: &Value, what: &str) -> anyhow::Result<bool> {
     let Some(record) = read_json(&dir.join("harness.json"))? else {
         return Ok(false);
     };
-    let want = pt_spec(exp, row);
-    if record["spec"] != want {
+    if &record["spec"] != want {
         bail!(
-            "{} holds step-1 weights of a different spec:\n  there: {}\n  here:  {want}\n\
+            "{} holds {what} of a different spec:\n  there: {}\n  here:  {want}\n\
              nothing was touched; use another --out for the changed experiment",
             dir.display(),
             record["spec"]
@@ -284,8 +321,13 @@ fn log_file(dir: &Path) -> anyhow::Result<std::fs::File> {
         .open(dir.join("harness.log"))?)
 }
 
-/// Runs one step of PT, its output in the log `log`; a failure names the step.
-fn pt_step(ctx: &Ctx, mut cmd: Command, what: &str, log: &Path) -> anyhow::Result<()> {
+/// How a failure of step 1 and of the goal pre-training begins.
+const PT_STAGE: &str = "step 1 (PT)";
+const GOAL_STAGE: &str = "SAVi's goal pre-training";
+
+/// Runs one step of PT (or of the goal pre-training: `stage`), its output in the log
+/// `log`; a failure names the step.
+fn pt_step(ctx: &Ctx, mut cmd: Command, stage: &str, what: &str, log: &Path) -> anyhow::Result<()> {
     let file = OpenOptions::new().create(true).append(true).open(log)?;
     cmd.stdout(file.try_clone()?)
         .stderr(file)
@@ -296,7 +338,7 @@ fn pt_step(ctx: &Ctx, mut cmd: Command, what: &str, log: &Path) -> anyhow::Resul
     }
     if !status.success() {
         bail!(
-            "step 1 (PT): {what} ended with {}; see {}",
+            "{stage}: {what} ended with {}; see {}",
             exit(status),
             log.display()
         );
@@ -339,7 +381,7 @@ fn ensure_pt(ctx: &Ctx, row: usize) -> anyhow::Result<PathBuf> {
                 .args(["--split", split]);
             cmd.args(["--samples", &samples.to_string(), "--shard-samples", "2000"]);
             cmd.args(["--seed", &p.seed.to_string()]);
-            pt_step(ctx, cmd, &format!("the {split} dataset"), &log)?;
+            pt_step(ctx, cmd, PT_STAGE, &format!("the {split} dataset"), &log)?;
         }
         let r = &ctx.exp.rows[row];
         let tmp = dir.with_extension("tmp");
@@ -363,22 +405,74 @@ fn ensure_pt(ctx: &Ctx, row: usize) -> anyhow::Result<PathBuf> {
         ]);
         cmd.args(["--eval-every", "500"]);
         let log = dir.with_extension("log");
-        pt_step(ctx, cmd, &format!("pretraining row {:?}", r.name), &log)?;
-        write_record(
-            &tmp,
-            &json!({"spec": pt_spec(ctx.exp, row), "status": "finished"}),
+        pt_step(
+            ctx,
+            cmd,
+            PT_STAGE,
+            &format!("pretraining row {:?}", r.name),
+            &log,
         )?;
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir)?;
+        publish(&tmp, &dir, &pt_spec(ctx.exp, row), &log)?;
+    }
+    Ok(std::fs::canonicalize(&dir)?)
+}
+
+/// Gives finished weights in `tmp` their record and their name `dir` (what a later
+/// run finds done), and says so in the log.
+fn publish(tmp: &Path, dir: &Path, spec: &Value, log: &Path) -> anyhow::Result<()> {
+    write_record(tmp, &json!({"spec": spec, "status": "finished"}))?;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir)?;
+    }
+    std::fs::rename(tmp, dir)?;
+    let mut file = OpenOptions::new().append(true).open(log)?;
+    writeln!(
+        file,
+        "\nexperiment: the weights are in {} (renamed from {} when done)",
+        dir.display(),
+        tmp.display()
+    )?;
+    Ok(())
+}
+
+/// A goal row's start weights unless they are made: `descrl-learner pretrain-goal`
+/// on the row's network (from its PT weights `pt` when it has them) into a temporary
+/// directory renamed when done. Returns the directory, absolute.
+fn ensure_goal_pt(ctx: &Ctx, row: usize, pt: Option<&Path>) -> anyhow::Result<PathBuf> {
+    let _one = ctx.pt_lock.lock().expect("pt lock");
+    let dir = goal_pt_dir(&ctx.out, ctx.exp, row);
+    if !goal_pt_done(ctx.exp, &ctx.out, row)? {
+        let r = &ctx.exp.rows[row];
+        let g = &ctx.exp.goal_pretrain;
+        let tmp = dir.with_extension("tmp");
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp)?;
         }
-        std::fs::rename(&tmp, &dir)?;
-        let mut file = OpenOptions::new().append(true).open(&log)?;
-        writeln!(
-            file,
-            "\nexperiment: the weights are in {} (renamed from {} when done)",
-            dir.display(),
-            tmp.display()
+        std::fs::create_dir_all(&tmp)?;
+        let mut cmd = Command::new(ctx.bin_dir.join("descrl-learner"));
+        cmd.arg("pretrain-goal").arg("--config").arg(&r.config);
+        for s in &r.set {
+            cmd.args(["--set", s]);
+        }
+        if let Some(pt) = pt {
+            cmd.arg("--init").arg(pt);
+        }
+        cmd.arg("--out").arg(&tmp);
+        cmd.args([
+            "--steps",
+            &g.steps.to_string(),
+            "--seed",
+            &g.seed.to_string(),
+        ]);
+        let log = dir.with_extension("log");
+        pt_step(
+            ctx,
+            cmd,
+            GOAL_STAGE,
+            &format!("the goal pre-training of row {:?}", r.name),
+            &log,
         )?;
+        publish(&tmp, &dir, &goal_pt_spec(ctx.exp, row), &log)?;
     }
     Ok(std::fs::canonicalize(&dir)?)
 }
@@ -388,7 +482,7 @@ fn train(
     job: &Job,
     slot: u16,
     resume: bool,
-    pt: Option<&Path>,
+    init: Option<&Path>,
 ) -> anyhow::Result<ExitStatus> {
     let row = &ctx.exp.rows[job.row];
     let (port, mport) = (ctx.args.port + 20 * slot, ctx.args.metrics_port + 20 * slot);
@@ -404,7 +498,10 @@ fn train(
     cmd.args(["--metrics-port", &mport.to_string()]);
     cmd.arg("--bin-dir").arg(&ctx.bin_dir);
     if row.needs_teacher()? {
-        cmd.args(["--teacher", "adgen"]);
+        match &row.teacher {
+            Some(t) => cmd.args(t.launcher_args()),
+            None => cmd.args(["--teacher", "adgen"]),
+        };
     }
     if resume {
         cmd.arg("--resume");
@@ -415,10 +512,10 @@ fn train(
     for s in &row.set {
         cmd.args(["--set", s]);
     }
-    if let Some(pt) = pt {
+    if let Some(init) = init {
         cmd.args([
             "--set",
-            &format!("run.init_from={:?}", pt.display().to_string()),
+            &format!("run.init_from={:?}", init.display().to_string()),
         ]);
     }
     let log = log_file(&job.dir)?;
@@ -539,7 +636,22 @@ fn execute(
         } else {
             None
         };
-        let status = train(ctx, job, slot, *state == State::Interrupted, pt.as_deref())?;
+        let init = if ctx.exp.rows[job.row].goal_pt {
+            match ensure_goal_pt(ctx, job.row, pt.as_deref()) {
+                Ok(dir) => Some(dir),
+                Err(_) if ctx.stop.load(Ordering::Relaxed) => return Ok(Outcome::Interrupted),
+                Err(e) => return fail(&mut record, format!("{e:#}")),
+            }
+        } else {
+            pt
+        };
+        let status = train(
+            ctx,
+            job,
+            slot,
+            *state == State::Interrupted,
+            init.as_deref(),
+        )?;
         if ctx.stop.load(Ordering::Relaxed) || status.code() == Some(130) {
             return Ok(Outcome::Interrupted);
         }
@@ -685,22 +797,51 @@ fn plan(exp: &Experiment, out: &Path, retry: bool) -> anyhow::Result<Vec<Planned
 /// The PT rows whose step-1 weights are not made yet and that have a run to train.
 fn pt_todo(exp: &Experiment, out: &Path, plan: &[Planned]) -> anyhow::Result<Vec<usize>> {
     let mut rows = Vec::new();
-    for (i, row) in exp.rows.iter().enumerate() {
-        let trains = plan
-            .iter()
-            .any(|(j, s, _)| j.row == i && matches!(s, State::New | State::Interrupted));
-        if row.pt && trains && !pt_done(exp, out, i)? {
+    for i in rows_to_train(exp, plan) {
+        if exp.rows[i].pt && !pt_done(exp, out, i)? {
             rows.push(i);
         }
     }
     Ok(rows)
 }
 
-fn dry_run(exp: &Experiment, plan: &[Planned], pt: &[usize], progress: &Progress) {
+/// The goal rows whose goal pre-training is not done yet and that have a run to train.
+fn goal_pt_todo(exp: &Experiment, out: &Path, plan: &[Planned]) -> anyhow::Result<Vec<usize>> {
+    let mut rows = Vec::new();
+    for i in rows_to_train(exp, plan) {
+        if exp.rows[i].goal_pt && !goal_pt_done(exp, out, i)? {
+            rows.push(i);
+        }
+    }
+    Ok(rows)
+}
+
+/// The rows with a run still to train (or resume).
+fn rows_to_train(exp: &Experiment, plan: &[Planned]) -> Vec<usize> {
+    (0..exp.rows.len())
+        .filter(|&i| {
+            plan.iter()
+                .any(|(j, s, _)| j.row == i && matches!(s, State::New | State::Interrupted))
+        })
+        .collect()
+}
+
+fn dry_run(
+    exp: &Experiment,
+    plan: &[Planned],
+    (pt, goal): (&[usize], &[usize]),
+    progress: &Progress,
+) {
     for &row in pt {
         println!(
             "step 1 (PT) first for {:?}: {} optimiser steps",
             exp.rows[row].name, exp.pretrain.steps
+        );
+    }
+    for &row in goal {
+        println!(
+            "SAVi's goal pre-training first for {:?}: {} optimiser steps",
+            exp.rows[row].name, exp.goal_pretrain.steps
         );
     }
     println!("| run | directory | env steps | state | to do |");
@@ -760,8 +901,10 @@ pub fn command(args: &RunArgs) -> anyhow::Result<()> {
         })
         .collect();
     let pt = pt_todo(&exp, &out, &plan)?;
+    let goal = goal_pt_todo(&exp, &out, &plan)?;
     let progress = Progress {
-        pt_s: pt_guess_s(&exp, &out, pt.len()),
+        pt_s: pt_guess_s(&exp, &out, pt.len())
+            + (goal.len() as u64 * exp.goal_pretrain.steps) as f64 * GOAL_PT_S_PER_STEP,
         total: plan.len(),
         done: plan
             .iter()
@@ -780,7 +923,7 @@ pub fn command(args: &RunArgs) -> anyhow::Result<()> {
         eval_guess_s: exp.evals().map(|e| e.episodes as f64).sum::<f64>() * EVAL_S_PER_EPISODE,
     };
     if args.dry_run {
-        dry_run(&exp, &plan, &pt, &progress);
+        dry_run(&exp, &plan, (&pt, &goal), &progress);
         return Ok(());
     }
     let bin_dir = match &args.bin_dir {
@@ -923,10 +1066,11 @@ mod tests {
     /// fails where a `fail-s<seed>` file sits beside the run.
     const FAKE_LAUNCHER: &str = r#"#!/usr/bin/env bash
 set -e
-resume=0 steps=0 seed=0
+resume=0 steps=0 seed=0 teacher=()
 while [[ $# -gt 0 ]]; do
   case "$1" in
     --run-dir) dir="$2"; shift 2 ;;
+    --teacher|--teacher-checkpoint|--vlm-url|--vlm-model|--vlm-input|--teacher-arg) teacher+=("$1" "$2"); shift 2 ;;
     --resume) resume=1; shift ;;
     --total-env-steps) steps="$2"; shift 2 ;;
     --seed) seed="$2"; shift 2 ;;
@@ -936,6 +1080,7 @@ while [[ $# -gt 0 ]]; do
 done
 mkdir -p "$dir/checkpoints"
 echo "$resume" >> "$dir/launches"
+echo "${teacher[*]}" > "$dir/teacher"
 [[ -e "$(dirname "$dir")/fail-$(basename "$dir")" ]] && { echo "learner: boom" >&2; exit 3; }
 off=0; [[ "$(basename "$(dirname "$dir")")" == b ]] && off=5
 for s in 1000 2000; do
@@ -953,6 +1098,15 @@ if [[ "$1" == pretrain ]]; then
   row="$(dirname "$out")"
   echo pretrain >> "$row/pretrains"
   [[ -e "$row/fail-pt" ]] && { echo "pretrain: boom" >&2; exit 4; }
+  echo weights > "$out/model.safetensors"
+  exit 0
+fi
+if [[ "$1" == pretrain-goal ]]; then
+  init=none
+  while [[ $# -gt 0 ]]; do case "$1" in --out) out="$2"; shift 2 ;; --init) init="$2"; shift 2 ;; *) shift ;; esac; done
+  row="$(dirname "$out")"
+  echo "$init" >> "$row/goal-pretrains"
+  [[ -e "$row/fail-goal" ]] && { echo "pretrain-goal: boom" >&2; exit 5; }
   echo weights > "$out/model.safetensors"
   exit 0
 fi
@@ -1279,6 +1433,94 @@ echo "$(basename "$out")" >> "$(dirname "$out")/builds"
         // Step 1 of another spec (more steps) is refused before anything runs.
         let text = std::fs::read_to_string(file).unwrap();
         std::fs::write(file, text.replace("steps = 7", "steps = 8")).unwrap();
+        let kept = snapshot(&out);
+        let err = format!("{:#}", command(&retry).unwrap_err());
+        assert!(err.contains("different spec"), "{err}");
+        assert!(kept == snapshot(&out));
+        std::fs::remove_dir_all(&f.root).ok();
+    }
+
+    #[test]
+    fn a_goal_row_pretrains_its_classifier_once_from_its_pt_weights_and_its_teacher_is_the_rows() {
+        let f = fixture("goal");
+        let pd = format!(
+            "{}/../configs/pdescrl-tiny.toml",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let file = &f.args.target.file.clone();
+        let text = std::fs::read_to_string(file).unwrap();
+        let gd = "model.preset_overrides.goal_descriptor.enabled=true";
+        let rows = format!(
+            "[[row]]\nname = \"G\"\nconfig = \"{pd}\"\nset = ['descrl.variant=\"none\"', \"{gd}\"]\ngoal_pt = true\n\
+             [[row]]\nname = \"H\"\nconfig = \"{pd}\"\nset = [\"{gd}\"]\npt = true\ngoal_pt = true\nseeds = [1]\n\
+             [[row]]\nname = \"V\"\nconfig = \"{pd}\"\nseeds = [1]\n\
+             teacher = {{ backend = \"vlm\", url = \"http://127.0.0.1:8080/v1\", model = \"m\", args = [\"--vlm-concurrency\", \"2\"] }}\n\
+             [pretrain]\nsteps = 7\nsamples = 10\nval_samples = 5\n[goal_pretrain]\nsteps = 3\n"
+        );
+        std::fs::write(file, format!("{text}{rows}")).unwrap();
+        let out = f.root.join("out");
+        let read = |p: &str| std::fs::read_to_string(out.join(p)).unwrap_or_default();
+        // A broken goal pre-training fails the row's runs, named; the others run.
+        std::fs::create_dir_all(out.join("g")).unwrap();
+        std::fs::write(out.join("g/fail-goal"), "").unwrap();
+        let err = format!("{:#}", command(&f.args).unwrap_err());
+        assert!(err.contains("2 run(s) failed"), "{err}");
+        let md = report(&f);
+        assert!(
+            md.contains("- G seed 1: SAVi's goal pre-training: the goal pre-training of row \"G\" ended with status 5"),
+            "{md}"
+        );
+        assert!(!out.join("g/goal-pt").exists() && !out.join("g/s1/launches").exists());
+        // H: PT first, then the goal pre-training from the PT weights; its seed
+        // starts from the goal pre-training's output.
+        let pt = std::fs::canonicalize(out.join("h/pt")).unwrap();
+        let goal = std::fs::canonicalize(out.join("h/goal-pt")).unwrap();
+        assert_eq!(read("h/goal-pretrains"), format!("{}\n", pt.display()));
+        assert_eq!(
+            read("h/s1/init_from"),
+            format!("run.init_from={:?}\n", goal.display().to_string())
+        );
+        // V is labelled by the VLM it names, with its extra arguments.
+        assert_eq!(
+            read("v/s1/teacher").trim(),
+            "--teacher vlm --vlm-url http://127.0.0.1:8080/v1 --vlm-model m \
+             --teacher-arg --vlm-concurrency --teacher-arg 2"
+        );
+        assert_eq!(read("h/s1/teacher").trim(), "--teacher adgen");
+        assert_eq!(
+            read("a/s1/teacher").trim(),
+            "",
+            "a row without descriptions"
+        );
+        // Once it works: G's classifier is trained once (no PT to start from) and
+        // both seeds start from it.
+        std::fs::remove_file(out.join("g/fail-goal")).unwrap();
+        std::fs::remove_file(out.join("g/goal-pretrains")).unwrap();
+        let retry = RunArgs {
+            retry_failed: true,
+            ..f.args
+        };
+        command(&retry).unwrap();
+        assert_eq!(read("g/goal-pretrains"), "none\n");
+        let g = std::fs::canonicalize(out.join("g/goal-pt")).unwrap();
+        for seed in ["s1", "s2"] {
+            assert!(read(&format!("g/{seed}/init_from")).contains(&g.display().to_string()));
+        }
+        // The server's address is not part of a run's spec; its model is.
+        let text = std::fs::read_to_string(file).unwrap();
+        std::fs::write(file, text.replace("127.0.0.1:8080", "127.0.0.1:8081")).unwrap();
+        command(&retry).unwrap();
+        assert_eq!(read("v/s1/launches"), "0\n", "not trained again");
+        let text = std::fs::read_to_string(file).unwrap();
+        std::fs::write(file, text.replace("model = \"m\"", "model = \"n\"")).unwrap();
+        let err = format!("{:#}", command(&retry).unwrap_err());
+        assert!(err.contains("different spec"), "{err}");
+        // A goal pre-training of another spec is refused before anything runs.
+        std::fs::write(
+            file,
+            text.replace("[goal_pretrain]\nsteps = 3", "[goal_pretrain]\nsteps = 4"),
+        )
+        .unwrap();
         let kept = snapshot(&out);
         let err = format!("{:#}", command(&retry).unwrap_err());
         assert!(err.contains("different spec"), "{err}");
