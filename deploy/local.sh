@@ -31,6 +31,9 @@
 #                      learner and teacher with it and gives the actors the CA and
 #                      the token through DESCRL_TLS_CA / DESCRL_TOKEN_FILE
 # Everything after `--` goes to `descrl-learner train` (e.g. --set ppo.lr=3e-4).
+# One block, read whole before it runs: a run takes hours, and bash reads a script as it
+# goes, so an edit of this file would otherwise break the runs it is launching.
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -204,3 +207,4 @@ for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
 cat "$run_dir/learner.out"
 echo "deploy/local.sh: run directory $run_dir" >&2
 exit "$status"
+}

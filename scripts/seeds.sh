@@ -13,9 +13,12 @@
 # (default 1..N), PORT=P (first learner port, default 50401), BIN_DIR=DIR (prebuilt
 # binaries), SKIP_RUNS=1 (only score and tabulate what is in OUT). The table is also
 # written to OUT/seeds.md and, as JSON, OUT/seeds.json.
+# One block, read whole before it runs (a sweep takes hours; bash reads a script as it
+# goes, so an edit of this file would otherwise break the sweep that is running).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
-usage() { sed -n '2,17p' "$0" >&2; exit 2; }
+usage() { sed -n '2,15p' "$0" >&2; exit 2; }
 [[ $# -ge 3 ]] || usage
 config="$1" n="$2" steps="$3"
 shift 3
@@ -73,3 +76,5 @@ for dir in "$out"/s*/; do
 done
 
 python3 scripts/seed_table.py "$out" "$name" | tee "$out/seeds.md"
+exit
+}
