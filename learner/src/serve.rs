@@ -366,7 +366,9 @@ impl Server {
             metrics::counter!("descrl_segments_received_total", "via" => via).increment(1);
             let now = trainer.counters.policy_version;
             let lag = now - rec.segment.policy_version.min(now);
-            if lag > self.max_lag {
+            // Late labels are supervised: no policy lag makes them stale (the registry
+            // lets them through for the same reason).
+            if lag > self.max_lag && !rec.segment.labels_only {
                 self.times.dropped_stale += 1;
                 self.book(
                     "dropped",

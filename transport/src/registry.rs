@@ -423,7 +423,10 @@ impl SegmentGate for Registry {
             ),
             ));
         }
-        if let Some(lag) = self.info.max_policy_lag {
+        // A labels-only segment is never stale: L_CE is supervised (an observation and
+        // its description), whatever policy acted; a slow teacher's labels are by
+        // nature many versions late.
+        if let Some(lag) = self.info.max_policy_lag.filter(|_| !seg.labels_only) {
             if current - seg.policy_version > lag {
                 return Err(Rejection {
                     code: AckCode::Stale,
@@ -584,6 +587,14 @@ mod tests {
         assert!(e.reason.contains("at most 2"), "{}", e.reason);
         seg.num_envs = 1;
         assert!(r.check(&seg).is_ok());
+        // However many versions late: the labels of a slow teacher still count.
+        seg.policy_version = 0;
+        r.set_policy_version(50);
+        assert!(r.check(&seg).is_ok());
+        seg.labels_only = false;
+        seg.num_envs = 2;
+        assert_eq!(r.check(&seg).unwrap_err().code, AckCode::Stale);
+        seg.labels_only = true;
         seg.actor_id = 99;
         assert!(r.check(&seg).unwrap_err().reason.contains("not registered"));
     }
