@@ -189,7 +189,8 @@ fn difference(row: &RowResult, base: &RowResult, m: usize) -> Option<(Interval, 
 pub fn markdown(exp: &Experiment, evals: &[Vec<RowResult>], per_seed: bool) -> String {
     let mut md = format!("## {}\n\n", exp.name);
     for (i, (ev, rows)) in exp.evals().zip(evals).enumerate() {
-        if !exp.extra_evals.is_empty() {
+        // A heading when there are several tables, or when the one is named.
+        if !exp.extra_evals.is_empty() || !ev.name.is_empty() {
             let gap = if i == 0 { "" } else { "\n" };
             let _ = write!(md, "{gap}### {}\n\n", ev.title());
         }

@@ -1276,6 +1276,12 @@ echo "$(basename "$out")" >> "$(dirname "$out")/builds"
     fn a_run_made_by_another_spec_is_refused_and_left_alone() {
         let f = fixture("spec");
         command(&f.args).unwrap();
+        // Naming the table's evaluation is not another spec, and titles its table.
+        let text = std::fs::read_to_string(&f.args.target.file).unwrap();
+        let named = text.replace("[eval]\n", "[eval]\nname = \"Unheard\"\n");
+        std::fs::write(&f.args.target.file, &named).unwrap();
+        command(&f.args).unwrap();
+        assert!(report(&f).contains("### Unheard\n"), "{}", report(&f));
         let text = std::fs::read_to_string(&f.args.target.file).unwrap();
         std::fs::write(
             &f.args.target.file,
