@@ -489,11 +489,7 @@ impl Experiment {
             if row.random {
                 bail!("row {name:?}: a Random row has no weights to pretrain (drop pt)");
             }
-            if row
-                .set
-                .iter()
-                .any(|s| s.trim_start().starts_with("run.init_from"))
-            {
+            if row.sets_init_from() {
                 bail!("row {name:?}: pt = true makes its start weights; drop its run.init_from");
             }
             let c = row.run_config()?;
@@ -522,11 +518,7 @@ impl Experiment {
         if row.random {
             bail!("row {name:?}: a Random row has no goal descriptor to pretrain (drop goal_pt)");
         }
-        if row
-            .set
-            .iter()
-            .any(|s| s.trim_start().starts_with("run.init_from"))
-        {
+        if row.sets_init_from() {
             bail!("row {name:?}: goal_pt = true makes its start weights; drop its run.init_from");
         }
         let c = row.run_config()?;
@@ -585,6 +577,14 @@ impl Row {
     pub fn run_config(&self) -> anyhow::Result<RunConfig> {
         RunConfig::load(&self.config, &self.set)
             .with_context(|| format!("config {}", self.config.display()))
+    }
+
+    /// Whether its overrides set its start weights (`run.init_from`), which PT and the
+    /// goal pre-training make themselves.
+    fn sets_init_from(&self) -> bool {
+        self.set
+            .iter()
+            .any(|s| s.trim_start().starts_with("run.init_from"))
     }
 
     /// Whether the row trains on descriptions, and so needs the teacher.

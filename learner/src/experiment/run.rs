@@ -384,11 +384,7 @@ fn ensure_pt(ctx: &Ctx, row: usize) -> anyhow::Result<PathBuf> {
             pt_step(ctx, cmd, PT_STAGE, &format!("the {split} dataset"), &log)?;
         }
         let r = &ctx.exp.rows[row];
-        let tmp = dir.with_extension("tmp");
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp)?;
-        }
-        std::fs::create_dir_all(&tmp)?;
+        let tmp = fresh_tmp(&dir)?;
         let mut cmd = Command::new(ctx.bin_dir.join("descrl-learner"));
         cmd.arg("pretrain").arg("--config").arg(&r.config);
         for s in &r.set {
@@ -415,6 +411,32 @@ fn ensure_pt(ctx: &Ctx, row: usize) -> anyhow::Result<PathBuf> {
         publish(&tmp, &dir, &pt_spec(ctx.exp, row), &log)?;
     }
     Ok(std::fs::canonicalize(&dir)?)
+}
+
+/// The empty temporary directory beside `dir` that weights are made in (what an
+/// interrupted attempt left there is removed).
+fn fresh_tmp(dir: &Path) -> anyhow::Result<PathBuf> {
+    let tmp = dir.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    Ok(tmp)
+}
+
+/// What a row's seeds start from: its goal pre-training (made from its PT weights
+/// when it has both), else its PT weights, else nothing (made first when missing).
+fn start_weights(ctx: &Ctx, row: usize) -> anyhow::Result<Option<PathBuf>> {
+    let r = &ctx.exp.rows[row];
+    let pt = if r.pt {
+        Some(ensure_pt(ctx, row)?)
+    } else {
+        None
+    };
+    if r.goal_pt {
+        return Ok(Some(ensure_goal_pt(ctx, row, pt.as_deref())?));
+    }
+    Ok(pt)
 }
 
 /// Gives finished weights in `tmp` their record and their name `dir` (what a later
@@ -444,11 +466,7 @@ fn ensure_goal_pt(ctx: &Ctx, row: usize, pt: Option<&Path>) -> anyhow::Result<Pa
     if !goal_pt_done(ctx.exp, &ctx.out, row)? {
         let r = &ctx.exp.rows[row];
         let g = &ctx.exp.goal_pretrain;
-        let tmp = dir.with_extension("tmp");
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp)?;
-        }
-        std::fs::create_dir_all(&tmp)?;
+        let tmp = fresh_tmp(&dir)?;
         let mut cmd = Command::new(ctx.bin_dir.join("descrl-learner"));
         cmd.arg("pretrain-goal").arg("--config").arg(&r.config);
         for s in &r.set {
@@ -627,23 +645,10 @@ fn execute(
         Ok(Outcome::Failed(reason))
     };
     if job.seed.is_some() && matches!(state, State::New | State::Interrupted) {
-        let pt = if ctx.exp.rows[job.row].pt {
-            match ensure_pt(ctx, job.row) {
-                Ok(dir) => Some(dir),
-                Err(_) if ctx.stop.load(Ordering::Relaxed) => return Ok(Outcome::Interrupted),
-                Err(e) => return fail(&mut record, format!("{e:#}")),
-            }
-        } else {
-            None
-        };
-        let init = if ctx.exp.rows[job.row].goal_pt {
-            match ensure_goal_pt(ctx, job.row, pt.as_deref()) {
-                Ok(dir) => Some(dir),
-                Err(_) if ctx.stop.load(Ordering::Relaxed) => return Ok(Outcome::Interrupted),
-                Err(e) => return fail(&mut record, format!("{e:#}")),
-            }
-        } else {
-            pt
+        let init = match start_weights(ctx, job.row) {
+            Ok(init) => init,
+            Err(_) if ctx.stop.load(Ordering::Relaxed) => return Ok(Outcome::Interrupted),
+            Err(e) => return fail(&mut record, format!("{e:#}")),
         };
         let status = train(
             ctx,
@@ -794,22 +799,17 @@ fn plan(exp: &Experiment, out: &Path, retry: bool) -> anyhow::Result<Vec<Planned
     Ok(plan)
 }
 
-/// The PT rows whose step-1 weights are not made yet and that have a run to train.
-fn pt_todo(exp: &Experiment, out: &Path, plan: &[Planned]) -> anyhow::Result<Vec<usize>> {
+/// The rows with a run to train whose start weights of one kind (`wants`: PT or the
+/// goal pre-training) are not made yet (`done`).
+fn weights_todo(
+    exp: &Experiment,
+    plan: &[Planned],
+    wants: impl Fn(&super::Row) -> bool,
+    done: impl Fn(usize) -> anyhow::Result<bool>,
+) -> anyhow::Result<Vec<usize>> {
     let mut rows = Vec::new();
     for i in rows_to_train(exp, plan) {
-        if exp.rows[i].pt && !pt_done(exp, out, i)? {
-            rows.push(i);
-        }
-    }
-    Ok(rows)
-}
-
-/// The goal rows whose goal pre-training is not done yet and that have a run to train.
-fn goal_pt_todo(exp: &Experiment, out: &Path, plan: &[Planned]) -> anyhow::Result<Vec<usize>> {
-    let mut rows = Vec::new();
-    for i in rows_to_train(exp, plan) {
-        if exp.rows[i].goal_pt && !goal_pt_done(exp, out, i)? {
+        if wants(&exp.rows[i]) && !done(i)? {
             rows.push(i);
         }
     }
@@ -900,8 +900,8 @@ pub fn command(args: &RunArgs) -> anyhow::Result<()> {
             _ => true,
         })
         .collect();
-    let pt = pt_todo(&exp, &out, &plan)?;
-    let goal = goal_pt_todo(&exp, &out, &plan)?;
+    let pt = weights_todo(&exp, &plan, |r| r.pt, |i| pt_done(&exp, &out, i))?;
+    let goal = weights_todo(&exp, &plan, |r| r.goal_pt, |i| goal_pt_done(&exp, &out, i))?;
     let progress = Progress {
         pt_s: pt_guess_s(&exp, &out, pt.len())
             + (goal.len() as u64 * exp.goal_pretrain.steps) as f64 * GOAL_PT_S_PER_STEP,
