@@ -179,6 +179,14 @@ for ((i = 0; i < actors; i++)); do
 done
 echo "deploy/local.sh: learner metrics at http://127.0.0.1:$mport/metrics" >&2
 
+# Once the learner has stopped: the actors, then the teacher, each waited for.
+stop_actors_and_teacher() {
+  for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
+  for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
+  [[ -n "${teacher_pid:-}" ]] && { kill -TERM "$teacher_pid" 2>/dev/null || true; wait "$teacher_pid" 2>/dev/null || true; }
+  return 0
+}
+
 # An actor that fails (a port taken, a bad flag, a crash) ends the run: the learner
 # would otherwise wait for its segments forever.
 status=0
@@ -193,17 +201,13 @@ while kill -0 "$learner" 2>/dev/null; do
     echo "deploy/local.sh: stopping the run (the learner writes a final checkpoint); see $run_dir/actor$i.log" >&2
     kill -TERM "$learner" 2>/dev/null || true
     wait "$learner" 2>/dev/null || true
-    for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
-    for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
-    [[ -n "${teacher_pid:-}" ]] && { kill -TERM "$teacher_pid" 2>/dev/null || true; wait "$teacher_pid" 2>/dev/null || true; }
+    stop_actors_and_teacher
     exit 1
   done
   sleep 1
 done
 wait "$learner" || status=$?
-for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
-for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
-[[ -n "${teacher_pid:-}" ]] && { kill -TERM "$teacher_pid" 2>/dev/null || true; wait "$teacher_pid" 2>/dev/null || true; }
+stop_actors_and_teacher
 cat "$run_dir/learner.out"
 echo "deploy/local.sh: run directory $run_dir" >&2
 exit "$status"
