@@ -12,8 +12,9 @@ use crate::ad_predictor::AdPredictorConfig;
 use crate::aux_heads::AuxConfig;
 use crate::decoder_stack::DecoderStackConfig;
 use crate::encoder::{
-    ActionEmbeddingConfig, AudioEncoderConfig, InstructionConfig, InstructionEncoderKind,
-    InstructionFusion, PoseEncoderConfig, VisualEncoderConfig, VisualEncoderKind,
+    soundspaces_channels, ActionEmbeddingConfig, AudioEncoderConfig, InstructionConfig,
+    InstructionEncoderKind, InstructionFusion, PoseEncoderConfig, VisualEncoderConfig,
+    VisualEncoderKind,
 };
 use crate::goal_descriptor::GoalDescriptorConfig;
 use crate::memory::{MemoryConfig, MemoryKind};
@@ -78,6 +79,7 @@ impl PolicyConfig {
             audio: AudioEncoderConfig {
                 enabled: true,
                 out_dim: 128,
+                channels: soundspaces_channels(),
             },
             action: ActionEmbeddingConfig {
                 enabled: true,
@@ -105,6 +107,7 @@ impl PolicyConfig {
                 audio: AudioEncoderConfig {
                     enabled: true,
                     out_dim: 128,
+                    channels: soundspaces_channels(),
                 },
                 freeze_category: true,
                 share_audio: false,

@@ -1,6 +1,7 @@
 //! Audio CNN on the binaural spectrogram (`[2, 65, 26]`: 2 ears × 65 frequency bins ×
 //! 26 time frames): conv 5×5/2 (32), conv 3×3/2 (64), conv 3×3/1 (64), flatten, linear,
-//! ReLU — SoundSpaces' AudioCNN with kernels sized for the 65×26 input.
+//! ReLU — SoundSpaces' AudioCNN with kernels sized for the 65×26 input. The channels are
+//! `channels` (SoundSpaces': 32, 64, 64).
 
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Kind, Tensor};
@@ -14,13 +15,24 @@ pub struct AudioEncoderConfig {
     pub enabled: bool,
     /// Feature width (SAVi: 128).
     pub out_dim: i64,
+    /// Output channels of the three convolutions (SoundSpaces': 32, 64, 64). They
+    /// carry nearly all of a tiny network's arithmetic: at 32/64/64 the audio CNN is
+    /// ~80 % of the main job's FLOPs per step.
+    #[serde(default = "soundspaces_channels")]
+    pub channels: [i64; 3],
 }
 
-const LAYERS: [(i64, i64, i64); 3] = [(32, 5, 2), (64, 3, 2), (64, 3, 1)];
+/// SoundSpaces' AudioCNN channels.
+pub fn soundspaces_channels() -> [i64; 3] {
+    [32, 64, 64]
+}
+
+/// Kernel and stride of each convolution.
+const LAYERS: [(i64, i64); 3] = [(5, 2), (3, 2), (3, 1)];
 
 /// Spatial size after the three convolutions, or `None` if the input is too small.
 fn out_hw(h: i64, w: i64) -> Option<(i64, i64)> {
-    LAYERS.iter().try_fold((h, w), |(h, w), &(_, k, s)| {
+    LAYERS.iter().try_fold((h, w), |(h, w), &(k, s)| {
         Some((conv_out(h, k, s)?, conv_out(w, k, s)?))
     })
 }
@@ -65,9 +77,16 @@ impl AudioEncoder {
                 config_field,
             )
         })?;
+        if let Some(bad) = c.channels.iter().find(|&&n| n < 1) {
+            return Err(ModelError::config(
+                &format!("{config_field}.channels"),
+                bad,
+                "every convolution needs >= 1 channel",
+            ));
+        }
         let mut cin = ch;
         let mut convs = Vec::new();
-        for (i, &(co, k, s)) in LAYERS.iter().enumerate() {
+        for (i, (&co, &(k, s))) in c.channels.iter().zip(LAYERS.iter()).enumerate() {
             convs.push(nn::conv2d(
                 &p / format!("conv{i}"),
                 cin,
@@ -99,7 +118,7 @@ impl AudioEncoder {
     pub fn flops(&self) -> f64 {
         let (mut h, mut w) = self.input_hw;
         let mut total = crate::flops::linear(&self.fc);
-        for (c, &(_, k, s)) in self.convs.iter().zip(LAYERS.iter()) {
+        for (c, &(k, s)) in self.convs.iter().zip(LAYERS.iter()) {
             h = crate::flops::conv_side(h, k, s, 0);
             w = crate::flops::conv_side(w, k, s, 0);
             total += crate::flops::conv(c, h, w);
@@ -152,6 +171,43 @@ mod tests {
     use super::*;
     use tch::Device;
 
+    /// `channels` sets the three convolutions' widths (the work falls with them), a
+    /// config without the field is SoundSpaces' 32/64/64, and a zero width is refused
+    /// naming the field.
+    #[test]
+    fn channels_set_the_convolutions_and_default_to_soundspaces() {
+        let old: AudioEncoderConfig =
+            serde_json::from_str(r#"{"enabled": true, "out_dim": 16}"#).expect("old config");
+        assert_eq!(old.channels, [32, 64, 64]);
+        let build = |channels: [i64; 3]| {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let c = AudioEncoderConfig {
+                enabled: true,
+                out_dim: 16,
+                channels,
+            };
+            AudioEncoder::new(vs.root(), &c, &[2, 65, 26], "model.audio").map(|e| {
+                (
+                    e.flops(),
+                    e.forward(&Tensor::ones([3, 2, 65, 26], (Kind::Float, Device::Cpu)))
+                        .size(),
+                )
+            })
+        };
+        let (wide, shape) = build([32, 64, 64]).expect("wide");
+        let (narrow, narrow_shape) = build([16, 32, 32]).expect("narrow");
+        assert_eq!(shape, vec![3, 16]);
+        assert_eq!(narrow_shape, vec![3, 16]);
+        // conv2 and conv3 scale with in × out channels, conv1 and the linear layer
+        // with the width: between a quarter and a half of the work.
+        assert!(
+            narrow < 0.5 * wide && narrow > 0.25 * wide,
+            "{narrow} vs {wide}"
+        );
+        let err = build([16, 0, 32]).expect_err("a zero width");
+        assert!(err.to_string().contains("model.audio.channels"), "{err}");
+    }
+
     /// Silent rows served by one zero pass give the features and weight gradients of
     /// running every row through the CNN.
     #[test]
@@ -160,6 +216,7 @@ mod tests {
         let c = AudioEncoderConfig {
             enabled: true,
             out_dim: 16,
+            channels: soundspaces_channels(),
         };
         let enc = AudioEncoder::new(vs.root(), &c, &[2, 65, 26], "audio").expect("encoder");
         tch::manual_seed(3);

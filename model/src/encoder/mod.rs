@@ -12,7 +12,7 @@ pub mod resize;
 pub mod visual;
 
 pub use action::{ActionEmbedding, ActionEmbeddingConfig};
-pub use audio::{AudioEncoder, AudioEncoderConfig};
+pub use audio::{soundspaces_channels, AudioEncoder, AudioEncoderConfig};
 pub use instruction::{
     InstructionConfig, InstructionEncoder, InstructionEncoderKind, InstructionFusion,
     SoftDotAttention, Words,
