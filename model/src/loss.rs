@@ -11,30 +11,48 @@ use crate::vocab::PAD;
 
 /// `logits [B, L, V]`, `targets [B, L]` i64 (PAD after EOS), `sample_mask [B]` bool.
 pub fn ce_hard(logits: &Tensor, targets: &Tensor, sample_mask: &Tensor) -> Tensor {
+    let (sum, count) = ce_hard_sum(logits, targets, sample_mask);
+    sum / count.clamp_min(1.0)
+}
+
+/// [`ce_hard`]'s sum over the counted tokens and their number (scalar tensors), so
+/// that groups of samples decoded apart can be averaged as one batch.
+pub fn ce_hard_sum(logits: &Tensor, targets: &Tensor, sample_mask: &Tensor) -> (Tensor, Tensor) {
     let logp = logits.log_softmax(-1, Kind::Float);
     let nll = logp
         .gather(2, &targets.unsqueeze(2), false)
         .squeeze_dim(2)
         .neg();
-    masked_mean(&nll, &targets.ne(PAD), sample_mask)
+    masked_sum(&nll, &targets.ne(PAD), sample_mask)
 }
 
 /// `logits [B, L, V]`, `ids [B, L, K]` i64 and `probs [B, L, K]`: the teacher's top-k
 /// tokens per position. Probabilities are renormalised over the K kept; a position whose
 /// probabilities sum to 0 (padding) does not count.
 pub fn ce_soft(logits: &Tensor, ids: &Tensor, probs: &Tensor, sample_mask: &Tensor) -> Tensor {
+    let (sum, count) = ce_soft_sum(logits, ids, probs, sample_mask);
+    sum / count.clamp_min(1.0)
+}
+
+/// [`ce_soft`]'s sum over the counted positions and their number (scalar tensors).
+pub fn ce_soft_sum(
+    logits: &Tensor,
+    ids: &Tensor,
+    probs: &Tensor,
+    sample_mask: &Tensor,
+) -> (Tensor, Tensor) {
     let logp = logits.log_softmax(-1, Kind::Float);
     let total = probs.sum_dim_intlist(2, true, Kind::Float);
     let p = probs / total.clamp_min(1e-12);
     let nll = (logp.gather(2, ids, false) * p)
         .sum_dim_intlist(2, false, Kind::Float)
         .neg();
-    masked_mean(&nll, &total.squeeze_dim(2).gt(0.0), sample_mask)
+    masked_sum(&nll, &total.squeeze_dim(2).gt(0.0), sample_mask)
 }
 
-fn masked_mean(per_token: &Tensor, token_mask: &Tensor, sample_mask: &Tensor) -> Tensor {
+fn masked_sum(per_token: &Tensor, token_mask: &Tensor, sample_mask: &Tensor) -> (Tensor, Tensor) {
     let w = token_mask.to_kind(Kind::Float) * sample_mask.to_kind(Kind::Float).unsqueeze(1);
-    (per_token * &w).sum(Kind::Float) / w.sum(Kind::Float).clamp_min(1.0)
+    ((per_token * &w).sum(Kind::Float), w.sum(Kind::Float))
 }
 
 #[cfg(test)]

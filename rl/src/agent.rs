@@ -339,6 +339,14 @@ impl Agent {
     /// included) for samples where `sample_mask [n]` is true — or, with `soft`
     /// (`[n, L, K]` ids and probabilities), against the teacher's top-k
     /// distributions (knowledge distillation); None without an ADPredictor.
+    ///
+    /// The decoder runs on the labelled samples only (in a PPO batch at a label stride
+    /// of 8 an eighth), grouped by length: sorted by their number of words, cut into at
+    /// most [`CE_GROUPS`] groups of at least [`CE_GROUP_ROWS`] samples, and each group
+    /// decoded only as far as its longest description. Positions past a description's
+    /// EOS count for nothing and, the decoder being causal, change nothing before them,
+    /// so this is the mean over every counted token of one padded pass, without the
+    /// padding's work (descriptions average half of a `max_len` of 64).
     pub fn description_ce(
         &self,
         fwd: &Forward,
@@ -346,30 +354,40 @@ impl Agent {
         sample_mask: &Tensor,
         soft: Option<(&Tensor, &Tensor)>,
     ) -> Result<Option<Tensor>> {
-        // The decoder runs on the labelled samples only (in a PPO batch a few per
-        // cent); the mean over them is the masked mean over all. With every sample
-        // labelled (PT) nothing is selected.
         let rows = sample_mask.nonzero().squeeze_dim(1);
         let n = rows.size()[0];
         if n == 0 {
             return Ok(None);
         }
-        let rows = (n < sample_mask.size()[0]).then_some(rows);
-        let pick = |t: &Tensor| match &rows {
-            Some(r) => t.index_select(0, r),
-            None => t.shallow_clone(),
-        };
-        let targets = pick(targets);
-        let Some(logits) = self.description_logits_rows(fwd, rows.as_ref(), &targets, true)? else {
-            return Ok(None);
-        };
-        let every = Tensor::ones([n], (Kind::Bool, targets.device()));
-        Ok(Some(match soft {
-            Some((ids, probs)) => {
-                descrl_model::loss::ce_soft(&logits, &pick(ids), &pick(probs), &every)
-            }
-            None => descrl_model::loss::ce_hard(&logits, &targets, &every),
-        }))
+        let targets = targets.index_select(0, &rows);
+        let soft = soft.map(|(i, p)| (i.index_select(0, &rows), p.index_select(0, &rows)));
+        let mut sum = Tensor::zeros([], (Kind::Float, targets.device()));
+        let mut count = Tensor::zeros([], (Kind::Float, targets.device()));
+        for (group, len) in length_groups(&targets, soft.as_ref().map(|(_, p)| p)) {
+            let words = targets.index_select(0, &group).narrow(1, 0, len);
+            let Some(logits) = self.description_logits_rows(
+                fwd,
+                Some(&rows.index_select(0, &group)),
+                &words,
+                true,
+            )?
+            else {
+                return Ok(None);
+            };
+            let every = Tensor::ones([words.size()[0]], (Kind::Bool, words.device()));
+            let (s, c) = match &soft {
+                Some((ids, probs)) => descrl_model::loss::ce_soft_sum(
+                    &logits,
+                    &ids.index_select(0, &group).narrow(1, 0, len),
+                    &probs.index_select(0, &group).narrow(1, 0, len),
+                    &every,
+                ),
+                None => descrl_model::loss::ce_hard_sum(&logits, &words, &every),
+            };
+            sum += s;
+            count += c;
+        }
+        Ok(Some(sum / count.clamp_min(1.0)))
     }
 
     /// The ADPredictor's teacher-forced next-word logits `[n, L, V]` for `targets
@@ -573,6 +591,35 @@ impl Agent {
 }
 
 /// The `[T, B]` of observations `[T, B, ...]`.
+/// At most this many length groups in [`Agent::description_ce`].
+pub const CE_GROUPS: i64 = 4;
+/// And at least this many samples in each.
+pub const CE_GROUP_ROWS: i64 = 64;
+
+/// `targets [n, L]` (and the soft targets' `probs [n, L, K]`) cut into groups of
+/// samples of similar length: each group's indices into the n samples and the
+/// positions it needs (its longest description, at least 1).
+fn length_groups(targets: &Tensor, probs: Option<&Tensor>) -> Vec<(Tensor, i64)> {
+    let (n, l) = (targets.size()[0], targets.size()[1]);
+    let mut counted = targets.ne(descrl_model::vocab::PAD);
+    if let Some(p) = probs {
+        counted = counted.logical_or(&p.sum_dim_intlist(2, false, Kind::Float).gt(0.0));
+    }
+    // A sample's length: one past its last counted position.
+    let at = Tensor::arange_start(1, l + 1, (Kind::Int64, targets.device()));
+    let len = (counted.to_kind(Kind::Int64) * at.unsqueeze(0)).amax(1, false);
+    let (sorted, order) = len.sort(0, false);
+    let sorted = Vec::<i64>::try_from(&sorted).unwrap_or_default();
+    let groups = (n / CE_GROUP_ROWS).clamp(1, CE_GROUPS);
+    (0..groups)
+        .map(|g| {
+            let (from, to) = (g * n / groups, (g + 1) * n / groups);
+            let longest = sorted.get(to as usize - 1).copied().unwrap_or(l);
+            (order.narrow(0, from, to - from), longest.clamp(1, l))
+        })
+        .collect()
+}
+
 fn leading_dims(obs: &ObsTensors) -> Result<(i64, i64)> {
     let any = obs
         .fields
@@ -926,6 +973,129 @@ segment_steps = 12
         for (name, x) in &enc_before {
             assert!(x.equal(&enc_after[name]), "frozen {name} moved");
         }
+    }
+
+    /// L_CE decoded in length groups, each only as far as its longest description, is
+    /// the one padded pass over every labelled sample: the same loss and the same
+    /// gradients, hard and soft targets, with unlabelled samples left out.
+    #[test]
+    fn description_ce_in_length_groups_is_the_padded_pass() {
+        let _torch = descrl_model::fixtures::torch_lock();
+        let config = crate::test_configs::savnav_tiny(
+            r#"
+[model.preset_overrides.memory]
+kind = "smt"
+memory_size = 1
+[model.preset_overrides.ad_predictor]
+enabled = true
+max_len = 20
+[actor]
+num_envs = 14
+segment_steps = 12
+"#,
+        );
+        tch::manual_seed(5);
+        let agent = Agent::new(&config, &crate::obs_spec(&config), 4, Device::Cpu).unwrap();
+        let (vocab, max_len) = agent.ad_dims().unwrap();
+        let env = config.vec_env(0).unwrap();
+        let mut c = crate::rollout::Collector::new(env, 12, 14, &agent);
+        let seg = c.collect(&agent, 1, 0).unwrap();
+        let obs = crate::ppo::Batch::from_segments(
+            std::slice::from_ref(&seg),
+            crate::ppo::GaeParams {
+                gamma: 0.99,
+                lambda: 0.95,
+                reward_scale: 1.0,
+            },
+            Device::Cpu,
+            false,
+        )
+        .unwrap()
+        .obs;
+        let n = 168;
+        // Descriptions of 1..=max_len words (the last EOS), PAD after; every 7th
+        // sample unlabelled: 144 labelled, two groups.
+        let mut ids = vec![descrl_model::vocab::PAD; (n * max_len) as usize];
+        for i in 0..n {
+            let len = 1 + (i * 7919) % max_len;
+            for t in 0..len {
+                ids[(i * max_len + t) as usize] = 4 + (i + 3 * t) % (vocab - 4);
+            }
+            ids[(i * max_len + len - 1) as usize] = descrl_model::vocab::EOS;
+        }
+        let targets = Tensor::from_slice(&ids).view([n, max_len]);
+        let have = Tensor::from_slice(&(0..n).map(|i| i % 7 != 3).collect::<Vec<_>>());
+        let k = 3;
+        let soft_ids =
+            (targets.unsqueeze(2) + Tensor::arange(k, (Kind::Int64, Device::Cpu))).remainder(vocab);
+        let soft_p = Tensor::rand([n, max_len, k], (Kind::Float, Device::Cpu))
+            * targets.ne(descrl_model::vocab::PAD).unsqueeze(2);
+        let grads = |loss: Tensor| -> (f64, Vec<Tensor>) {
+            for (_, v) in agent.trainable() {
+                let mut g = v.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            }
+            loss.backward();
+            let g = agent
+                .trainable()
+                .iter()
+                .map(|(_, v)| match v.grad() {
+                    g if g.defined() => g.copy(),
+                    _ => v.zeros_like(),
+                })
+                .collect();
+            (loss.double_value(&[]), g)
+        };
+        for soft in [false, true] {
+            let fwd = agent.forward(&obs, None, None, true).unwrap();
+            let s = soft.then_some((&soft_ids, &soft_p));
+            let (grouped, g_grouped) = grads(
+                agent
+                    .description_ce(&fwd, &targets, &have, s)
+                    .unwrap()
+                    .unwrap(),
+            );
+            let fwd = agent.forward(&obs, None, None, true).unwrap();
+            let rows = have.nonzero().squeeze_dim(1);
+            let pick = |t: &Tensor| t.index_select(0, &rows);
+            let logits = agent
+                .description_logits_rows(&fwd, Some(&rows), &pick(&targets), true)
+                .unwrap()
+                .unwrap();
+            let every = Tensor::ones([rows.size()[0]], (Kind::Bool, Device::Cpu));
+            let padded = match soft {
+                true => {
+                    descrl_model::loss::ce_soft(&logits, &pick(&soft_ids), &pick(&soft_p), &every)
+                }
+                false => descrl_model::loss::ce_hard(&logits, &pick(&targets), &every),
+            };
+            let (padded, g_padded) = grads(padded);
+            assert!(
+                (grouped - padded).abs() < 1e-5,
+                "soft {soft}: {grouped} vs {padded}"
+            );
+            let mut moved = 0;
+            for (a, b) in g_grouped.iter().zip(&g_padded) {
+                let scale = b.abs().max().double_value(&[]);
+                let d = (a - b).abs().max().double_value(&[]);
+                assert!(
+                    d <= 1e-4 * scale + 1e-7,
+                    "soft {soft}: gradients differ by {d} (scale {scale})"
+                );
+                moved += usize::from(scale > 0.0);
+            }
+            assert!(moved > 0, "the CE trains something");
+        }
+        assert_eq!(length_groups(&targets.narrow(0, 0, 100), None).len(), 1);
+        let groups = length_groups(&targets, None);
+        assert_eq!(groups.len(), 2);
+        assert!(
+            groups[0].1 < groups[1].1 && groups[1].1 == max_len,
+            "{:?}",
+            groups.iter().map(|g| g.1).collect::<Vec<_>>()
+        );
     }
 
     fn agent_entry_dim(a: &Agent) -> i64 {
