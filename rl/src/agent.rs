@@ -881,17 +881,7 @@ segment_steps = 12
             seg.episodes.len() >= 3,
             "episodes of at most 7 steps end inside a 12-step segment"
         );
-        let batch = crate::ppo::Batch::from_segments(
-            std::slice::from_ref(&seg),
-            crate::ppo::GaeParams {
-                gamma: 0.99,
-                lambda: 0.95,
-                reward_scale: 1.0,
-            },
-            Device::Cpu,
-            false,
-        )
-        .unwrap();
+        let batch = crate::test_configs::one_segment_batch(&seg);
         let h0 = batch.h0.as_ref().expect("smt memory");
         assert_eq!(h0.size(), [4, 3, agent_entry_dim(&agent)]);
         let cached = agent_valid(&agent, h0).sum(Kind::Int64).int64_value(&[]);
@@ -1000,18 +990,7 @@ segment_steps = 12
         let env = config.vec_env(0).unwrap();
         let mut c = crate::rollout::Collector::new(env, 12, 14, &agent);
         let seg = c.collect(&agent, 1, 0).unwrap();
-        let obs = crate::ppo::Batch::from_segments(
-            std::slice::from_ref(&seg),
-            crate::ppo::GaeParams {
-                gamma: 0.99,
-                lambda: 0.95,
-                reward_scale: 1.0,
-            },
-            Device::Cpu,
-            false,
-        )
-        .unwrap()
-        .obs;
+        let obs = crate::test_configs::one_segment_batch(&seg).obs;
         let n = 168;
         // Descriptions of 1..=max_len words (the last EOS), PAD after; every 7th
         // sample unlabelled: 144 labelled, two groups.

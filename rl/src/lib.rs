@@ -106,6 +106,18 @@ every = 0
         RunConfig::from_toml(&toml).unwrap()
     }
 
+    /// The batch of one segment as the learner builds it (γ 0.99, λ 0.95, rewards
+    /// unscaled, no labels), for tests that replay or train on a collected segment.
+    pub fn one_segment_batch(seg: &descrl_proto::v1::Segment) -> crate::ppo::Batch {
+        let gae = crate::ppo::GaeParams {
+            gamma: 0.99,
+            lambda: 0.95,
+            reward_scale: 1.0,
+        };
+        crate::ppo::Batch::from_segments(std::slice::from_ref(seg), gae, tch::Device::Cpu, false)
+            .unwrap()
+    }
+
     /// Two CartPole MLP agents of the default config with different weights (torch
     /// seeds 0 and 1), for tests that move weights from one to the other.
     pub fn two_cartpole_agents() -> (crate::agent::Agent, crate::agent::Agent) {

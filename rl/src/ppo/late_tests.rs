@@ -8,7 +8,7 @@ use descrl_sim::vec_env::BatchEnv;
 use tch::{Device, Tensor};
 
 use crate::agent::Agent;
-use crate::ppo::{Batch, GaeParams, Trainer};
+use crate::ppo::Trainer;
 use crate::rollout::{labels_only_segment, Collector, KeptStep, StepHook};
 use crate::RunConfig;
 
@@ -114,12 +114,7 @@ fn a_kept_step_replays_to_the_actors_values_and_late_labels_train_ce_alone() {
 
     // The learner's replay of each kept step is the actor's value at that step: the
     // state before it came along (cached memory cut at episode starts).
-    let gae = GaeParams {
-        gamma: 0.99,
-        lambda: 0.95,
-        reward_scale: 1.0,
-    };
-    let batch = Batch::from_segments(std::slice::from_ref(&late), gae, Device::Cpu, false).unwrap();
+    let batch = crate::test_configs::one_segment_batch(&late);
     let replay = tch::no_grad(|| {
         agent
             .forward(&batch.obs, batch.h0.as_ref(), Some(&batch.not_done), false)
