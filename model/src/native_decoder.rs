@@ -118,7 +118,8 @@ impl Linear {
     }
 }
 
-/// Whether this CPU has AVX2 and fused multiply-adds (the kernels of [`simd`]).
+/// Whether this CPU has AVX2 and fused multiply-adds: the kernels of [`simd`] and the
+/// AVX2 builds of [`attention`] and [`exp_sum`].
 fn fused() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -592,11 +593,9 @@ fn top_k_probs(row: &mut [f32], k: usize, into: &mut (Vec<f32>, Vec<i64>)) -> us
 /// the terms.
 fn exp_total(row: &mut [f32], max: f32) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: this CPU has AVX2 and FMA (checked just above).
-            return unsafe { exp_total_avx2(row, max) };
-        }
+    if fused() {
+        // SAFETY: this CPU has AVX2 and FMA (`fused`).
+        return unsafe { exp_total_avx2(row, max) };
     }
     exp_sum(row, max)
 }
@@ -804,8 +803,8 @@ fn attend(a: Attend<'_>, scores: &mut [f32], out: &mut [f32]) {
             unsafe { attend_avx512(a, scores, out) };
             return;
         }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: this CPU has AVX2 and FMA (checked just above).
+        if fused() {
+            // SAFETY: this CPU has AVX2 and FMA (`fused`).
             unsafe { attend_avx2(a, scores, out) };
             return;
         }
