@@ -16,7 +16,7 @@ use crate::encoder::{
     InstructionEncoderKind, InstructionFusion, PoseEncoderConfig, VisualEncoderConfig,
     VisualEncoderKind,
 };
-use crate::goal_descriptor::GoalDescriptorConfig;
+use crate::goal_descriptor::{BeliefSpan, GoalDescriptorConfig};
 use crate::memory::{MemoryConfig, MemoryKind};
 use crate::nn::AttentionConfig;
 use crate::{ModelError, Result};
@@ -111,6 +111,8 @@ impl PolicyConfig {
                 },
                 freeze_category: true,
                 share_audio: false,
+                belief: BeliefSpan::Window,
+                belief_weight: 0.5,
             },
             ad_predictor: AdPredictorConfig {
                 enabled: true,
@@ -308,6 +310,27 @@ impl PolicyConfig {
                 true,
                 "needs memory.kind = smt (the belief is averaged over the memory window)",
             ));
+        }
+        if self.goal_descriptor.enabled && self.goal_descriptor.belief == BeliefSpan::Episode {
+            if self.memory.memory_size != 1 {
+                return Err(ModelError::config(
+                    "goal_descriptor.belief",
+                    "episode",
+                    &format!(
+                        "needs memory.memory_size = 1 (SAVi's stage 1), not {}: with a longer \
+                         memory the belief is the mean over the window (belief = \"window\")",
+                        self.memory.memory_size
+                    ),
+                ));
+            }
+            if !(0.0..1.0).contains(&self.goal_descriptor.belief_weight) {
+                return Err(ModelError::config(
+                    "goal_descriptor.belief_weight",
+                    self.goal_descriptor.belief_weight,
+                    "must be in [0, 1): the belief so far's weight against a heard step's \
+                     prediction (SAVi: 0.5)",
+                ));
+            }
         }
         if self.ad_predictor.enabled {
             self.ad_predictor.validate()?;

@@ -9,7 +9,11 @@
 //! - Belief: per-step predictions are moved into the episode's start frame with the
 //!   pose, averaged over the non-silent steps, and moved back into the current frame,
 //!   so the belief is held while silent. v_LC = (L̂, Ĉ) feeds the policy and the
-//!   ADPredictor's first token.
+//!   ADPredictor's first token. Its span ([`BeliefSpan`]): the SMT's memory window
+//!   (the mean over it), or, as SAVi's belief predictor, the whole episode: a running
+//!   average (each audible step's prediction weighted `1 - belief_weight` against the
+//!   belief so far) that the agent carries from step to step, so that a policy with a
+//!   memory of one step (SAVi's stage 1) still knows where the goal was heard.
 
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Kind, Tensor};
@@ -30,6 +34,30 @@ pub struct GoalDescriptorConfig {
     /// encoder the policy reads, and the network has one audio CNN, not two.
     #[serde(default)]
     pub share_audio: bool,
+    /// What the belief spans: the memory window, or the episode (SAVi's).
+    #[serde(default)]
+    pub belief: BeliefSpan,
+    /// With `belief = "episode"`: the weight of the belief so far against an audible
+    /// step's prediction (SAVi's `weighting_factor`, 0.5). In [0, 1).
+    #[serde(default = "default_belief_weight")]
+    pub belief_weight: f64,
+}
+
+fn default_belief_weight() -> f64 {
+    0.5
+}
+
+/// What the belief v_LC is formed over.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BeliefSpan {
+    /// The mean over the SMT's memory window: with memory 1 the current step alone,
+    /// nothing once the sound has stopped.
+    #[default]
+    Window,
+    /// SAVi's: a running average over the episode's audible steps, carried by the
+    /// agent as its per-env state ([`episode_belief`]); needs memory 1.
+    Episode,
 }
 
 /// Per-step predictions of the goal descriptor.
@@ -157,6 +185,65 @@ pub fn window_belief(
     (loc, cat)
 }
 
+/// Width of the state [`episode_belief`] carries per env: the goal's location in the
+/// episode's start frame (2), the category belief (C) and whether anything has been
+/// heard yet (1).
+pub fn belief_state_dim(num_categories: i64) -> i64 {
+    2 + num_categories + 1
+}
+
+/// SAVi's belief over the episode, step by step through a segment.
+///
+/// `location [T, B, 2]` and `category_prob [T, B, C]`: the per-step predictions (agent
+/// frame); `poses [T, B, 4]`; `silent [T, B]` (bool); `not_done [T, B]` (0 where step
+/// t starts an episode: the belief is cleared before it); `state [B, 2 + C + 1]` (see
+/// [`belief_state_dim`]; zeros: nothing heard yet). An audible step updates the belief
+/// to `(1 - w)·prediction + w·belief` (the prediction alone while nothing has been
+/// heard; the location in the start frame, so the agent's motion does not move it); a
+/// silent one keeps it. Returns v_LC = (L̂ in the current agent frame, Ĉ) `[T, B, 2 +
+/// C]` at every step, after that step's update (zeros until something is heard), and
+/// the state after the last step.
+pub fn episode_belief(
+    location: &Tensor,
+    category_prob: &Tensor,
+    poses: &Tensor,
+    silent: &Tensor,
+    not_done: &Tensor,
+    state: &Tensor,
+    weight: f64,
+) -> (Tensor, Tensor) {
+    let t = location.size()[0];
+    let c = category_prob.size()[2];
+    let mut s = state.to_kind(Kind::Float);
+    let mut out = Vec::with_capacity(t as usize);
+    for i in 0..t {
+        s = &s * not_done.get(i).to_kind(Kind::Float).unsqueeze(-1);
+        let (last_loc, last_cat, has) =
+            (s.narrow(1, 0, 2), s.narrow(1, 2, c), s.narrow(1, 2 + c, 1));
+        let heard = silent
+            .get(i)
+            .logical_not()
+            .to_kind(Kind::Float)
+            .unsqueeze(-1);
+        let pose = poses.get(i);
+        let (pos, theta) = (pose.narrow(1, 0, 2), pose.select(1, 2));
+        let pred_world = to_world(&location.get(i), &theta) + &pos;
+        // The previous belief's share: w where there is one, else 0.
+        let keep = &has * weight;
+        let fresh = keep.neg() + 1.0;
+        let upd_loc = &pred_world * &fresh + &last_loc * &keep;
+        let upd_cat = category_prob.get(i) * &fresh + &last_cat * &keep;
+        let quiet = heard.neg() + 1.0;
+        let new_loc = upd_loc * &heard + last_loc * &quiet;
+        let new_cat = upd_cat * &heard + last_cat * &quiet;
+        let new_has = has.maximum(&heard);
+        let l = to_agent(&(&new_loc - &pos), &theta) * &new_has;
+        out.push(Tensor::cat(&[&l, &new_cat], 1));
+        s = Tensor::cat(&[new_loc, new_cat, new_has], 1);
+    }
+    (Tensor::stack(&out, 0), s)
+}
+
 /// The goal descriptor's losses on audible steps: location MSE against `point_goal
 /// [N, 2]` and category CE against `goal_category [N]`; `audible [N]` bool.
 pub fn goal_losses(
@@ -215,6 +302,87 @@ mod tests {
         let v = t(&[0.0, 5.0], &[1, 2]);
         let back = to_world(&to_agent(&v, &theta), &theta);
         assert!(back.allclose(&v, 1e-5, 1e-5, false));
+    }
+
+    /// Steps `[T, 1]` of one env: predictions, poses and silence from rows.
+    fn steps(loc: &[f32], poses: &[f32], silent: &[f32]) -> (Tensor, Tensor, Tensor) {
+        let t_len = silent.len() as i64;
+        (
+            t(loc, &[t_len, 1, 2]),
+            t(poses, &[t_len, 1, 4]),
+            t(silent, &[t_len, 1]).gt(0.5),
+        )
+    }
+
+    #[test]
+    fn episode_belief_averages_heard_steps_holds_through_silence_and_clears_at_a_new_episode() {
+        // The goal at world (0, 5). Step 0 at the origin hears it at (0, 5); step 1 at
+        // (0, 1) hears it at (0, 2) (an error of 2 m: the average in the start frame
+        // is (0, 4), 3 m ahead of it); step 2 moved to (0, 2) and turned π/2, silent
+        // with a garbage prediction: the belief stays at world (0, 4), 2 m away, now
+        // (2, 0) in the turned agent's frame; step 3 starts a new episode in silence.
+        let (loc, poses, silent) = steps(
+            &[0.0, 5.0, 0.0, 2.0, 9.0, 9.0, 9.0, 9.0],
+            &[
+                0.0,
+                0.0,
+                0.0,
+                1.0, //
+                0.0,
+                1.0,
+                0.0,
+                1.0, //
+                0.0,
+                2.0,
+                std::f32::consts::FRAC_PI_2,
+                1.0, //
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+            ],
+            &[0.0, 0.0, 1.0, 1.0],
+        );
+        let cat = t(
+            &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0],
+            &[4, 1, 3],
+        );
+        let not_done = t(&[1.0, 1.0, 1.0, 0.0], &[4, 1]);
+        let state = Tensor::zeros([1, belief_state_dim(3)], (Kind::Float, Device::Cpu));
+        let (v, s) = episode_belief(&loc, &cat, &poses, &silent, &not_done, &state, 0.5);
+        assert_eq!(v.size(), [4, 1, 5]);
+        let row = |i: i64| Vec::<f32>::try_from(v.get(i).flatten(0, -1)).unwrap();
+        let near = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+        assert!(near(&row(0), &[0.0, 5.0, 1.0, 0.0, 0.0]), "{:?}", row(0));
+        assert!(near(&row(1), &[0.0, 3.0, 0.5, 0.5, 0.0]), "{:?}", row(1));
+        // Heading π/2: to_agent rotates world (0, 2) by -π/2 to (2, 0).
+        assert!(near(&row(2), &[2.0, 0.0, 0.5, 0.5, 0.0]), "{:?}", row(2));
+        assert!(near(&row(3), &[0.0; 5]), "{:?}", row(3));
+        assert!(near(
+            &Vec::<f32>::try_from(s.flatten(0, -1)).unwrap(),
+            &[0.0; 6]
+        ));
+        // Carried across segments: steps 0-1, then step 2 from the state they left,
+        // give what one pass over 0-2 gave.
+        let (_, s01) = episode_belief(
+            &loc.narrow(0, 0, 2),
+            &cat.narrow(0, 0, 2),
+            &poses.narrow(0, 0, 2),
+            &silent.narrow(0, 0, 2),
+            &not_done.narrow(0, 0, 2),
+            &state,
+            0.5,
+        );
+        let (v2, _) = episode_belief(
+            &loc.narrow(0, 2, 1),
+            &cat.narrow(0, 2, 1),
+            &poses.narrow(0, 2, 1),
+            &silent.narrow(0, 2, 1),
+            &not_done.narrow(0, 2, 1),
+            &s01,
+            0.5,
+        );
+        assert!(v2.get(0).allclose(&v.get(2), 1e-6, 1e-6, false));
     }
 
     #[test]

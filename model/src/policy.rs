@@ -26,7 +26,9 @@ use crate::encoder::{
     ActionEmbedding, AudioEncoder, InstructionEncoder, InstructionFusion, SoftDotAttention,
     VisualEncoder, Words,
 };
-use crate::goal_descriptor::{window_belief, GoalDescriptor, GoalPrediction};
+use crate::goal_descriptor::{
+    belief_state_dim, episode_belief, window_belief, BeliefSpan, GoalDescriptor, GoalPrediction,
+};
 use crate::memory::{Context, MemoryKind, RecurrentMemory, SmtMemory};
 use crate::nn::attention::check_shape;
 use crate::obs::{names, require_field, ObsTensors};
@@ -444,6 +446,43 @@ impl Policy {
         Ok((Tensor::cat(&parts, 1), goal))
     }
 
+    /// Width of the per-env state of an episode-long belief
+    /// (`goal_descriptor.belief = "episode"`); None when the policy has none.
+    pub fn belief_state_dim(&self) -> Option<i64> {
+        (self.goal.is_some() && self.config.goal_descriptor.belief == BeliefSpan::Episode)
+            .then(|| belief_state_dim(self.config.num_categories))
+    }
+
+    /// The episode's belief at every step of entries `[T, B, E]` (their goal part,
+    /// [`Policy::memory_entries`]) from `state [B, S]` ([`Policy::belief_state_dim`]),
+    /// clearing it where `not_done [T, B]` is 0: v_LC `[T, B, 2 + C]` and the state
+    /// after the last step ([`episode_belief`]).
+    pub fn carried_belief(
+        &self,
+        entries: &Tensor,
+        not_done: &Tensor,
+        state: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let Some(dim) = self.belief_state_dim() else {
+            return Err(ModelError::config(
+                "goal_descriptor.belief",
+                "window",
+                "an episode belief needs the goal descriptor with belief = \"episode\"",
+            ));
+        };
+        check_shape("belief state", state, &[None, Some(dim)])?;
+        let (f, c) = (self.step_dim, self.config.num_categories);
+        Ok(episode_belief(
+            &entries.narrow(2, f + 5, 2),
+            &entries.narrow(2, f + 7, c),
+            &entries.narrow(2, f, 4),
+            &entries.select(2, f + 7 + c).gt(0.5),
+            not_done,
+            state,
+            self.config.goal_descriptor.belief_weight,
+        ))
+    }
+
     /// The validity flags `[..]` of entries `[.., E]` as bool.
     pub fn entry_valid(&self, entries: &Tensor) -> Tensor {
         entries.select(-1, self.step_dim + 4).gt(0.5)
@@ -459,6 +498,20 @@ impl Policy {
         mask: &Tensor,
         goal: Option<GoalPrediction>,
         words: Option<Words>,
+        train: bool,
+    ) -> Result<PolicyOutput> {
+        self.forward_entries_with(window, mask, goal, words, None, train)
+    }
+
+    /// [`Policy::forward_entries`] with the belief v_LC `[B, 2 + C]` given (the
+    /// episode's, [`Policy::carried_belief`]) instead of the window's.
+    pub fn forward_entries_with(
+        &self,
+        window: &Tensor,
+        mask: &Tensor,
+        goal: Option<GoalPrediction>,
+        words: Option<Words>,
+        belief: Option<Tensor>,
         train: bool,
     ) -> Result<PolicyOutput> {
         let Memory::Smt(smt) = &self.memory else {
@@ -477,7 +530,9 @@ impl Policy {
         let feats = window.narrow(2, 0, f);
         let poses = window.narrow(2, f, 4);
         let mut ctx = smt.forward(&feats, &poses, mask, train);
-        let v_lc = if self.goal.is_some() {
+        let v_lc = if let (Some(b), Some(_)) = (belief, &self.goal) {
+            Some(b)
+        } else if self.goal.is_some() {
             let c = self.config.num_categories;
             let (l, cat) = window_belief(
                 &window.narrow(2, f + 5, 2),

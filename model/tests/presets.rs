@@ -4,6 +4,7 @@
 mod common;
 
 use common::{batch, batch_of, build, run, words};
+use descrl_model::goal_descriptor::BeliefSpan;
 use descrl_model::{ModelError, Policy, PolicyConfig};
 use descrl_sim::obs::DType;
 use descrl_sim::task::TaskKind;
@@ -162,6 +163,27 @@ fn a_config_that_does_not_fit_the_spec_names_the_field() {
         .expect("must fail")
         .to_string();
     assert!(err.contains("goal_descriptor.enabled"), "{err}");
+    // SAVi's episode belief is carried for a memory of one step only, with a weight
+    // of the belief so far below 1.
+    let mut c = PolicyConfig::tiny();
+    c.goal_descriptor.belief = BeliefSpan::Episode;
+    let err = Policy::new(&vs.root(), &c, &b.spec)
+        .err()
+        .expect("must fail")
+        .to_string();
+    assert!(
+        err.contains("goal_descriptor.belief") && err.contains("memory_size = 1"),
+        "{err}"
+    );
+    c.memory.memory_size = 1;
+    c.goal_descriptor.belief_weight = 1.0;
+    let err = Policy::new(&vs.root(), &c, &b.spec)
+        .err()
+        .expect("must fail")
+        .to_string();
+    assert!(err.contains("goal_descriptor.belief_weight"), "{err}");
+    c.goal_descriptor.belief_weight = 0.5;
+    assert!(Policy::new(&(&vs.root() / "episode"), &c, &b.spec).is_ok());
 }
 
 #[test]

@@ -42,6 +42,11 @@ pub const GRU_STATE: &str = "gru_h";
 /// zero).
 pub const SMT_STATE: &str = "smt_memory";
 
+/// Name of the goal descriptor's episode belief in segments' `initial_state`
+/// (`goal_descriptor.belief = "episode"`): `[N, 1, 2 + C + 1]` f32, the goal's location
+/// in the episode's start frame, the category belief and whether anything was heard.
+pub const BELIEF_STATE: &str = "goal_belief";
+
 /// Why an agent cannot be built or run.
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
@@ -178,6 +183,14 @@ impl Agent {
                      first step [layers (LSTM: 2·layers), hidden]",
                 )]
             }
+            Net::Nav(p) if p.belief_state_dim().is_some() => vec![FieldSpec::new(
+                BELIEF_STATE,
+                &[1, p.belief_state_dim().unwrap_or(0) as usize],
+                DType::F32,
+                false,
+                "the goal descriptor's belief before the segment's first step [1, goal \
+                 location in the episode's start frame (2), category belief (C), heard (1)]",
+            )],
             Net::Nav(p) if p.config.memory.memory_size > 1 => vec![FieldSpec::new(
                 SMT_STATE,
                 &[
@@ -196,6 +209,10 @@ impl Agent {
     /// the GRU's zeros, or an SMT memory of M - 1 invalid entries.
     pub fn initial_state(&self, batch: i64) -> Option<Tensor> {
         match &self.net {
+            Net::Nav(p) if p.belief_state_dim().is_some() => {
+                let dim = p.belief_state_dim().unwrap_or(0);
+                Some(Tensor::zeros([1, batch, dim], (Kind::Float, self.device())))
+            }
             Net::Nav(p) if p.config.memory.kind == MemoryKind::Smt => {
                 let m = p.config.memory.memory_size;
                 (m > 1).then(|| {
@@ -307,6 +324,13 @@ impl Agent {
                     ),
                 })?;
                 smt_over_segment(p, obs, state, not_done, train)?
+            }
+            MemoryKind::Smt if p.belief_state_dim().is_some() => {
+                let state = h0.ok_or_else(|| AgentError::Config {
+                    field: "initial_state".into(),
+                    reason: format!("an episode belief needs its state ({BELIEF_STATE})"),
+                })?;
+                smt_with_belief(p, obs, state, not_done, train)?
             }
             MemoryKind::Smt => {
                 let flat = obs.flatten_leading(2);
@@ -692,6 +716,48 @@ fn smt_over_segment(
     Ok(out)
 }
 
+/// The SMT with memory 1 over observations `[T, B, ...]`, each step alone but for the
+/// goal descriptor's belief, carried over the episode from `state [1, B, S]` (cleared
+/// where `not_done [T, B]` is 0). The output's `hidden` is the belief after the last
+/// step, in the state's form.
+fn smt_with_belief(
+    p: &Policy,
+    obs: &ObsTensors,
+    state: &Tensor,
+    not_done: Option<&Tensor>,
+    train: bool,
+) -> Result<PolicyOutput> {
+    let (t, b) = leading_dims(obs)?;
+    let dim = p.belief_state_dim().unwrap_or(0);
+    if state.size() != [1, b, dim] {
+        return Err(AgentError::Config {
+            field: format!("initial_state.{BELIEF_STATE}"),
+            reason: format!("shape {:?}, expected [1, {b}, {dim}]", state.size()),
+        });
+    }
+    let flat = obs.flatten_leading(2);
+    let (entries, goal) = p.memory_entries(&flat)?;
+    let e = entries.size()[1];
+    let ones = Tensor::ones([t, b], (Kind::Float, state.device()));
+    let (v_lc, last) = p.carried_belief(
+        &entries.view([t, b, e]),
+        not_done.unwrap_or(&ones),
+        &state.select(0, 0),
+    )?;
+    let mask = Tensor::ones([t * b, 1], (Kind::Bool, state.device()));
+    let words = p.encode_instruction(&flat, train)?;
+    let mut out = p.forward_entries_with(
+        &entries.unsqueeze(1),
+        &mask,
+        goal,
+        words,
+        Some(v_lc.view([t * b, -1])),
+        train,
+    )?;
+    out.hidden = Some(last.unsqueeze(0).detach());
+    Ok(out)
+}
+
 /// The file beside a checkpoint's weights that says what network they are for.
 pub const MODEL_JSON: &str = "model.json";
 /// `model.json`'s `format`.
@@ -963,6 +1029,79 @@ segment_steps = 12
         for (name, x) in &enc_before {
             assert!(x.equal(&enc_after[name]), "frozen {name} moved");
         }
+    }
+
+    /// SAVi's stage 1 with its goal descriptor's belief over the episode: the belief
+    /// the actor carries from step to step (cleared at episode ends) is what the
+    /// learner computes again over the segment from its start state, it changes what
+    /// the policy does, and PPO trains on it.
+    #[test]
+    fn episode_belief_replayed_by_the_learner_matches_the_actor() {
+        let _torch = descrl_model::fixtures::torch_lock();
+        let config = crate::test_configs::savnav_tiny(
+            r#"
+[env.task_config]
+max_steps = 7
+[model.preset_overrides.memory]
+kind = "smt"
+memory_size = 1
+[model.preset_overrides.goal_descriptor]
+enabled = true
+belief = "episode"
+[actor]
+num_envs = 3
+segment_steps = 12
+"#,
+        );
+        tch::manual_seed(0);
+        let agent = Agent::new(&config, &crate::obs_spec(&config), 4, Device::Cpu).unwrap();
+        let spec = agent.state_spec();
+        assert_eq!(spec.len(), 1);
+        assert_eq!(spec[0].name, BELIEF_STATE);
+        let env = config.vec_env(0).unwrap();
+        let mut c = crate::rollout::Collector::new(env, 12, 3, &agent);
+        let _ = c.collect(&agent, 1, 0).unwrap();
+        let seg = c.collect(&agent, 1, 0).unwrap();
+        assert!(seg.episodes.len() >= 3, "episodes end inside the segment");
+        let batch = crate::test_configs::one_segment_batch(&seg);
+        let h0 = batch.h0.as_ref().expect("belief state");
+        assert_eq!(h0.size(), [1, 3, 2 + 21 + 1]);
+        let heard = h0.select(2, 23).sum(Kind::Float).double_value(&[]);
+        assert!(heard > 0.0, "the second segment starts with a belief");
+        let replay = tch::no_grad(|| {
+            agent
+                .forward(&batch.obs, Some(h0), Some(&batch.not_done), false)
+                .unwrap()
+        });
+        let diff = (&replay.values - batch.old_values.flatten(0, 1))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(
+            diff < 1e-4,
+            "learner's values differ from the actor's by {diff}"
+        );
+        // Without the carried belief the first step is another: the belief matters.
+        let fresh = agent.initial_state(3).unwrap();
+        let alone = tch::no_grad(|| {
+            agent
+                .forward(&batch.obs, Some(&fresh), Some(&batch.not_done), false)
+                .unwrap()
+        });
+        let gap = (alone.values.narrow(0, 0, 3) - replay.values.narrow(0, 0, 3))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(gap > 1e-6, "the carried belief must matter");
+        let bad = Tensor::zeros([1, 3, 5], (Kind::Float, Device::Cpu));
+        let e = agent
+            .forward(&batch.obs, Some(&bad), Some(&batch.not_done), false)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains(BELIEF_STATE), "{e}");
+        let mut trainer = crate::ppo::Trainer::new(agent, config);
+        let stats = trainer.update(std::slice::from_ref(&seg)).unwrap();
+        assert!(stats.policy_loss.is_finite() && stats.value_loss.is_finite());
     }
 
     /// L_CE decoded in length groups, each only as far as its longest description, is
