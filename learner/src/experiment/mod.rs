@@ -67,6 +67,7 @@
 //! when it has them), and its seeds start from that. A row's `teacher` says who
 //! labels its windows (default: the shipped ADGenerator).
 
+mod keep;
 mod report;
 mod run;
 mod stats;
@@ -90,6 +91,9 @@ enum ExperimentCommand {
     Run(run::RunArgs),
     /// Write the table (Markdown) and the learning curves (PNG) of the finished runs.
     Report(report::ReportArgs),
+    /// Copy the finished runs' records (no checkpoints) to a directory to commit, from
+    /// which a copy goes on elsewhere.
+    Keep(keep::KeepArgs),
 }
 
 /// The experiment file and where its runs live.
@@ -118,6 +122,7 @@ pub fn command(args: &ExperimentArgs) -> anyhow::Result<()> {
     match &args.command {
         ExperimentCommand::Run(a) => run::command(a),
         ExperimentCommand::Report(a) => report::command(a),
+        ExperimentCommand::Keep(a) => keep::command(a),
     }
 }
 

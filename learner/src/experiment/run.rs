@@ -1272,6 +1272,71 @@ echo "$(basename "$out")" >> "$(dirname "$out")/builds"
         std::fs::remove_dir_all(&f.root).ok();
     }
 
+    /// Kept records (no checkpoints, no logs) are enough for a later `run` on a copy
+    /// of them to train nothing of what finished, and for the same report; keeping
+    /// again changes nothing, and a kept file that differs is refused.
+    #[test]
+    fn kept_runs_are_finished_for_a_later_run_and_report_the_same_table() {
+        use crate::experiment::keep::{keep, Kept};
+        let f = fixture("keep");
+        command(&f.args).unwrap();
+        let before = report(&f);
+        let (exp, out) = f.args.target.load().unwrap();
+        let kept = f.root.join("kept");
+        let k = keep(&exp, &out, &kept).unwrap();
+        assert_eq!(
+            k,
+            Kept {
+                copied: 5,
+                already: 0,
+                unfinished: 0
+            }
+        );
+        assert!(!kept.join("a/s1/checkpoints").exists() && !kept.join("a/s1/launches").exists());
+        assert!(kept.join("a/s1/metrics.jsonl").is_file());
+        let snap = snapshot(&kept);
+        assert_eq!(keep(&exp, &out, &kept).unwrap().already, 5);
+        assert!(
+            snap == snapshot(&kept),
+            "keeping again touched the kept files"
+        );
+        // Elsewhere: a copy of the kept records, and the same experiment run on it.
+        let elsewhere = f.root.join("elsewhere");
+        std::fs::create_dir_all(&elsewhere).unwrap();
+        assert!(std::process::Command::new("cp")
+            .arg("-r")
+            .arg(&kept)
+            .arg(elsewhere.join("out"))
+            .status()
+            .unwrap()
+            .success());
+        let there = Fixture {
+            args: RunArgs {
+                target: Target {
+                    file: f.args.target.file.clone(),
+                    out: Some(elsewhere.join("out")),
+                },
+                ..f.args
+            },
+            root: elsewhere.clone(),
+        };
+        command(&there.args).unwrap();
+        assert!(
+            !elsewhere.join("out/a/s1/launches").exists(),
+            "a kept run was trained again"
+        );
+        assert_eq!(report(&there), before);
+        // A kept record that differs from the run's is never overwritten.
+        std::fs::write(kept.join("b/s2/summary.json"), "{}").unwrap();
+        let err = format!("{:#}", keep(&exp, &out, &kept).unwrap_err());
+        assert!(err.contains("never overwritten"), "{err}");
+        assert_eq!(
+            std::fs::read(kept.join("b/s2/summary.json")).unwrap(),
+            b"{}"
+        );
+        std::fs::remove_dir_all(&f.root).ok();
+    }
+
     #[test]
     fn a_run_made_by_another_spec_is_refused_and_left_alone() {
         let f = fixture("spec");
