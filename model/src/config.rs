@@ -311,26 +311,15 @@ impl PolicyConfig {
                 "needs memory.kind = smt (the belief is averaged over the memory window)",
             ));
         }
-        if self.goal_descriptor.enabled && self.goal_descriptor.belief == BeliefSpan::Episode {
-            if self.memory.memory_size != 1 {
-                return Err(ModelError::config(
-                    "goal_descriptor.belief",
-                    "episode",
-                    &format!(
-                        "needs memory.memory_size = 1 (SAVi's stage 1), not {}: with a longer \
-                         memory the belief is the mean over the window (belief = \"window\")",
-                        self.memory.memory_size
-                    ),
-                ));
-            }
-            if !(0.0..1.0).contains(&self.goal_descriptor.belief_weight) {
-                return Err(ModelError::config(
-                    "goal_descriptor.belief_weight",
-                    self.goal_descriptor.belief_weight,
-                    "must be in [0, 1): the belief so far's weight against a heard step's \
-                     prediction (SAVi: 0.5)",
-                ));
-            }
+        let gd = &self.goal_descriptor;
+        if gd.enabled && gd.belief == BeliefSpan::Episode && !(0.0..1.0).contains(&gd.belief_weight)
+        {
+            return Err(ModelError::config(
+                "goal_descriptor.belief_weight",
+                gd.belief_weight,
+                "must be in [0, 1): the belief so far's weight against a heard step's \
+                 prediction (SAVi: 0.5)",
+            ));
         }
         if self.ad_predictor.enabled {
             self.ad_predictor.validate()?;

@@ -56,7 +56,7 @@ pub enum BeliefSpan {
     #[default]
     Window,
     /// SAVi's: a running average over the episode's audible steps, carried by the
-    /// agent as its per-env state ([`episode_belief`]); needs memory 1.
+    /// agent as its per-env state ([`episode_belief`]).
     Episode,
 }
 

@@ -163,19 +163,9 @@ fn a_config_that_does_not_fit_the_spec_names_the_field() {
         .expect("must fail")
         .to_string();
     assert!(err.contains("goal_descriptor.enabled"), "{err}");
-    // SAVi's episode belief is carried for a memory of one step only, with a weight
-    // of the belief so far below 1.
+    // SAVi's episode belief weighs the belief so far below 1.
     let mut c = PolicyConfig::tiny();
     c.goal_descriptor.belief = BeliefSpan::Episode;
-    let err = Policy::new(&vs.root(), &c, &b.spec)
-        .err()
-        .expect("must fail")
-        .to_string();
-    assert!(
-        err.contains("goal_descriptor.belief") && err.contains("memory_size = 1"),
-        "{err}"
-    );
-    c.memory.memory_size = 1;
     c.goal_descriptor.belief_weight = 1.0;
     let err = Policy::new(&vs.root(), &c, &b.spec)
         .err()

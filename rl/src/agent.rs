@@ -183,6 +183,17 @@ impl Agent {
                      first step [layers (LSTM: 2·layers), hidden]",
                 )]
             }
+            Net::Nav(p) if p.config.memory.memory_size > 1 && p.belief_state_dim().is_some() => {
+                vec![FieldSpec::new(
+                    SMT_STATE,
+                    &[p.config.memory.memory_size as usize, p.entry_dim() as usize],
+                    DType::F32,
+                    false,
+                    "SMT memory entries of the last M - 1 steps before the segment, then \
+                     the goal descriptor's episode belief in the first 2 + C + 1 columns of \
+                     row M - 1 (the rest zero) [M, entry]",
+                )]
+            }
             Net::Nav(p) if p.belief_state_dim().is_some() => vec![FieldSpec::new(
                 BELIEF_STATE,
                 &[1, p.belief_state_dim().unwrap_or(0) as usize],
@@ -209,14 +220,16 @@ impl Agent {
     /// the GRU's zeros, or an SMT memory of M - 1 invalid entries.
     pub fn initial_state(&self, batch: i64) -> Option<Tensor> {
         match &self.net {
-            Net::Nav(p) if p.belief_state_dim().is_some() => {
+            Net::Nav(p) if p.config.memory.memory_size == 1 && p.belief_state_dim().is_some() => {
                 let dim = p.belief_state_dim().unwrap_or(0);
                 Some(Tensor::zeros([1, batch, dim], (Kind::Float, self.device())))
             }
             Net::Nav(p) if p.config.memory.kind == MemoryKind::Smt => {
                 let m = p.config.memory.memory_size;
+                // The episode belief rides in one more row.
+                let rows = m - 1 + i64::from(p.belief_state_dim().is_some());
                 (m > 1).then(|| {
-                    Tensor::zeros([m - 1, batch, p.entry_dim()], (Kind::Float, self.device()))
+                    Tensor::zeros([rows, batch, p.entry_dim()], (Kind::Float, self.device()))
                 })
             }
             Net::Nav(p) => p.initial_state(batch, self.device()),
@@ -659,8 +672,10 @@ fn leading_dims(obs: &ObsTensors) -> Result<(i64, i64)> {
 /// The SMT with memory M > 1 over observations `[T, B, ...]` that follow the cached
 /// entries `state [M - 1, B, E]`: step t sees the M entries up to and including its
 /// own, less those that are invalid or from an earlier episode (`not_done [T, B]` = 0
-/// where step t starts a new one). The output's `hidden` is the memory after the
-/// last step, in the state's form.
+/// where step t starts a new one). With the goal descriptor's episode belief the state
+/// has one more row, `[M, B, E]`: the belief before the segment in the first 2 + C + 1
+/// columns of row M - 1. The output's `hidden` is the memory (and the belief) after
+/// the last step, in the state's form.
 fn smt_over_segment(
     p: &Policy,
     obs: &ObsTensors,
@@ -672,14 +687,25 @@ fn smt_over_segment(
     let e = p.entry_dim();
     let s = state.size();
     let (t, b) = leading_dims(obs)?;
-    if s != [m - 1, b, e] {
+    let belief_dim = p.belief_state_dim();
+    let rows = m - 1 + i64::from(belief_dim.is_some());
+    if s != [rows, b, e] {
         return Err(AgentError::Config {
             field: format!("initial_state.{SMT_STATE}"),
-            reason: format!("shape {s:?}, expected [{}, {b}, {e}]", m - 1),
+            reason: format!("shape {s:?}, expected [{rows}, {b}, {e}]"),
         });
     }
     let device = state.device();
+    let belief0 = belief_dim.map(|d| state.select(0, m - 1).narrow(1, 0, d));
+    let state = state.narrow(0, 0, m - 1);
     let (entries, goal) = p.memory_entries(&obs.flatten_leading(2))?;
+    let ones = Tensor::ones([t, b], (Kind::Float, device));
+    let belief = match &belief0 {
+        Some(b0) => {
+            Some(p.carried_belief(&entries.view([t, b, e]), not_done.unwrap_or(&ones), b0)?)
+        }
+        None => None,
+    };
     let seq = Tensor::cat(&[state.to_kind(Kind::Float), entries.view([t, b, e])], 0);
     let valid = p.entry_valid(&seq);
     // Episode number of each position: the cached entries are of the episode the
@@ -705,14 +731,25 @@ fn smt_over_segment(
         .logical_and(&episode.unfold(0, m, 1).eq_tensor(&own))
         .reshape([t * b, m]);
     let words = p.encode_instruction(&obs.flatten_leading(2), train)?;
-    let mut out = p.forward_entries(&window, &mask, goal, words, train)?;
+    let v_lc = belief.as_ref().map(|(v, _)| v.view([t * b, -1]));
+    let mut out = p.forward_entries_with(&window, &mask, goal, words, v_lc, train)?;
     // What the next step remembers: the last M - 1 entries of the last step's episode.
     let keep = valid.narrow(0, t, m - 1).logical_and(
         &episode
             .narrow(0, t, m - 1)
             .eq_tensor(&episode.select(0, t + m - 2).unsqueeze(0)),
     );
-    out.hidden = Some(seq.narrow(0, t, m - 1).detach() * keep.to_kind(Kind::Float).unsqueeze(-1));
+    let memory = seq.narrow(0, t, m - 1).detach() * keep.to_kind(Kind::Float).unsqueeze(-1);
+    out.hidden = Some(match belief {
+        Some((_, last)) => {
+            let row = last
+                .detach()
+                .constant_pad_nd([0, e - last.size()[1]])
+                .unsqueeze(0);
+            Tensor::cat(&[memory, row], 0)
+        }
+        None => memory,
+    });
     Ok(out)
 }
 
@@ -1037,27 +1074,38 @@ segment_steps = 12
     /// the policy does, and PPO trains on it.
     #[test]
     fn episode_belief_replayed_by_the_learner_matches_the_actor() {
+        for memory in [1, 4] {
+            episode_belief_replayed(memory);
+        }
+    }
+
+    fn episode_belief_replayed(memory: i64) {
         let _torch = descrl_model::fixtures::torch_lock();
-        let config = crate::test_configs::savnav_tiny(
+        let config = crate::test_configs::savnav_tiny(&format!(
             r#"
 [env.task_config]
 max_steps = 7
 [model.preset_overrides.memory]
 kind = "smt"
-memory_size = 1
+memory_size = {memory}
 [model.preset_overrides.goal_descriptor]
 enabled = true
 belief = "episode"
 [actor]
 num_envs = 3
 segment_steps = 12
-"#,
-        );
+"#
+        ));
         tch::manual_seed(0);
         let agent = Agent::new(&config, &crate::obs_spec(&config), 4, Device::Cpu).unwrap();
         let spec = agent.state_spec();
         assert_eq!(spec.len(), 1);
-        assert_eq!(spec[0].name, BELIEF_STATE);
+        let (name, rows) = if memory == 1 {
+            (BELIEF_STATE, 1)
+        } else {
+            (SMT_STATE, memory)
+        };
+        assert_eq!(spec[0].name, name);
         let env = config.vec_env(0).unwrap();
         let mut c = crate::rollout::Collector::new(env, 12, 3, &agent);
         let _ = c.collect(&agent, 1, 0).unwrap();
@@ -1065,8 +1113,18 @@ segment_steps = 12
         assert!(seg.episodes.len() >= 3, "episodes end inside the segment");
         let batch = crate::test_configs::one_segment_batch(&seg);
         let h0 = batch.h0.as_ref().expect("belief state");
-        assert_eq!(h0.size(), [1, 3, 2 + 21 + 1]);
-        let heard = h0.select(2, 23).sum(Kind::Float).double_value(&[]);
+        let width = if memory == 1 {
+            2 + 21 + 1
+        } else {
+            agent_entry_dim(&agent)
+        };
+        assert_eq!(h0.size(), [rows, 3, width]);
+        // The belief: the last row's first 2 + C + 1 columns; its heard flag last.
+        let heard = h0
+            .select(0, rows - 1)
+            .select(1, 23)
+            .sum(Kind::Float)
+            .double_value(&[]);
         assert!(heard > 0.0, "the second segment starts with a belief");
         let replay = tch::no_grad(|| {
             agent
@@ -1093,12 +1151,27 @@ segment_steps = 12
             .max()
             .double_value(&[]);
         assert!(gap > 1e-6, "the carried belief must matter");
+        if memory > 1 {
+            // The memory alone cleared, the belief kept: still another first step.
+            let only_belief = h0.copy();
+            let _ = only_belief.narrow(0, 0, rows - 1).zero_();
+            let b = tch::no_grad(|| {
+                agent
+                    .forward(&batch.obs, Some(&only_belief), Some(&batch.not_done), false)
+                    .unwrap()
+            });
+            let gap = (b.values.narrow(0, 0, 3) - alone.values.narrow(0, 0, 3))
+                .abs()
+                .max()
+                .double_value(&[]);
+            assert!(gap > 1e-6, "the belief row must matter beside the memory");
+        }
         let bad = Tensor::zeros([1, 3, 5], (Kind::Float, Device::Cpu));
         let e = agent
             .forward(&batch.obs, Some(&bad), Some(&batch.not_done), false)
             .err()
             .unwrap();
-        assert!(e.to_string().contains(BELIEF_STATE), "{e}");
+        assert!(e.to_string().contains(name), "{e}");
         let mut trainer = crate::ppo::Trainer::new(agent, config);
         let stats = trainer.update(std::slice::from_ref(&seg)).unwrap();
         assert!(stats.policy_loss.is_finite() && stats.value_loss.is_finite());
