@@ -18,3 +18,7 @@ export DESCRL_TORCH_MODE="${DESCRL_TORCH_MODE:-cpu}"
 scripts/setup-torch.sh "$DESCRL_TORCH_MODE"
 # shellcheck disable=SC1091
 source scripts/torch-env.sh
+# oneDNN's AVX-512 kernel for 1x1 convolutions' weight gradient corrupted the heap in
+# libtorch 2.15 (see descrl_model::device::cap_onednn_isa); the binaries cap it
+# themselves, and this caps the test processes that train in-process too.
+export ONEDNN_MAX_CPU_ISA="${ONEDNN_MAX_CPU_ISA:-AVX2}"

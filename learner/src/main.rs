@@ -219,6 +219,9 @@ fn certs(out: &std::path::Path, hosts: &[String], days: u32) -> anyhow::Result<(
 }
 
 fn main() {
+    // Before anything touches libtorch: oneDNN's AVX-512 convolution gradient
+    // corrupted the heap (see the function).
+    descrl_model::device::cap_onednn_isa();
     descrl_transport::init_tracing();
     // Freed activations stay in the process for the next step (see the function).
     descrl_model::device::keep_freed_tensor_memory();

@@ -125,6 +125,29 @@ pub fn keep_freed_tensor_memory() -> bool {
     }
 }
 
+/// The environment variable that caps the instruction set of oneDNN, libtorch's
+/// kernel library for CPU convolutions.
+pub const ONEDNN_ISA_VAR: &str = "ONEDNN_MAX_CPU_ISA";
+
+/// Caps oneDNN at AVX2 unless the user chose a cap (`ONEDNN_MAX_CPU_ISA` or the older
+/// `DNNL_MAX_CPU_ISA`). On an AVX-512 machine the learner's updates crashed in
+/// libtorch 2.15's oneDNN: the heap corrupted inside its AVX-512 kernel for the
+/// weight gradient of 1×1 convolutions (`jit_avx512_common_1x1_convolution_bwd_weights_t`:
+/// glibc aborting with "double free or corruption" or "corrupted size vs. prev_size",
+/// or a segfault in that function), every time in the end-to-end test of late labels,
+/// and never with the cap (the same binaries). oneDNN reads the cap once, at its first
+/// kernel, so this runs at the start of `main`, before any tensor work and before
+/// other threads start. Returns the cap in force.
+pub fn cap_onednn_isa() -> String {
+    for var in [ONEDNN_ISA_VAR, "DNNL_MAX_CPU_ISA"] {
+        if let Ok(v) = std::env::var(var) {
+            return v;
+        }
+    }
+    std::env::set_var(ONEDNN_ISA_VAR, "AVX2");
+    "AVX2".to_string()
+}
+
 /// Hands the free memory of every malloc arena back to the system (`malloc_trim`).
 /// With [`keep_freed_tensor_memory`] nothing is given back by itself, so the memory a
 /// process's threads once needed at the same time stays resident; the learner calls

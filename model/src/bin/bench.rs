@@ -199,6 +199,7 @@ fn twin(a: &Args, preset: &str) -> Result<serde_json::Value> {
 
 fn main() -> Result<()> {
     let a = Args::parse();
+    descrl_model::device::cap_onednn_isa();
     descrl_model::device::keep_freed_tensor_memory();
     tch::set_num_threads(a.threads);
     tch::set_num_interop_threads(1);
