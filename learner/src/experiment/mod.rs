@@ -724,9 +724,12 @@ mod tests {
         };
         let mut seen = 0;
         for entry in std::fs::read_dir(root.join("experiments")).unwrap() {
-            assert!(!load(&entry.unwrap().path())
-                .jobs(Path::new("out"))
-                .is_empty());
+            // experiments/results/ holds kept runs (`experiment keep`), not files.
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "toml") {
+                continue;
+            }
+            assert!(!load(&path).jobs(Path::new("out")).is_empty());
             seen += 1;
         }
         assert!(seen >= 8, "{seen} experiment files");
