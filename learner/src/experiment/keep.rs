@@ -5,7 +5,8 @@
 //! machine lives (1M-step runs over 5 seeds) goes on elsewhere from a copy of it:
 //! `run --out COPY` finds those runs finished and trains only the rest, and `report`
 //! tables them with the new ones. A kept file is never overwritten: one that differs
-//! is an error, and nothing more is copied.
+//! is an error, and nothing more is copied. Paths under `--out` in the records (a
+//! score's checkpoint) are kept as `OUT/...`.
 
 use std::path::{Path, PathBuf};
 
@@ -76,6 +77,7 @@ pub fn keep(exp: &Experiment, out: &Path, to: &Path) -> anyhow::Result<Kept> {
             }
             let bytes =
                 std::fs::read(&src).with_context(|| format!("cannot read {}", src.display()))?;
+            let bytes = without_out(bytes, out);
             let dst = dest.join(f);
             match std::fs::read(&dst) {
                 Ok(there) if there == bytes => continue,
@@ -105,6 +107,17 @@ pub fn keep(exp: &Experiment, out: &Path, to: &Path) -> anyhow::Result<Kept> {
         }
     }
     Ok(kept)
+}
+
+/// A record with this machine's `out` directory (a score's `source` checkpoint)
+/// written as `OUT/...`, so that what is kept names no path of the machine.
+fn without_out(bytes: Vec<u8>, out: &Path) -> Vec<u8> {
+    let prefix = format!("{}/", out.display());
+    match String::from_utf8(bytes) {
+        Ok(text) if text.contains(&prefix) => text.replace(&prefix, "OUT/").into_bytes(),
+        Ok(text) => text.into_bytes(),
+        Err(e) => e.into_bytes(),
+    }
 }
 
 pub fn command(args: &KeepArgs) -> anyhow::Result<()> {

@@ -1283,7 +1283,22 @@ echo "$(basename "$out")" >> "$(dirname "$out")/builds"
         let before = report(&f);
         let (exp, out) = f.args.target.load().unwrap();
         let kept = f.root.join("kept");
+        // A score naming its checkpoint under --out is kept without the machine's path.
+        let score = out.join("a/s1/final/eval.jsonl");
+        let line = std::fs::read_to_string(&score).unwrap();
+        let sourced = line.replacen(
+            '{',
+            &format!("{{\"source\":\"{}/a/s1/checkpoints\",", out.display()),
+            1,
+        );
+        std::fs::write(&score, &sourced).unwrap();
         let k = keep(&exp, &out, &kept).unwrap();
+        let kept_line = std::fs::read_to_string(kept.join("a/s1/final/eval.jsonl")).unwrap();
+        assert!(
+            kept_line.contains("\"source\":\"OUT/a/s1/checkpoints\"")
+                && !kept_line.contains(&*out.to_string_lossy()),
+            "{kept_line}"
+        );
         assert_eq!(
             k,
             Kept {
