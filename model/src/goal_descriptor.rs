@@ -364,24 +364,20 @@ mod tests {
         ));
         // Carried across segments: steps 0-1, then step 2 from the state they left,
         // give what one pass over 0-2 gave.
-        let (_, s01) = episode_belief(
-            &loc.narrow(0, 0, 2),
-            &cat.narrow(0, 0, 2),
-            &poses.narrow(0, 0, 2),
-            &silent.narrow(0, 0, 2),
-            &not_done.narrow(0, 0, 2),
-            &state,
-            0.5,
-        );
-        let (v2, _) = episode_belief(
-            &loc.narrow(0, 2, 1),
-            &cat.narrow(0, 2, 1),
-            &poses.narrow(0, 2, 1),
-            &silent.narrow(0, 2, 1),
-            &not_done.narrow(0, 2, 1),
-            &s01,
-            0.5,
-        );
+        let steps = |from: i64, len: i64, state: &Tensor| {
+            let part = |x: &Tensor| x.narrow(0, from, len);
+            episode_belief(
+                &part(&loc),
+                &part(&cat),
+                &part(&poses),
+                &part(&silent),
+                &part(&not_done),
+                state,
+                0.5,
+            )
+        };
+        let (_, s01) = steps(0, 2, &state);
+        let (v2, _) = steps(2, 1, &s01);
         assert!(v2.get(0).allclose(&v.get(2), 1e-6, 1e-6, false));
     }
 

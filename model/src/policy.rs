@@ -455,12 +455,12 @@ impl Policy {
 
     /// The episode's belief at every step of entries `[T, B, E]` (their goal part,
     /// [`Policy::memory_entries`]) from `state [B, S]` ([`Policy::belief_state_dim`]),
-    /// clearing it where `not_done [T, B]` is 0: v_LC `[T, B, 2 + C]` and the state
-    /// after the last step ([`episode_belief`]).
+    /// clearing it where `not_done [T, B]` is 0 (None: one episode throughout): v_LC
+    /// `[T, B, 2 + C]` and the state after the last step ([`episode_belief`]).
     pub fn carried_belief(
         &self,
         entries: &Tensor,
-        not_done: &Tensor,
+        not_done: Option<&Tensor>,
         state: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
         let Some(dim) = self.belief_state_dim() else {
@@ -472,12 +472,16 @@ impl Policy {
         };
         check_shape("belief state", state, &[None, Some(dim)])?;
         let (f, c) = (self.step_dim, self.config.num_categories);
+        let continuing = match not_done {
+            Some(nd) => nd.shallow_clone(),
+            None => Tensor::ones(&entries.size()[..2], (Kind::Float, entries.device())),
+        };
         Ok(episode_belief(
             &entries.narrow(2, f + 5, 2),
             &entries.narrow(2, f + 7, c),
             &entries.narrow(2, f, 4),
             &entries.select(2, f + 7 + c).gt(0.5),
-            not_done,
+            &continuing,
             state,
             self.config.goal_descriptor.belief_weight,
         ))

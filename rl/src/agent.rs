@@ -699,11 +699,8 @@ fn smt_over_segment(
     let belief0 = belief_dim.map(|d| state.select(0, m - 1).narrow(1, 0, d));
     let state = state.narrow(0, 0, m - 1);
     let (entries, goal) = p.memory_entries(&obs.flatten_leading(2))?;
-    let ones = Tensor::ones([t, b], (Kind::Float, device));
     let belief = match &belief0 {
-        Some(b0) => {
-            Some(p.carried_belief(&entries.view([t, b, e]), not_done.unwrap_or(&ones), b0)?)
-        }
+        Some(b0) => Some(p.carried_belief(&entries.view([t, b, e]), not_done, b0)?),
         None => None,
     };
     let seq = Tensor::cat(&[state.to_kind(Kind::Float), entries.view([t, b, e])], 0);
@@ -775,12 +772,7 @@ fn smt_with_belief(
     let flat = obs.flatten_leading(2);
     let (entries, goal) = p.memory_entries(&flat)?;
     let e = entries.size()[1];
-    let ones = Tensor::ones([t, b], (Kind::Float, state.device()));
-    let (v_lc, last) = p.carried_belief(
-        &entries.view([t, b, e]),
-        not_done.unwrap_or(&ones),
-        &state.select(0, 0),
-    )?;
+    let (v_lc, last) = p.carried_belief(&entries.view([t, b, e]), not_done, &state.select(0, 0))?;
     let mask = Tensor::ones([t * b, 1], (Kind::Bool, state.device()));
     let words = p.encode_instruction(&flat, train)?;
     let mut out = p.forward_entries_with(
@@ -989,15 +981,8 @@ segment_steps = 12
         assert_eq!(h0.size(), [4, 3, agent_entry_dim(&agent)]);
         let cached = agent_valid(&agent, h0).sum(Kind::Int64).int64_value(&[]);
         assert!(cached > 0, "the second segment starts with cached entries");
-        let replay = tch::no_grad(|| {
-            agent
-                .forward(&batch.obs, Some(h0), Some(&batch.not_done), false)
-                .unwrap()
-        });
-        let diff = (&replay.values - batch.old_values.flatten(0, 1))
-            .abs()
-            .max()
-            .double_value(&[]);
+        let replay = forward_no_grad(&agent, &batch, h0);
+        let diff = max_gap(&replay.values, &batch.old_values.flatten(0, 1));
         assert!(
             diff < 1e-4,
             "learner's values differ from the actor's by {diff}"
@@ -1012,18 +997,10 @@ segment_steps = 12
         assert!(bool::try_from(logits.isfinite().all()).unwrap());
         // Without the cached entries step 0 sees only itself: another output.
         let fresh = agent.initial_state(3).unwrap();
-        let alone = tch::no_grad(|| {
-            agent
-                .forward(&batch.obs, Some(&fresh), Some(&batch.not_done), false)
-                .unwrap()
-        });
+        let alone = forward_no_grad(&agent, &batch, &fresh);
         let first = |f: &Forward| f.values.narrow(0, 0, 3);
         assert!(
-            (first(&alone) - first(&replay))
-                .abs()
-                .max()
-                .double_value(&[])
-                > 1e-6,
+            max_gap(&first(&alone), &first(&replay)) > 1e-6,
             "the memory must matter"
         );
         // An episode start cuts the memory: garbage in the cache is not seen by any
@@ -1126,44 +1103,24 @@ segment_steps = 12
             .sum(Kind::Float)
             .double_value(&[]);
         assert!(heard > 0.0, "the second segment starts with a belief");
-        let replay = tch::no_grad(|| {
-            agent
-                .forward(&batch.obs, Some(h0), Some(&batch.not_done), false)
-                .unwrap()
-        });
-        let diff = (&replay.values - batch.old_values.flatten(0, 1))
-            .abs()
-            .max()
-            .double_value(&[]);
+        let replay = forward_no_grad(&agent, &batch, h0);
+        let diff = max_gap(&replay.values, &batch.old_values.flatten(0, 1));
         assert!(
             diff < 1e-4,
             "learner's values differ from the actor's by {diff}"
         );
         // Without the carried belief the first step is another: the belief matters.
         let fresh = agent.initial_state(3).unwrap();
-        let alone = tch::no_grad(|| {
-            agent
-                .forward(&batch.obs, Some(&fresh), Some(&batch.not_done), false)
-                .unwrap()
-        });
-        let gap = (alone.values.narrow(0, 0, 3) - replay.values.narrow(0, 0, 3))
-            .abs()
-            .max()
-            .double_value(&[]);
+        let alone = forward_no_grad(&agent, &batch, &fresh);
+        let first = |f: &Forward| f.values.narrow(0, 0, 3);
+        let gap = max_gap(&first(&alone), &first(&replay));
         assert!(gap > 1e-6, "the carried belief must matter");
         if memory > 1 {
             // The memory alone cleared, the belief kept: still another first step.
             let only_belief = h0.copy();
             let _ = only_belief.narrow(0, 0, rows - 1).zero_();
-            let b = tch::no_grad(|| {
-                agent
-                    .forward(&batch.obs, Some(&only_belief), Some(&batch.not_done), false)
-                    .unwrap()
-            });
-            let gap = (b.values.narrow(0, 0, 3) - alone.values.narrow(0, 0, 3))
-                .abs()
-                .max()
-                .double_value(&[]);
+            let b = forward_no_grad(&agent, &batch, &only_belief);
+            let gap = max_gap(&first(&b), &first(&alone));
             assert!(gap > 1e-6, "the belief row must matter beside the memory");
         }
         let bad = Tensor::zeros([1, 3, 5], (Kind::Float, Device::Cpu));
@@ -1287,6 +1244,20 @@ segment_steps = 12
             "{:?}",
             groups.iter().map(|g| g.1).collect::<Vec<_>>()
         );
+    }
+
+    /// The agent over a one-segment batch from start state `h0`, without gradients.
+    fn forward_no_grad(agent: &Agent, batch: &crate::ppo::Batch, h0: &Tensor) -> Forward {
+        tch::no_grad(|| {
+            agent
+                .forward(&batch.obs, Some(h0), Some(&batch.not_done), false)
+                .unwrap()
+        })
+    }
+
+    /// The largest absolute difference between `a` and `b`.
+    fn max_gap(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).abs().max().double_value(&[])
     }
 
     fn agent_entry_dim(a: &Agent) -> i64 {
